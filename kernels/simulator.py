@@ -1,0 +1,320 @@
+"""BilliardSim: a batch of billiard scenes whose state and outputs are torch tensors that the Warp kernels write in place."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import warp as wp
+
+from . import warp_kernels as K
+from .config import GREY_U8, ConfigError, SceneConfig
+
+_wp_ready = False
+
+
+def init_warp() -> None:
+    """Initialise Warp once per process (quietly)."""
+    global _wp_ready
+    if not _wp_ready:
+        wp.config.quiet = True
+        wp.init()
+        _wp_ready = True
+
+
+OUTPUTS = ("pixels", "pixels_float", "ball_mask")
+"""Optional image outputs; boxes, positions and velocities are always recorded."""
+
+
+@dataclass
+class FrameBuffers:
+    """Preallocated outputs for `frames` frames of every scene; the kernels write into them, torch reads them."""
+
+    boxes: torch.Tensor  # [B, T, N, 4] float32 (x1, y1, x2, y2) px
+    position: torch.Tensor  # [B, T, N, 2] float32 (x, y) px, state at the start of each frame
+    velocity: torch.Tensor  # [B, T, N, 2] float32 px/frame
+    pixels: torch.Tensor | None  # [B, T, H, W, 3] uint8
+    pixels_float: torch.Tensor | None  # [B, T, 3, H, W] float32 in [0, 1]
+    ball_mask: torch.Tensor | None  # [B, T, H, W] uint8, 0 = no ball, k = ball k-1
+
+
+class BilliardSim:
+    """B scenes of one SceneConfig, simulated on `device` ("cpu" or "cuda[:i]") by one kernel launch per phase.
+
+    State (float64, so published trajectories are reproduced): `state_position`, `state_velocity` [B, N, 2];
+    per scene: `borders` [B, 4] (top, left, bottom, right), `bar_center` [B] (-1 without bar),
+    `env_mask` [B, H, W] uint8. All are torch tensors that Warp views without copies.
+    """
+
+    def __init__(
+        self,
+        config: SceneConfig,
+        num_scenes: int,
+        device: str | torch.device = "cpu",
+        frames: int = 1,
+        outputs: tuple[str, ...] = ("pixels",),
+    ) -> None:
+        if not isinstance(num_scenes, int) or num_scenes < 1:
+            raise ConfigError(f"num_scenes={num_scenes!r}: must be an integer >= 1")
+        if frames < 1:
+            raise ConfigError(f"frames={frames!r}: must be >= 1")
+        unknown = set(outputs) - set(OUTPUTS)
+        if unknown:
+            raise ConfigError(f"outputs {sorted(unknown)}: unknown; choose from {', '.join(OUTPUTS)}")
+        init_warp()
+        self.config = config
+        self.num_scenes = B = num_scenes
+        self.frames = T = frames
+        self.device = torch.device(device)
+        self.wp_device = wp.device_from_torch(self.device)
+        self.outputs = tuple(outputs)
+        H, W, N = config.height, config.width, config.num_balls
+        dev = self.device
+
+        self.state_position = torch.zeros(B, N, 2, dtype=torch.float64, device=dev)
+        self.state_velocity = torch.zeros(B, N, 2, dtype=torch.float64, device=dev)
+        self.borders = torch.zeros(B, 4, dtype=torch.int32, device=dev)
+        self.bar_center = torch.full((B,), -1, dtype=torch.int32, device=dev)
+        self.env_mask = torch.zeros(B, H, W, dtype=torch.uint8, device=dev)
+        self.scene_index = torch.zeros(B, dtype=torch.int64, device=dev)
+        self.episode = torch.zeros(B, dtype=torch.int32, device=dev)
+        self.tries_used = torch.zeros(B, dtype=torch.int32, device=dev)
+        self._collided = torch.zeros(B, N, N, dtype=torch.uint8, device=dev)
+        self._impulse64 = torch.zeros(B, N, 2, dtype=torch.float64, device=dev)
+        self._speeds = torch.tensor(config.speeds, dtype=torch.float64, device=dev)
+        self._masses = torch.tensor(config.mass_array(), dtype=torch.float64, device=dev)
+        self._colors = torch.tensor(config.color_array(), dtype=torch.float64, device=dev)
+        self._all = torch.ones(B, dtype=torch.uint8, device=dev)
+        self._dummy_u8 = torch.zeros(1, 1, 1, 3, dtype=torch.uint8, device=dev)
+        self._dummy_f = torch.zeros(1, 1, 1, 1, dtype=torch.float32, device=dev)
+        self._dummy_mask = torch.zeros(1, 1, 1, dtype=torch.uint8, device=dev)
+
+        self.buffers = FrameBuffers(
+            boxes=torch.zeros(B, T, N, 4, dtype=torch.float32, device=dev),
+            position=torch.zeros(B, T, N, 2, dtype=torch.float32, device=dev),
+            velocity=torch.zeros(B, T, N, 2, dtype=torch.float32, device=dev),
+            pixels=torch.zeros(B, T, H, W, 3, dtype=torch.uint8, device=dev) if "pixels" in outputs else None,
+            pixels_float=torch.zeros(B, T, 3, H, W, dtype=torch.float32, device=dev) if "pixels_float" in outputs else None,
+            ball_mask=torch.zeros(B, T, H, W, dtype=torch.uint8, device=dev) if "ball_mask" in outputs else None,
+        )
+        self._has_border = config.border_range[1] > 0 or config.has_bar
+        self._make_views()
+
+    # ----------------------------------------------------------------------------------------------
+    def _make_views(self) -> None:
+        """Warp views of the torch tensors, made once: kernels then write straight into torch memory."""
+        B, T, N = self.num_scenes, self.frames, self.config.num_balls
+        H, W = self.config.height, self.config.width
+        fb = self.buffers
+        v = wp.from_torch
+        self._w_pos = v(self.state_position, dtype=wp.vec2d)
+        self._w_vel = v(self.state_velocity, dtype=wp.vec2d)
+        self._w_borders = v(self.borders)
+        self._w_bar = v(self.bar_center)
+        self._w_env = v(self.env_mask)
+        self._w_index = v(self.scene_index)
+        self._w_episode = v(self.episode)
+        self._w_tries = v(self.tries_used)
+        self._w_collided = v(self._collided)
+        self._w_impulse = v(self._impulse64, dtype=wp.vec2d)
+        self._w_speeds = v(self._speeds)
+        self._w_masses = v(self._masses)
+        self._w_colors = v(self._colors, dtype=wp.vec3d)
+        self._w_all = v(self._all)
+        self._w_boxes = v(fb.boxes.view(B * T, N, 4), dtype=wp.vec4f)
+        self._w_pos_out = v(fb.position.view(B * T, N, 2), dtype=wp.vec2f)
+        self._w_vel_out = v(fb.velocity.view(B * T, N, 2), dtype=wp.vec2f)
+        u8 = fb.pixels.view(B * T, H, W, 3) if fb.pixels is not None else self._dummy_u8[0]
+        self._w_u8 = v(u8, dtype=wp.vec3ub)
+        fl = fb.pixels_float.view(B * T, 3, H, W) if fb.pixels_float is not None else self._dummy_f
+        self._w_float = v(fl)
+        bm = fb.ball_mask.view(B * T, H, W) if fb.ball_mask is not None else self._dummy_mask
+        self._w_mask = v(bm)
+
+    # ----------------------------------------------------------------------------------------------
+    def reset(
+        self,
+        seed: int,
+        stream: int,
+        scene_index: torch.Tensor,
+        episode: torch.Tensor | int = 0,
+        mask: torch.Tensor | None = None,
+    ) -> None:
+        """Draw new initial states: scene b becomes scene `scene_index[b]` of (seed, stream) at `episode[b]`.
+
+        With `mask` ([B] bool), only the masked scenes are reset (no host sync). Check `failed_scenes()` afterwards
+        where an impossible configuration is possible.
+        """
+        cfg = self.config
+        self.scene_index.copy_(scene_index.to(self.device, torch.int64))
+        if isinstance(episode, int):
+            self.episode.fill_(episode)
+        else:
+            self.episode.copy_(episode.to(self.device, torch.int32))
+        w_mask = self._w_all if mask is None else wp.from_torch(mask.to(self.device, torch.uint8).contiguous())
+        bar = cfg.bar_center_range or (-1, -1)
+        wp.launch(
+            K.init_scenes,
+            dim=self.num_scenes,
+            inputs=[
+                wp.uint32(seed & 0xFFFFFFFF),
+                wp.uint32(stream & 0xFFFFFFFF),
+                self._w_index,
+                self._w_episode,
+                w_mask,
+                cfg.height,
+                cfg.width,
+                cfg.num_balls,
+                float(cfg.radius),
+                cfg.border_range[0],
+                cfg.border_range[1],
+                int(cfg.has_bar),
+                bar[0],
+                bar[1],
+                cfg.bar_half,
+                self._w_speeds,
+                cfg.num_angles,
+                float(cfg.speed_eps),
+                cfg.init_max_tries,
+            ],
+            outputs=[self._w_pos, self._w_vel, self._w_borders, self._w_bar, self._w_env, self._w_tries],
+            device=self.wp_device,
+        )
+        if self._has_border:
+            self._refresh_background(mask)
+
+    def failed_scenes(self) -> torch.Tensor:
+        """Indices of scenes whose initial state could not be placed within init_max_tries (host sync)."""
+        return torch.nonzero(self.tries_used < 0).flatten().cpu()
+
+    def set_state(
+        self,
+        position: torch.Tensor,
+        velocity: torch.Tensor,
+        borders: torch.Tensor | None = None,
+        bar_center: torch.Tensor | None = None,
+    ) -> None:
+        """Load an explicit state (e.g. a golden scene's frame): position, velocity [B, N, 2] px, px/frame."""
+        self.state_position.copy_(position.to(self.device, torch.float64))
+        self.state_velocity.copy_(velocity.to(self.device, torch.float64))
+        if borders is not None:
+            self.borders.copy_(borders.to(self.device, torch.int32))
+        if bar_center is not None:
+            self.bar_center.copy_(bar_center.to(self.device, torch.int32))
+        self.env_mask.copy_(self._env_mask_from_params())
+        self._refresh_background(None)
+
+    def _env_mask_from_params(self) -> torch.Tensor:
+        """The environment mask implied by `borders` and `bar_center` (same rule as init_scenes)."""
+        H, W = self.config.height, self.config.width
+        rows = torch.arange(H, device=self.device)[None, :, None]
+        cols = torch.arange(W, device=self.device)[None, None, :]
+        t, l, btm, r = (self.borders[:, k, None, None] for k in range(4))
+        border = (rows < t) | (rows >= H - btm) | (cols < l) | (cols >= W - r)  # [B, H, W]
+        mask = border.to(torch.uint8)
+        if self.config.has_bar:
+            c = self.bar_center[:, None, None]
+            bar = (cols >= c - self.config.bar_half) & (cols <= c + self.config.bar_half)
+            mask = torch.where(bar.expand_as(mask), torch.full_like(mask, 2), mask)
+        return mask
+
+    def _refresh_background(self, mask: torch.Tensor | None) -> None:
+        """Cache the static background (grey wherever the environment mask is not free) of the given scenes."""
+        bg = (self.env_mask != 0).to(torch.uint8) * GREY_U8  # [B, H, W]
+        if not hasattr(self, "_background") or mask is None:
+            self._background = bg
+        else:
+            self._background = torch.where(mask.to(self.device, torch.bool)[:, None, None], bg, self._background)
+
+    # ----------------------------------------------------------------------------------------------
+    def step(self, impulse: torch.Tensor | None = None) -> None:
+        """Advance every scene by one frame; `impulse` [B, N, 2] px/frame is added to the velocities first."""
+        cfg = self.config
+        if impulse is not None:
+            self._impulse64.copy_(impulse)
+        wp.launch(
+            K.step_frame,
+            dim=self.num_scenes,
+            inputs=[
+                cfg.height,
+                cfg.width,
+                cfg.num_balls,
+                float(cfg.radius),
+                cfg.substeps,
+                float(cfg.dt),
+                self._w_masses,
+                self._w_borders,
+                self._w_bar,
+                int(cfg.has_bar),
+                cfg.bar_half,
+                int(impulse is not None),
+                self._w_impulse,
+                self._w_collided,
+            ],
+            outputs=[self._w_pos, self._w_vel],
+            device=self.wp_device,
+        )
+
+    def fill_background(self, frame: int | None = None) -> None:
+        """Reset image buffers to the static background: every frame (None) or one frame index."""
+        fb = self.buffers
+        sl = slice(None) if frame is None else slice(frame, frame + 1)
+        if fb.pixels is not None:
+            if self._has_border:
+                fb.pixels[:, sl].copy_(self._background[:, None, :, :, None].expand_as(fb.pixels[:, sl]))
+            else:
+                fb.pixels[:, sl].zero_()
+        if fb.pixels_float is not None:
+            if self._has_border:
+                grey = self._background.to(torch.float32).div_(255.0)  # [B, H, W]
+                fb.pixels_float[:, sl].copy_(grey[:, None, None].expand_as(fb.pixels_float[:, sl]))
+            else:
+                fb.pixels_float[:, sl].zero_()
+        if fb.ball_mask is not None:
+            fb.ball_mask[:, sl].zero_()
+
+    def render(self, frame: int = 0, fill: bool = True) -> None:
+        """Record the current state as frame `frame` of the buffers (boxes, state, and the enabled images).
+
+        With fill=False the caller promises the frame already holds the background (e.g. after fill_background()).
+        """
+        if not 0 <= frame < self.frames:
+            raise ConfigError(f"frame={frame}: buffers hold frames 0..{self.frames - 1}")
+        cfg = self.config
+        fb = self.buffers
+        if fill:
+            self.fill_background(frame)
+        wp.launch(
+            K.render_frame,
+            dim=(self.num_scenes, cfg.num_balls),
+            inputs=[
+                frame,
+                self.frames,
+                cfg.height,
+                cfg.width,
+                cfg.num_balls,
+                float(cfg.radius),
+                self._w_colors,
+                self._w_pos,
+                self._w_vel,
+                self._w_env,
+                int(fb.pixels is not None),
+                int(fb.pixels_float is not None),
+                int(fb.ball_mask is not None),
+            ],
+            outputs=[self._w_u8, self._w_float, self._w_mask, self._w_boxes, self._w_pos_out, self._w_vel_out],
+            device=self.wp_device,
+        )
+
+    def run(self, frames: int | None = None) -> FrameBuffers:
+        """Record `frames` consecutive frames (default: the buffer length) from the current state: render, step, ..."""
+        T = self.frames if frames is None else frames
+        self.fill_background()
+        for t in range(T):
+            self.render(t, fill=False)
+            if t + 1 < T:
+                self.step()
+        return self.buffers
+
+
+__all__ = ["BilliardSim", "FrameBuffers", "init_warp", "OUTPUTS"]
