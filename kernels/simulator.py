@@ -17,7 +17,6 @@ def init_warp() -> None:
     """Initialise Warp once per process (quietly)."""
     global _wp_ready
     if not _wp_ready:
-        wp.config.quiet = True
         wp.init()
         _wp_ready = True
 

@@ -9,13 +9,16 @@ from __future__ import annotations
 
 import warp as wp
 
-wp.config.quiet = True
+# No start-up banner; no adjoint code (nothing here is differentiated), which also halves compile time.
+wp.config.log_level = wp.LOG_WARNING
+wp.set_module_options({"enable_backward": False})
 
 # Constants of the counter-based hash (lowbias32, C. Wellons) and the salts that separate its uses.
 _M1 = wp.constant(wp.uint32(0x7FEB352D))
-_M2 = wp.constant(wp.uint32(0x846CA68B))
+# Literals above 2**31 are emitted as int32 by Warp's code generator (with a compiler warning): build them from halves.
+_M2_LOW = wp.constant(wp.uint32(0x046CA68B))  # 0x846CA68B without its top bit
 _SALT_EPISODE = wp.constant(wp.uint32(0x68E31DA4))
-_SALT_COUNTER = wp.constant(wp.uint32(0xB5297A4D))
+_SALT_COUNTER = wp.constant(wp.uint32(0x35297A4D))
 _INV_2_32 = wp.constant(wp.float64(2.3283064365386963e-10))  # 2**-32
 
 # Counters of the draws made from a scene key (positions use POSITION_COUNTER_BASE + 2 * (attempt * N + i) + axis).
@@ -35,7 +38,7 @@ def hash_u32(x: wp.uint32) -> wp.uint32:
     x = x ^ (x >> wp.uint32(16))
     x = x * _M1
     x = x ^ (x >> wp.uint32(15))
-    x = x * _M2
+    x = x * (_M2_LOW | (wp.uint32(1) << wp.uint32(31)))
     x = x ^ (x >> wp.uint32(16))
     return x
 

@@ -1,0 +1,1 @@
+"""RPCIN position-encoding study: model, probe, training and evaluation for the SimB scenes."""
