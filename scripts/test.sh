@@ -1,0 +1,7 @@
+#!/usr/bin/env bash
+# Sets everything up from zero (venv, pinned packages) and runs the default test suite on both cores.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh
+. .venv/bin/activate
+exec python -m pytest -n 2 -q "$@"

@@ -1,0 +1,214 @@
+"""The dataset generator: layout, determinism across workers and resume, refusals of bad input, and the CLI end to end."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+import kernels.generate as gen
+from kernels import ConfigError, preset
+
+KEYS = ["pixels", "boxes", "position", "velocity", "ball_mask", "env_mask", "borders", "bar_center", "seed", "scene_index"]
+
+
+def simb(*args, cwd=None, check=True):
+    r = subprocess.run([sys.executable, "-m", "agents_free_training.cli", *map(str, args)], cwd=cwd,
+                       capture_output=True, text=True, timeout=300)
+    if check and r.returncode != 0:
+        raise AssertionError(f"simb {args} failed ({r.returncode}): {r.stderr}")
+    return r
+
+
+def assert_same_data(a: Path, b: Path):
+    ta, tb = TensorDict.load_memmap(a), TensorDict.load_memmap(b)
+    for k in KEYS:
+        assert torch.equal(ta[k], tb[k]), k
+
+
+def test_layout_and_meta(tmp_path):
+    cfg = preset("simb-split")
+    root = gen.generate_dataset(tmp_path / "d", cfg, "simb-split", "train", videos=5, frames=7, seed=3, progress=False)
+    td = TensorDict.load_memmap(root)
+    assert td.batch_size == torch.Size([5])
+    expect = {
+        "pixels": ((5, 7, 96, 192, 3), torch.uint8),
+        "boxes": ((5, 7, 3, 4), torch.float32),
+        "position": ((5, 7, 3, 2), torch.float32),
+        "velocity": ((5, 7, 3, 2), torch.float32),
+        "ball_mask": ((5, 7, 96, 192), torch.uint8),
+        "env_mask": ((5, 96, 192), torch.uint8),
+    }
+    for k, (shape, dtype) in expect.items():
+        assert td[k].shape == shape and td[k].dtype == dtype, k
+    meta = gen.read_meta(root)
+    assert meta["complete"] and meta["preset"] == "simb-split" and meta["seed"] == 3 and meta["videos"] == 5
+    assert meta["scene_config"]["bar_center_range"] == [64, 128]
+    assert len(meta["chunks"]) == -(-5 // meta["chunk_size"]) and meta["simb_version"]
+    assert gen.verify_dataset(root).ok
+    # Matches a direct render of the same videos.
+    direct = gen.render_videos(cfg, 3, "train", 0, 5, 7)
+    for k in KEYS:
+        assert torch.equal(td[k], direct[k]), k
+
+
+def test_train_and_test_splits_differ(tmp_path):
+    cfg = preset("simb")
+    a = gen.render_videos(cfg, 0, "train", 0, 50, 1)["position"][:, 0]
+    b = gen.render_videos(cfg, 0, "test", 0, 50, 1)["position"][:, 0]
+    assert (a[:, None] - b[None]).abs().amax((-1, -2)).min() > 1e-3
+
+
+def test_workers_and_chunking_do_not_change_bytes(tmp_path):
+    cfg = preset("simb-border")
+    kw = dict(scene_config=cfg, preset_name="simb-border", split="test", videos=13, frames=6, seed=1, progress=False)
+    one = gen.generate_dataset(tmp_path / "one", workers=1, chunk_size=13, **kw)
+    two = gen.generate_dataset(tmp_path / "two", workers=2, chunk_size=3, **kw)
+    assert_same_data(one, two)
+
+
+def test_resume_after_interruption_gives_same_bytes_and_keeps_finished_chunks(tmp_path, monkeypatch):
+    cfg = preset("simb")
+    kw = dict(scene_config=cfg, preset_name="simb", split="train", videos=10, frames=5, seed=2, chunk_size=2, progress=False)
+    full = gen.generate_dataset(tmp_path / "full", **kw)
+
+    real = gen._generate_chunk
+    calls = []
+
+    def dying(job):
+        if len(calls) == 3:
+            raise KeyboardInterrupt  # as if killed after three chunks
+        calls.append(job[2])
+        return real(job)
+
+    monkeypatch.setattr(gen, "_generate_chunk", dying)
+    with pytest.raises(KeyboardInterrupt):
+        gen.generate_dataset(tmp_path / "part", **kw)
+    assert not gen.read_meta(tmp_path / "part")["complete"]
+    assert not gen.verify_dataset(tmp_path / "part").ok
+    markers = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "part" / "chunks").glob("*.json")}
+    assert len(markers) == 3
+
+    calls.clear()
+    monkeypatch.setattr(gen, "_generate_chunk", lambda job: (calls.append(job[2]), real(job))[1])
+    gen.generate_dataset(tmp_path / "part", **kw)
+    assert sorted(calls) == [3, 4]  # finished chunks are not regenerated
+    for name, mtime in markers.items():
+        assert (tmp_path / "part" / "chunks" / name).stat().st_mtime_ns == mtime
+    assert_same_data(full, tmp_path / "part")
+    assert gen.verify_dataset(tmp_path / "part").ok
+
+
+def test_resume_after_kill_of_the_cli(tmp_path):
+    """A real SIGKILL mid-run, then the same command: same bytes as an uninterrupted run."""
+    args = ["generate", "--preset", "simb", "--videos", "24", "--frames", "40", "--seed", "5", "--chunk-size", "2", "--quiet"]
+    simb(*args, "--out", tmp_path / "full")
+    part = tmp_path / "part"
+    p = subprocess.Popen([sys.executable, "-m", "agents_free_training.cli", *args, "--out", str(part)],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        import time
+
+        deadline = time.time() + 120
+        while time.time() < deadline and len(list((part / "chunks").glob("*.json"))) < 2:
+            time.sleep(0.01)
+    finally:
+        p.kill()
+        p.wait()
+    done = len(list((part / "chunks").glob("*.json")))
+    assert 2 <= done < 12  # really killed mid-way
+    simb(*args, "--out", part)
+    assert_same_data(tmp_path / "full", part)
+    assert simb("verify", part).returncode == 0
+
+
+def test_complete_dataset_is_not_overwritten_without_force(tmp_path):
+    cfg = preset("simb")
+    kw = dict(scene_config=cfg, preset_name="simb", split="train", frames=3, seed=0, progress=False)
+    root = gen.generate_dataset(tmp_path / "d", videos=4, **kw)
+    before = TensorDict.load_memmap(root)["pixels"].clone()
+    with pytest.raises(ConfigError, match="other parameters; pass --force"):
+        gen.generate_dataset(root, videos=5, **kw)
+    assert torch.equal(TensorDict.load_memmap(root)["pixels"], before)
+    gen.generate_dataset(root, videos=5, force=True, **kw)
+    assert TensorDict.load_memmap(root).batch_size[0] == 5
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "notes.txt").write_text("mine")
+    with pytest.raises(ConfigError, match="not a simb dataset; pass --force"):
+        gen.generate_dataset(tmp_path / "other", videos=2, **kw)
+
+
+def test_verify_reports_corruption(tmp_path):
+    root = gen.generate_dataset(tmp_path / "d", preset("simb"), "simb", "train", 6, 3, 0, chunk_size=2, progress=False)
+    td = TensorDict.load_memmap(root)
+    td["pixels"][3, 1, 5, 5, 0] ^= 1  # flip one bit of video 3 (chunk 1)
+    rep = gen.verify_dataset(root)
+    assert not rep.ok and rep.bad_chunks == [1] and "mismatch" in rep.message
+    r = simb("verify", root, check=False)
+    assert r.returncode == 1 and "chunk(s) [1]" in r.stdout
+
+
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (["--preset", "nope"], "--preset 'nope': unknown; choose one of simb, simb-border, simb-split"),
+        (["--videos", "0"], "--videos 0: must be an integer >= 1"),
+        (["--frames", "0"], "--frames 0: must be an integer >= 1"),
+        (["--radius", "40"], "radius=40.0: too large for the table"),
+        (["--preset", "simb-split", "--bar-min", "1", "--bar-max", "100"], "bar outside the table"),
+        (["--split", "dev"], "split='dev': unknown; choose one of train, test, val"),
+        (["--workers", "0"], "--workers 0: must be an integer >= 1"),
+        (["--balls", "60", "--radius", "5"], "num_balls=60 of radius 5: cannot fit"),
+    ],
+)
+def test_bad_input_is_refused_with_one_line_and_nothing_written(tmp_path, capsys, args, message):
+    from agents_free_training.cli import main
+
+    out = tmp_path / "out"
+    assert main(["generate", "--videos", "2", "--frames", "2", "--out", str(out), *args]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0], lines
+    assert not out.exists()
+
+
+def test_bad_input_exit_status_as_a_subprocess(tmp_path):
+    r = simb("generate", "--videos", "0", "--out", tmp_path / "out", check=False)
+    assert r.returncode == 2 and r.stderr.strip() == "simb generate: error: --videos 0: must be an integer >= 1"
+    assert not (tmp_path / "out").exists()
+
+
+def test_unwritable_output_is_refused(tmp_path):
+    if os.geteuid() == 0:
+        blocker = tmp_path / "file"  # root ignores permissions: use a path under a regular file instead
+        blocker.write_text("x")
+        out = blocker / "sub"
+    else:
+        ro = tmp_path / "ro"
+        ro.mkdir()
+        ro.chmod(0o500)
+        out = ro / "sub"
+    r = simb("generate", "--videos", "2", "--frames", "2", "--out", out, check=False)
+    assert r.returncode == 2 and "not writable" in r.stderr
+
+
+def test_generate_and_show_end_to_end(tmp_path):
+    out = tmp_path / "ds"
+    r = simb("generate", "--preset", "simb-split", "--split", "test", "--videos", "3", "--frames", "12", "--seed", "0",
+             "--out", out, "--workers", "2")
+    assert "wrote" in r.stdout
+    meta = json.loads((out / "meta.json").read_text())["simb"]
+    assert meta["split"] == "test" and meta["complete"]
+    png, gif = tmp_path / "scene.png", tmp_path / "scene.gif"
+    simb("show", out, "--video", "2", "--out", png)
+    simb("show", out, "--video", "1", "--out", gif)
+    from PIL import Image
+
+    assert Image.open(png).size[0] > 192 and Image.open(gif).n_frames == 12
+    r = simb("show", out, "--video", "9", "--out", png, check=False)
+    assert r.returncode == 2 and "--video 9: the dataset holds videos 0..2" in r.stderr
