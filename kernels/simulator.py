@@ -297,6 +297,7 @@ class BilliardSim:
                 self._w_pos,
                 self._w_vel,
                 self._w_env,
+                int(self._has_border),
                 int(fb.pixels is not None),
                 int(fb.pixels_float is not None),
                 int(fb.ball_mask is not None),

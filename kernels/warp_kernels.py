@@ -270,6 +270,7 @@ def render_frame(
     position: wp.array2d(dtype=wp.vec2d),
     velocity: wp.array2d(dtype=wp.vec2d),
     env_mask: wp.array3d(dtype=wp.uint8),
+    has_env: wp.int32,
     write_u8: wp.int32,
     write_float: wp.int32,
     write_mask: wp.int32,
@@ -283,9 +284,9 @@ def render_frame(
     """Phase 3: record frame `frame` of every scene (one thread a (scene, ball)).
 
     Frame buffers are indexed [scene * frames_per_scene + frame]. The caller has filled them with the static
-    background; a thread writes only the pixels whose centres lie within 1.6 r of its ball (beyond that the profile
-    is below 1e-18), computing each pixel from every ball, so pixels shared by two windows get the same value from
-    both threads.
+    background; a thread writes only the lit pixels whose centres lie within 1.6 r of its ball (beyond that the
+    profile is below 1e-18), summing every ball that reaches the pixel, so pixels shared by two windows get the
+    same value from both threads.
     """
     b, i = wp.tid()
     f = b * frames_per_scene + frame
@@ -302,34 +303,56 @@ def render_frame(
     reach = wp.float64(1.6) * radius
     reach2 = reach * reach
     inv_r2 = wp.float64(1.0) / (radius * radius)
-    col0 = wp.max(0, wp.int32(wp.floor(c[0] - wp.float64(0.5) - reach)))
-    col1 = wp.min(width - 1, wp.int32(wp.ceil(c[0] - wp.float64(0.5) + reach)))
+    # Balls whose discs can reach into this one's: only they are summed at its pixels (usually none).
+    neighbours = wp.uint64(0)
+    for k in range(num_balls):
+        if k != i:
+            d = position[b, k] - c
+            if wp.dot(d, d) < wp.float64(4.0) * reach2:
+                neighbours = neighbours | (wp.uint64(1) << wp.uint64(k))
     row0 = wp.max(0, wp.int32(wp.floor(c[1] - wp.float64(0.5) - reach)))
     row1 = wp.min(height - 1, wp.int32(wp.ceil(c[1] - wp.float64(0.5) + reach)))
     # 1/510: below this a ball's own term rounds to 0 on the 8-bit scale, so it is not "seen" at that pixel.
     visible = wp.float64(1.0) / wp.float64(510.0)
     for row in range(row0, row1 + 1):
         py = wp.float64(row) + wp.float64(0.5)
+        dy0 = py - c[1]
+        h2 = reach2 - dy0 * dy0
+        if h2 <= wp.float64(0.0):
+            continue
+        # Only the chord of the disc on this row: pixels outside it get < 1e-18 from this ball.
+        half = wp.sqrt(h2)
+        col0 = wp.max(0, wp.int32(wp.floor(c[0] - wp.float64(0.5) - half)))
+        col1 = wp.min(width - 1, wp.int32(wp.ceil(c[0] - wp.float64(0.5) + half)))
         for col in range(col0, col1 + 1):
-            if env_mask[b, row, col] != wp.uint8(0):
-                continue
+            if has_env != 0:
+                if env_mask[b, row, col] != wp.uint8(0):
+                    continue
             px = wp.float64(col) + wp.float64(0.5)
             total = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
             best = wp.float64(0.0)
             owner = wp.int32(0)
             for k in range(num_balls):
-                ck = position[b, k]
-                dx = px - ck[0]
-                dy = py - ck[1]
-                if dx * dx + dy * dy < reach2:
-                    g = intensity(px, py, ck, inv_r2)
-                    total = total + colors[k] * g
-                    if g > best:
-                        best = g
-                        owner = k + 1
+                # Ascending k in every thread, so a pixel shared by two windows gets the same sum and owner.
+                if k == i or (neighbours & (wp.uint64(1) << wp.uint64(k))) != wp.uint64(0):
+                    ck = position[b, k]
+                    dx = px - ck[0]
+                    dy = py - ck[1]
+                    if dx * dx + dy * dy < reach2:
+                        g = intensity(px, py, ck, inv_r2)
+                        total = total + colors[k] * g
+                        if g > best:
+                            best = g
+                            owner = k + 1
+            if best < visible:
+                owner = 0
+                # Every term is below 1/510 here; with several of them the sum could still round up, so skip the
+                # write (the background is already in place) only when the channels round to 0.
             r8 = wp.floor(wp.min(total[0], wp.float64(1.0)) * wp.float64(255.0) + wp.float64(0.5))
             g8 = wp.floor(wp.min(total[1], wp.float64(1.0)) * wp.float64(255.0) + wp.float64(0.5))
             b8 = wp.floor(wp.min(total[2], wp.float64(1.0)) * wp.float64(255.0) + wp.float64(0.5))
+            if owner == 0 and r8 + g8 + b8 == wp.float64(0.0):
+                continue
             if write_u8 != 0:
                 pixels_u8[f, row, col] = wp.vec3ub(wp.uint8(r8), wp.uint8(g8), wp.uint8(b8))
             if write_float != 0:
@@ -338,6 +361,4 @@ def render_frame(
                 pixels_float[f, 1, row, col] = wp.float32(g8 / wp.float64(255.0))
                 pixels_float[f, 2, row, col] = wp.float32(b8 / wp.float64(255.0))
             if write_mask != 0:
-                if best < visible:
-                    owner = 0
                 ball_mask[f, row, col] = wp.uint8(owner)
