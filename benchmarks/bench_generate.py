@@ -1,0 +1,220 @@
+"""Frames per second of rendering SimB frames (uint8 pixels + boxes) for a dataset, against a memory-write baseline.
+
+Prints, one figure a line:
+  (a) warp_1proc_fps        BilliardSim(cfg, B, frames=T, outputs=("pixels",)); reset (untimed), then time sim.run()
+                            (background fill of all T frames, then render + step per frame); best of --repeats runs
+                            after one warm-up run (which also faults in every page of the buffers).
+  (b) warp_2workers_fps     the same B scenes split over 2 spawned worker processes (B/2 each, disjoint scene ranges;
+                            --worker-scenes full gives each worker all B). Each worker warms up, then per repeat: reset
+                            (untimed), barrier, time its sim.run(). A repeat's figure is (frames of both workers) /
+                            (latest end - earliest start over both workers, on the shared monotonic clock); best of
+                            --repeats.
+  (c) numpy_reference_fps   tests/reference.py: step_frame (batched over the scenes) + render + to_u8 of each scene
+                            frame, on a few scenes; one timed run after a warm-up frame.
+  (d) write_baseline_fps    filling B*T*(H*W*3 + N*16) bytes (the pixels + boxes of the same frames) of a preallocated
+                            numpy uint8 array with ndarray.fill; best of --repeats after a warm-up fill.
+then the per-frame cost of each phase in one process (fill_background, render, step), the 2-worker speed-up (b)/(a),
+and as the last line ratio_to_write_baseline=(a)/(d).
+
+Everything runs on the CPU with one torch thread per process (Warp CPU kernels are single-threaded), so (a) and (d)
+are one-core figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from kernels import BilliardSim, preset, split_stream  # noqa: E402
+
+SEED = 0
+
+
+def make_sim(cfg, scenes: int, frames: int, offset: int = 0) -> BilliardSim:
+    sim = BilliardSim(cfg, scenes, frames=frames, outputs=("pixels",))
+    sim.reset(SEED, split_stream("train"), torch.arange(offset, offset + scenes))
+    assert len(sim.failed_scenes()) == 0
+    return sim
+
+
+def reset(sim: BilliardSim, offset: int = 0) -> None:
+    sim.reset(SEED, split_stream("train"), torch.arange(offset, offset + sim.num_scenes))
+
+
+def bench_one_process(cfg, scenes: int, frames: int, repeats: int) -> list[float]:
+    """(a): frames/s of sim.run() (fill + render/step of every frame), one per repeat, after a warm-up run."""
+    sim = make_sim(cfg, scenes, frames)
+    sim.run()  # warm-up: kernel load, page faults of the output buffers
+    fps = []
+    for _ in range(repeats):
+        reset(sim)
+        t0 = time.perf_counter()
+        sim.run()
+        fps.append(scenes * frames / (time.perf_counter() - t0))
+    return fps
+
+
+def bench_phases(cfg, scenes: int, frames: int, repeats: int) -> dict[str, float]:
+    """Microseconds per frame of each phase of sim.run(), timed separately (best of repeats)."""
+    sim = make_sim(cfg, scenes, frames)
+    sim.run()
+    n = scenes * frames
+    best = {"fill_background": float("inf"), "render": float("inf"), "step": float("inf")}
+    for _ in range(repeats):
+        reset(sim)
+        t0 = time.perf_counter()
+        sim.fill_background()
+        t1 = time.perf_counter()
+        tr = ts = 0.0
+        for t in range(frames):
+            a = time.perf_counter()
+            sim.render(t, fill=False)
+            b = time.perf_counter()
+            if t + 1 < frames:
+                sim.step()
+            c = time.perf_counter()
+            tr += b - a
+            ts += c - b
+        best["fill_background"] = min(best["fill_background"], (t1 - t0) / n * 1e6)
+        best["render"] = min(best["render"], tr / n * 1e6)
+        best["step"] = min(best["step"], ts / n * 1e6)
+    return best
+
+
+def _worker(wid: int, preset_name: str, scenes: int, offset: int, frames: int, repeats: int, barrier, queue) -> None:
+    torch.set_num_threads(1)
+    cfg = preset(preset_name)
+    sim = make_sim(cfg, scenes, frames, offset)
+    sim.run()  # warm-up
+    spans = []
+    for _ in range(repeats):
+        reset(sim, offset)
+        barrier.wait()
+        t0 = time.perf_counter()  # CLOCK_MONOTONIC: comparable across processes
+        sim.run()
+        spans.append((t0, time.perf_counter()))
+    queue.put((wid, scenes * frames, spans))
+
+
+def bench_two_workers(preset_name: str, scenes: int, frames: int, repeats: int, full_each: bool) -> list[float]:
+    """(b): frames/s of 2 worker processes together, one per repeat (see the module docstring)."""
+    ctx = mp.get_context("spawn")
+    barrier = ctx.Barrier(2)
+    queue = ctx.Queue()
+    per = scenes if full_each else scenes // 2
+    procs = [
+        ctx.Process(target=_worker, args=(w, preset_name, per, w * per, frames, repeats, barrier, queue))
+        for w in range(2)
+    ]
+    for p in procs:
+        p.start()
+    results = [queue.get() for _ in procs]
+    for p in procs:
+        p.join()
+        if p.exitcode != 0:
+            raise RuntimeError(f"worker exited with {p.exitcode}")
+    total = sum(r[1] for r in results)
+    fps = []
+    for k in range(repeats):
+        start = min(r[2][k][0] for r in results)
+        end = max(r[2][k][1] for r in results)
+        fps.append(total / (end - start))
+    return fps
+
+
+def bench_reference(cfg, scenes: int, frames: int) -> float:
+    """(c): frames/s of the NumPy reference (step + render + to_u8)."""
+    import reference as ref
+
+    sim = make_sim(cfg, scenes, 1)
+    pos = sim.state_position.numpy().copy()
+    vel = sim.state_velocity.numpy().copy()
+    borders, bar = sim.borders.numpy().copy(), sim.bar_center.numpy().copy()
+    masks = [ref.env_mask(cfg, borders[s], int(bar[s])) for s in range(scenes)]
+    out = np.zeros((scenes, frames, cfg.height, cfg.width, 3), np.uint8)
+    ref.to_u8(ref.render(cfg, pos[0], masks[0]))  # warm-up
+    t0 = time.perf_counter()
+    for t in range(frames):
+        for s in range(scenes):
+            out[s, t] = ref.to_u8(ref.render(cfg, pos[s], masks[s]))
+        if t + 1 < frames:
+            pos, vel = ref.step_frame(cfg, pos, vel, borders, bar)
+    return scenes * frames / (time.perf_counter() - t0)
+
+
+def bench_write(cfg, scenes: int, frames: int, repeats: int) -> list[float]:
+    """(d): frames/s of writing the frames' output bytes (pixels + boxes) into a preallocated array."""
+    per_frame = cfg.height * cfg.width * 3 + cfg.num_balls * 4 * 4
+    buf = np.empty(scenes * frames * per_frame, np.uint8)
+    buf.fill(0)  # warm-up: fault in every page
+    fps = []
+    for k in range(repeats):
+        t0 = time.perf_counter()
+        buf.fill(k + 1)
+        fps.append(scenes * frames / (time.perf_counter() - t0))
+    return fps
+
+
+def _fmt(xs) -> str:
+    return ", ".join(f"{x:.0f}" for x in xs)
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", default="simb")
+    p.add_argument("--scenes", type=int, default=1024, help="B, scenes in one process (split over the 2 workers)")
+    p.add_argument("--frames", type=int, default=100, help="T, frames per scene (buffers hold B*T frames)")
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--ref-scenes", type=int, default=4)
+    p.add_argument("--ref-frames", type=int, default=25)
+    p.add_argument("--worker-scenes", choices=["half", "full"], default="half",
+                   help="half: each worker renders B/2 scenes (the same work split); full: each renders B")
+    p.add_argument("--no-workers", action="store_true")
+    p.add_argument("--quick", action="store_true", help="smoke run: B=256, T=20, 2 repeats, a small reference")
+    args = p.parse_args(argv)
+    if args.quick:
+        args.scenes, args.frames, args.repeats, args.ref_scenes, args.ref_frames = 256, 20, 2, 2, 5
+    torch.set_num_threads(1)
+    cfg = preset(args.preset)
+    B, T = args.scenes, args.frames
+    frame_bytes = cfg.height * cfg.width * 3 + cfg.num_balls * 16
+    print(f"preset={args.preset} {cfg.height}x{cfg.width} balls={cfg.num_balls} B={B} T={T} "
+          f"bytes/frame={frame_bytes} (pixels+boxes) repeats={args.repeats} cpus={os.cpu_count()} torch_threads=1 device=cpu")
+
+    a = bench_one_process(cfg, B, T, args.repeats)
+    phases = bench_phases(cfg, B, T, args.repeats)
+    d = bench_write(cfg, B, T, args.repeats)
+    c = bench_reference(cfg, args.ref_scenes, args.ref_frames)
+    fa, fd = max(a), max(d)
+    print(f"(a) warp_1proc_fps={fa:.0f} frames/s  (B={B}, sim.run(), best of {len(a)}: {_fmt(a)}; median {statistics.median(a):.0f})")
+    if not args.no_workers:
+        b = bench_two_workers(args.preset, B, T, args.repeats, args.worker_scenes == "full")
+        per = B if args.worker_scenes == "full" else B // 2
+        fb = max(b)
+        print(f"(b) warp_2workers_fps={fb:.0f} frames/s  (2 processes x B={per}, total frames / wall from barrier, "
+              f"best of {len(b)}: {_fmt(b)}; median {statistics.median(b):.0f})")
+    print(f"(c) numpy_reference_fps={c:.1f} frames/s  ({args.ref_scenes} scenes x {args.ref_frames} frames, one run)")
+    print(f"(d) write_baseline_fps={fd:.0f} frames/s  ({fd * frame_bytes / 1e9:.2f} GB/s, ndarray.fill of "
+          f"{B * T * frame_bytes / 1e6:.0f} MB, best of {len(d)}: {_fmt(d)})")
+    for name, us in phases.items():
+        print(f"phase_{name}_us_per_frame={us:.3f} us  (one process, best of {args.repeats})")
+    print(f"write_baseline_us_per_frame={1e6 / fd:.3f} us")
+    if not args.no_workers:
+        print(f"speedup_2workers={fb / fa:.2f}x  (target >= 1.7x)")
+    print(f"ratio_to_write_baseline={fa / fd:.3f}")
+
+
+if __name__ == "__main__":
+    main()
