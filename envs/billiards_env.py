@@ -51,7 +51,7 @@ class BilliardsEnv(EnvBase):
     is scene `scene_offset + b` at episode e of (scene config, `seed`, `split`). Episode 0 is therefore byte for byte
     video `scene_offset + b` of `simb generate --preset P --split S --seed s` (positions, velocities, boxes, pixels,
     masks). `set_seed(s)` switches the dataset seed and restarts every slot's episode count, so the next reset
-    gives episode 0 of seed s again.
+    gives episode 0 of seed s again; `set_next_episode(e)` makes the next reset start every slot at episode e.
 
     Time: `reset()` returns frame 0 of the episode (nothing is stepped); each `step()` adds the `impulse` action
     [B, N, 2] (px/frame) to the ball velocities, advances one frame and renders it, returning frame t+1. A passive
@@ -264,6 +264,12 @@ class BilliardsEnv(EnvBase):
             f"reward_fn returned shape {tuple(getattr(reward, 'shape', ()))}: must return one reward per scene, [{B}, 1]",
         )
         return reward.reshape(B, 1).to(device=self.device, dtype=torch.float32)
+
+    def set_next_episode(self, episode: int) -> None:
+        """Make the next reset a full one that starts every slot at `episode` (e.g. to resume a stream of episodes)."""
+        _need(_is_int(episode) and episode >= 0, f"episode={episode!r}: must be an integer >= 0")
+        self._episode = torch.full_like(self._episode, episode - 1)
+        self._initialised = False
 
     def _set_seed(self, seed: int | None) -> None:
         """Switch the dataset seed; every slot starts again at episode 0 with its next (full) reset."""

@@ -111,7 +111,8 @@ class EnvWindows:
     every batch, the same batches whenever the iterator is restarted. Windows start at frame 0 of their episode,
     or, with `max_start > 0`, at a frame drawn uniformly from 0..max_start per scene (deterministic from the seed and
     the batch number); `max_start = F - L` samples windows as uniformly over starts as DatasetWindows over F-frame
-    videos does, at the cost of rolling out up to max_start more steps per batch.
+    videos does, at the cost of rolling out up to max_start more steps per batch. Iteration starts at batch
+    `start_batch` (to resume a run) and stops before batch `num_batches` (None: endless).
     """
 
     def __init__(
@@ -128,12 +129,14 @@ class EnvWindows:
         scene_config: SceneConfig | Mapping | None = None,
         keys: Sequence[str] = WINDOW_KEYS,
         num_batches: int | None = None,
+        start_batch: int = 0,
     ) -> None:
         self.window = L = _check_window(t_ref, t_pred)
         self.keys = _check_keys(keys)
         _need(isinstance(max_start, int) and max_start >= 0, f"max_start={max_start!r}: must be an integer >= 0")
         _need(num_batches is None or (isinstance(num_batches, int) and num_batches >= 1), f"num_batches={num_batches!r}: must be None (endless) or an integer >= 1")
-        self.seed, self.max_start, self.num_batches = seed, max_start, num_batches
+        _need(isinstance(start_batch, int) and start_batch >= 0, f"start_batch={start_batch!r}: must be an integer >= 0")
+        self.seed, self.max_start, self.num_batches, self.start_batch = seed, max_start, num_batches, start_batch
         self.env = BilliardsEnv(
             preset,
             num_scenes=batch_size,
@@ -150,8 +153,10 @@ class EnvWindows:
         self.batch_size = batch_size
 
     def __iter__(self) -> Iterator[TensorDict]:
-        self.env.set_seed(self.seed)  # episode 0 again: a restarted iterator repeats its batches
-        k = 0
+        # Batch k is episode k: a restarted iterator repeats its batches, and start_batch resumes without replaying.
+        self.env.set_seed(self.seed)
+        self.env.set_next_episode(self.start_batch)
+        k = self.start_batch
         while self.num_batches is None or k < self.num_batches:
             yield self._batch(k)
             k += 1
@@ -159,7 +164,7 @@ class EnvWindows:
     def __len__(self) -> int:
         if self.num_batches is None:
             raise TypeError("EnvWindows is endless (num_batches=None)")
-        return self.num_batches
+        return max(0, self.num_batches - self.start_batch)
 
     def _starts(self, batch: int) -> torch.Tensor:
         g = torch.Generator().manual_seed((self.seed * 1_000_003 + batch) % 2**63)

@@ -327,6 +327,8 @@ def test_env_windows_deterministic_fresh_and_offset_starts():
     assert not torch.equal(a[0]["boxes"], a[1]["boxes"])  # batch 1 = episode 1: other scenes
     ref = sim_reference("simb", 0, 3, 5, 5, episode=1)
     assert_same_bytes(a[1]["pixels"], ref["pixels"])
+    resumed = list(make(start_batch=1))
+    assert len(resumed) == 1 and (resumed[0] == a[1]).all()
     shifted = make(max_start=6)
     starts = shifted._starts(0)
     w = next(iter(shifted))
