@@ -1,0 +1,476 @@
+"""The RPCIN model (Qi et al., ICLR 2021) as configured for SimB, with the study's hourglass knobs."""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+from torchvision.ops import roi_align
+
+from .model_config import GROUP_NORM_GROUPS, ModelConfig
+
+NormFactory = Callable[[int], nn.Module]
+
+# F.pad spells PyTorch's conv padding_mode "zeros" as "constant".
+_F_PAD_MODE = {"zeros": "constant", "reflect": "reflect", "replicate": "replicate", "circular": "circular"}
+
+
+def make_norm_factory(norm: str) -> NormFactory:
+    """Return a constructor channels -> norm layer for the backbone ("batch" or "group")."""
+    if norm == "batch":
+        return nn.BatchNorm2d
+    if norm == "group":
+        return lambda channels: nn.GroupNorm(GROUP_NORM_GROUPS, channels)
+    raise ValueError(f"norm={norm!r} is not one of batch, group")
+
+
+def count_parameters(model: nn.Module) -> int:
+    """Number of trainable scalars in `model`."""
+    return sum(p.numel() for p in model.parameters() if p.requires_grad)
+
+
+class PreActBottleneck(nn.Module):
+    """Pre-activation bottleneck, expansion 2: (norm, ReLU, conv) x 3 plus a (projected) shortcut."""
+
+    expansion = 2
+
+    def __init__(
+        self,
+        in_channels: int,
+        planes: int,
+        norm: NormFactory,
+        bias: bool = True,
+        padding_mode: str = "zeros",
+    ) -> None:
+        super().__init__()
+        out_channels = planes * self.expansion
+        self.norm1 = norm(in_channels)
+        self.conv1 = nn.Conv2d(in_channels, planes, kernel_size=1, bias=bias)
+        self.norm2 = norm(planes)
+        self.conv2 = nn.Conv2d(planes, planes, kernel_size=3, padding=1, bias=bias, padding_mode=padding_mode)
+        self.norm3 = norm(planes)
+        self.conv3 = nn.Conv2d(planes, out_channels, kernel_size=1, bias=bias)
+        # A 1x1 projection only where the channel count changes, as in the published code.
+        self.shortcut: nn.Module | None = (
+            nn.Conv2d(in_channels, out_channels, kernel_size=1, bias=bias) if in_channels != out_channels else None
+        )
+
+    def forward(self, x: Tensor) -> Tensor:  # [B, in, h, w] -> [B, 2*planes, h, w]
+        # In-place ReLU is safe: BatchNorm/GroupNorm backward needs their input, not their output.
+        out = self.conv1(F.relu(self.norm1(x), inplace=True))  # [B, planes, h, w]
+        out = self.conv2(F.relu(self.norm2(out), inplace=True))  # [B, planes, h, w]
+        out = self.conv3(F.relu(self.norm3(out), inplace=True))  # [B, 2*planes, h, w]
+        residual = x if self.shortcut is None else self.shortcut(x)  # [B, 2*planes, h, w]
+        return out + residual
+
+
+class HourglassModule(nn.Module):
+    """Recursive hourglass (depth levels, 3 blocks per level + 1 innermost) with the study's padding knobs.
+
+    Level l (0 = outermost): out = upper(x) + up(lower_out(inner(lower_in(maxpool(x))))), where
+    inner is level l + 1 or, at the deepest level, one more block; `up` is nearest-neighbour
+    upsampling to the upper branch's size (which equals x2 for the plain network and also
+    handles the odd sizes that padding_size > 1 produces).
+    """
+
+    def __init__(
+        self,
+        planes: int,
+        depth: int,
+        norm: NormFactory,
+        bias: bool = True,
+        padding_mode: str = "zeros",
+        padding_size: int = 1,
+    ) -> None:
+        super().__init__()
+        channels = planes * PreActBottleneck.expansion
+
+        def block() -> PreActBottleneck:
+            return PreActBottleneck(channels, planes, norm, bias=bias, padding_mode=padding_mode)
+
+        self.depth = depth
+        self.padding_mode = padding_mode
+        self.extra_padding = padding_size - 1
+        self.upper = nn.ModuleList(block() for _ in range(depth))
+        self.lower_in = nn.ModuleList(block() for _ in range(depth))
+        self.lower_out = nn.ModuleList(block() for _ in range(depth))
+        self.innermost = block()
+
+    def forward(self, x: Tensor) -> Tensor:  # [B, C, h, w] -> [B, C, h, w]
+        pad = self.extra_padding
+        if pad:
+            x = F.pad(x, (pad, pad, pad, pad), mode=_F_PAD_MODE[self.padding_mode])  # [B, C, h+2pad, w+2pad]
+        out = self._level(0, x)
+        if pad:
+            # Cropping back keeps the pooled map's size and its pixel <-> cell correspondence.
+            out = out[..., pad:-pad, pad:-pad]  # [B, C, h, w]
+        return out
+
+    def _level(self, level: int, x: Tensor) -> Tensor:  # [B, C, h_l, w_l] -> same
+        upper = self.upper[level](x)  # [B, C, h_l, w_l]
+        lower = self.lower_in[level](F.max_pool2d(x, kernel_size=2, stride=2))  # [B, C, h_l//2, w_l//2]
+        if level + 1 < self.depth:
+            lower = self._level(level + 1, lower)
+        else:
+            lower = self.innermost(lower)
+        lower = self.lower_out[level](lower)  # [B, C, h_l//2, w_l//2]
+        lower = F.interpolate(lower, size=upper.shape[-2:], mode="nearest")  # [B, C, h_l, w_l]
+        return upper + lower
+
+
+class HourglassBackbone(nn.Module):
+    """Stride-4 image encoder: stem -> hourglass module -> head; the hourglass input is selectable."""
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        norm = make_norm_factory(config.norm)
+        stem = config.stem_channels
+        expansion = PreActBottleneck.expansion
+        self.hourglass_input_kind = config.hourglass_input
+        self.hourglass_channels = config.hourglass_channels
+        self.map_size = (config.feature_height, config.feature_width)
+
+        self.stem_conv = nn.Conv2d(3, stem, kernel_size=7, stride=2, padding=3)
+        self.stem_norm = norm(stem)
+        self.stem_block1 = PreActBottleneck(stem, stem, norm)
+        self.stem_block2 = PreActBottleneck(stem * expansion, stem, norm)
+        self.stem_block3 = PreActBottleneck(stem * expansion, config.hourglass_planes, norm)
+
+        self.hourglass = HourglassModule(
+            config.hourglass_planes,
+            config.hourglass_depth,
+            norm,
+            bias=config.hourglass_bias,
+            padding_mode=config.padding_mode,
+            padding_size=config.padding_size,
+        )
+
+        channels = config.hourglass_channels
+        self.head_block = PreActBottleneck(channels, config.hourglass_planes, norm)
+        self.head_conv = nn.Conv2d(channels, channels, kernel_size=1)
+        self.head_norm = norm(channels)
+        self.head_out = nn.Conv2d(channels, config.feature_channels, kernel_size=1)
+
+        if config.hourglass_input == "fixed_random":
+            generator = torch.Generator().manual_seed(config.seed)
+            fixed = torch.randn((channels, *self.map_size), generator=generator)  # [C, H/4, W/4]
+            # Persistent, so a checkpoint carries the exact input the model was trained with.
+            self.register_buffer("fixed_input", fixed, persistent=True)
+
+    def stem(self, frames: Tensor) -> Tensor:  # [B*, 3, H, W] -> [B*, C, H/4, W/4]
+        x = F.relu(self.stem_norm(self.stem_conv(frames)), inplace=True)  # [B*, 16, H/2, W/2]
+        x = self.stem_block1(x)  # [B*, 32, H/2, W/2]
+        x = F.max_pool2d(x, kernel_size=2, stride=2)  # [B*, 32, H/4, W/4]
+        x = self.stem_block2(x)  # [B*, 32, H/4, W/4]
+        return self.stem_block3(x)  # [B*, 64, H/4, W/4]
+
+    def hourglass_input(self, frames: Tensor) -> Tensor:  # [B*, 3, H, W] -> [B*, C, H/4, W/4]
+        """The map the hourglass module receives; synthetic kinds never run the stem."""
+        kind = self.hourglass_input_kind
+        if kind == "visual":
+            return self.stem(frames)
+        shape = (frames.shape[0], self.hourglass_channels, *self.map_size)
+        if kind == "zeros":
+            return frames.new_zeros(shape)
+        if kind == "ones":
+            return frames.new_ones(shape)
+        if kind == "fixed_random":
+            return self.fixed_input.to(frames.dtype).expand(shape).contiguous()
+        if kind == "random":
+            return torch.randn(shape, device=frames.device, dtype=frames.dtype)
+        raise ValueError(f"hourglass_input={kind!r} is not one of visual, zeros, ones, fixed_random, random")
+
+    def head(self, hourglass_out: Tensor) -> Tensor:  # [B*, C, H/4, W/4] -> [B*, F, H/4, W/4]
+        x = self.head_block(hourglass_out)  # [B*, C, H/4, W/4]
+        x = F.relu(self.head_norm(self.head_conv(x)), inplace=True)  # [B*, C, H/4, W/4]
+        return self.head_out(x)  # [B*, F, H/4, W/4]
+
+    def feature_maps(self, frames: Tensor) -> dict[str, Tensor]:
+        """All three stages, for pictures and probes: hourglass_input, hourglass_output, features."""
+        hg_in = self.hourglass_input(frames)  # [B*, C, H/4, W/4]
+        hg_out = self.hourglass(hg_in)  # [B*, C, H/4, W/4]
+        return {"hourglass_input": hg_in, "hourglass_output": hg_out, "features": self.head(hg_out)}
+
+    def forward(self, frames: Tensor) -> Tensor:  # [B*, 3, H, W] -> [B*, F, H/4, W/4]
+        return self.head(self.hourglass(self.hourglass_input(frames)))
+
+
+def ordered_pairs(num_objects: int, device: torch.device | None = None) -> tuple[Tensor, Tensor]:
+    """Index tensors (i, j) of all ordered pairs with j != i, i-major, so a [N, N-1] reshape groups by i."""
+    grid_i, grid_j = torch.meshgrid(
+        torch.arange(num_objects, device=device), torch.arange(num_objects, device=device), indexing="ij"
+    )
+    off_diagonal = grid_i != grid_j
+    return grid_i[off_diagonal], grid_j[off_diagonal]  # [N(N-1)], [N(N-1)]
+
+
+class InteractionBlock(nn.Module):
+    """One interaction network over the object states of one window slot (f_R, f_O, f_A, f_Z).
+
+    `forward` is the direct convolutional form (all ordered pairs in one f_R conv); RPCIN's
+    rollout uses the algebraically identical fused form in `FusedInteraction` for speed.
+    """
+
+    def __init__(self, channels: int) -> None:
+        super().__init__()
+        self.relation = nn.Conv2d(2 * channels, channels, kernel_size=3, padding=1)  # f_R on (s_i, s_j)
+        self.self_dynamics = nn.Conv2d(channels, channels, kernel_size=3, padding=1)  # f_O on s_i
+        self.affector = nn.Conv2d(channels, channels, kernel_size=3, padding=1)  # f_A on f_O + sum_j f_R
+        self.aggregator = nn.Conv2d(2 * channels, channels, kernel_size=3, padding=1)  # f_Z on (f_A, s_i)
+
+    def forward(self, states: Tensor) -> Tensor:  # [B, N, C, S, S] -> [B, N, C, S, S]
+        batch, num_objects, channels, size, _ = states.shape
+        flat = states.flatten(0, 1)  # [B*N, C, S, S]
+        pair_i, pair_j = ordered_pairs(num_objects, states.device)
+        pairs = torch.cat([states[:, pair_i], states[:, pair_j]], dim=2)  # [B, N(N-1), 2C, S, S]
+        relations = F.relu(self.relation(pairs.flatten(0, 1)))  # [B*N(N-1), C, S, S]
+        relations = relations.view(batch, num_objects, num_objects - 1, channels, size, size).sum(2)
+        own = F.relu(self.self_dynamics(flat)).view(batch, num_objects, channels, size, size)
+        affected = F.relu(self.affector((own + relations).flatten(0, 1)))  # [B*N, C, S, S]
+        out = F.relu(self.aggregator(torch.cat([affected, flat], dim=1)))  # [B*N, C, S, S]
+        return out.view(batch, num_objects, channels, size, size)
+
+
+def winograd_matrices(size: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Winograd/Toom-Cook F(size, 3) for a zero-padded ("same") 3-tap correlation of length `size`.
+
+    Returns float64 (input_transform [A, size], kernel_transform [A, 3], output_transform [size, A]),
+    A = size + 2, such that for x of length size and taps w, with x zero outside 0..size-1:
+    y_j = sum_k w_k x_{j+k-1}  ==  (output_transform @ ((kernel_transform @ w) * (input_transform @ x)))_j.
+    Built as the transpose of Toom-Cook polynomial multiplication at the points 0, 1, -1, 2, -2,
+    1/2, -1/2, ... and infinity; the two padded input samples are zero, so their columns are dropped.
+    """
+    alpha = size + 2
+    candidates = [0.0, 1.0, -1.0, 2.0, -2.0, 0.5, -0.5, 3.0, -3.0, 1 / 3, -1 / 3, 4.0, -4.0, 0.25, -0.25]
+    if alpha - 1 > len(candidates):
+        raise ValueError(f"winograd_matrices supports sizes up to {len(candidates) - 1}, got {size}")
+    points = torch.tensor(candidates[: alpha - 1], dtype=torch.float64)  # [A-1] finite points
+
+    def evaluation(terms: int) -> Tensor:  # [A, terms]: evaluate a polynomial with `terms` coefficients
+        finite = points[:, None] ** torch.arange(terms, dtype=torch.float64)  # [A-1, terms]
+        at_infinity = torch.zeros(1, terms, dtype=torch.float64)
+        at_infinity[0, -1] = 1.0  # leading coefficient
+        return torch.cat([finite, at_infinity], dim=0)
+
+    vandermonde = evaluation(alpha)  # [A, A]
+    input_transform = torch.linalg.inv(vandermonde).t()[:, 1 : size + 1]  # [A, size]
+    return input_transform, evaluation(3), evaluation(size).t()
+
+
+def winograd_2d(size: int) -> tuple[Tensor, Tensor, Tensor]:
+    """2-D (row-major flattened) Winograd matrices for a zero-padded 3x3 conv on a size x size map:
+    input [A*A, P], kernel [A*A, 9], output [P, A*A], P = size*size (nested 1-D transforms)."""
+    input_1d, kernel_1d, output_1d = winograd_matrices(size)
+    return (
+        torch.kron(input_1d, input_1d),
+        torch.kron(kernel_1d, kernel_1d),
+        torch.kron(output_1d, output_1d),
+    )
+
+
+class FusedInteraction:
+    """All interaction blocks and f_P for one rollout, as a few large batched GEMMs.
+
+    Built once per forward from the modules' conv weights (autograd reaches them through it).
+    Same function as `InteractionBlock.forward`, computed differently, for speed on CPU:
+    - every 3x3 conv on the 3x3 states runs in the Winograd domain: A*A = 25 per-frequency
+      channel GEMMs instead of 81 (or 49 non-padding) tap products, batched over the K = t_ref
+      blocks (separate weights) and the 25 frequencies in one bmm;
+    - conv(concat(s_i, s_j)) = W_i s_i + W_j s_j, so f_R costs one product per object, not per
+      pair; pair (i, j)'s pre-activation is R_i[i] + R_j[j] + b, and f_O, R_i, R_j share one GEMM;
+    - the window is kept in the frequency domain, so each new state is transformed once.
+    Layouts: spatial [P, K, n, C] and frequency [F, K, n, C] with P = S*S positions, F = (S+2)^2
+    frequencies, n = B*N objects; position-first so each transform is one plain 2-D GEMM.
+    Agrees with the direct convs to float32 rounding (~1e-6 relative).
+    """
+
+    def __init__(self, blocks: nn.ModuleList, predictor: nn.Conv2d, state_size: int) -> None:
+        weight = predictor.weight
+        channels = predictor.out_channels
+        num_blocks = len(blocks)
+        input_2d, kernel_2d, output_2d = winograd_2d(state_size)
+        self.channels = channels
+        self.positions = state_size * state_size
+        self.frequencies = input_2d.shape[0]
+        self.input_transform = input_2d.to(device=weight.device, dtype=weight.dtype)  # [F, P]
+        self.output_transform = output_2d.to(device=weight.device, dtype=weight.dtype)  # [P, F]
+        kernel_2d = kernel_2d.to(device=weight.device, dtype=weight.dtype)  # [F, 9]
+
+        def stacked(get: Callable[[InteractionBlock], Tensor]) -> Tensor:
+            return torch.stack([get(block) for block in blocks])  # [K, ...]
+
+        def frequency_weight(conv_weight: Tensor) -> Tensor:  # [K, O, I, 3, 3] -> [F*K, I, O]
+            _, out_ch, in_ch = conv_weight.shape[:3]
+            transformed = torch.einsum("ft,koit->fkio", kernel_2d, conv_weight.flatten(3))  # [F, K, I, O]
+            return transformed.reshape(self.frequencies * num_blocks, in_ch, out_ch)
+
+        relation = stacked(lambda b: b.relation.weight)  # [K, C, 2C, 3, 3]
+        state_conv = torch.cat(
+            [stacked(lambda b: b.self_dynamics.weight), relation[:, :, :channels], relation[:, :, channels:]], dim=1
+        )  # [K, 3C, C, 3, 3]: f_O, f_R's s_i half, f_R's s_j half
+        self.state_weight = frequency_weight(state_conv)  # [F*K, C, 3C]
+        self.affector_weight = frequency_weight(stacked(lambda b: b.affector.weight))  # [F*K, C, C]
+        self.aggregator_weight = frequency_weight(stacked(lambda b: b.aggregator.weight))  # [F*K, 2C, C]
+
+        def bias(get: Callable[[InteractionBlock], Tensor]) -> Tensor:  # -> [1, K, 1, C]
+            return stacked(get)[None, :, None, :]
+
+        self.self_bias = bias(lambda b: b.self_dynamics.bias)
+        self.relation_bias = bias(lambda b: b.relation.bias)
+        self.affector_bias = bias(lambda b: b.affector.bias)
+        self.aggregator_bias = bias(lambda b: b.aggregator.bias)
+        self.predictor_weight = weight.flatten(1).t()  # [K*C, C]
+        self.predictor_bias = predictor.bias  # [C]
+
+    def to_frequency(self, spatial: Tensor) -> Tensor:  # [P, ...] -> [F, ...]
+        return torch.mm(self.input_transform, spatial.reshape(self.positions, -1)).view(
+            self.frequencies, *spatial.shape[1:]
+        )
+
+    def to_spatial(self, frequency: Tensor) -> Tensor:  # [F, ...] -> [P, ...]
+        return torch.mm(self.output_transform, frequency.reshape(self.frequencies, -1)).view(
+            self.positions, *frequency.shape[1:]
+        )
+
+    def _conv(self, frequency: Tensor, weight: Tensor) -> Tensor:
+        """Per-frequency channel GEMM: [F, K, n, I] x [F*K, I, O] -> [F, K, n, O]."""
+        freqs, num_blocks, rows, in_ch = frequency.shape
+        out = torch.bmm(frequency.reshape(freqs * num_blocks, rows, in_ch), weight)  # [F*K, n, O]
+        return out.view(freqs, num_blocks, rows, weight.shape[-1])
+
+    def relation_sum(self, rel_i: Tensor, rel_j: Tensor, batch: int, num_objects: int) -> Tensor:
+        """sum_{j != i} relu(rel_i[i] + rel_j[j]) for [P, K, B*N, C] inputs (bias already in rel_i)."""
+        positions, num_blocks, rows, channels = rel_i.shape
+        if num_objects == 1:
+            return torch.zeros_like(rel_i)
+        rel_i = rel_i.view(positions, num_blocks, batch, num_objects, channels)
+        rel_j = rel_j.view(positions, num_blocks, batch, num_objects, channels)
+        # Window i of the doubled object axis holds objects i+1 .. i+N-1 (mod N): exactly the j != i,
+        # as a strided view (no gather, whose backward is a slow scatter on CPU).
+        doubled = torch.cat([rel_j, rel_j], dim=3)  # [P, K, B, 2N, C]
+        others = doubled.unfold(3, num_objects - 1, 1)[:, :, :, 1 : num_objects + 1]  # [P, K, B, N, C, N-1]
+        relations = F.relu(rel_i.unsqueeze(-1) + others).sum(-1)  # [P, K, B, N, C]
+        return relations.view(positions, num_blocks, rows, channels)
+
+    def step(self, window: Tensor, batch: int, num_objects: int) -> Tensor:
+        """One rollout step: frequency-domain window [F, K, n, C] (slot k feeds block k) -> next [P, n, C]."""
+        channels = self.channels
+        projected = self.to_spatial(self._conv(window, self.state_weight))  # [P, K, n, 3C]
+        own, rel_i, rel_j = projected.split(channels, dim=-1)  # each [P, K, n, C]
+        own = F.relu(own + self.self_bias)  # f_O(s_i)
+        relations = self.relation_sum(rel_i + self.relation_bias, rel_j, batch, num_objects)  # sum_j f_R
+        effect = self.to_frequency(own + relations)  # [F, K, n, C]
+        affected = F.relu(self.to_spatial(self._conv(effect, self.affector_weight)) + self.affector_bias)  # f_A
+        aggregator_in = torch.cat([self.to_frequency(affected), window], dim=-1)  # [F, K, n, 2C] = (f_A, s_i)
+        block_out = F.relu(self.to_spatial(self._conv(aggregator_in, self.aggregator_weight)) + self.aggregator_bias)
+        positions, num_blocks, rows, _ = block_out.shape  # [P, K, n, C]
+        concatenated = block_out.permute(0, 2, 1, 3).reshape(positions * rows, num_blocks * channels)  # [P*n, K*C]
+        nxt = F.relu(torch.addmm(self.predictor_bias, concatenated, self.predictor_weight))  # f_P: [P*n, C]
+        return nxt.view(positions, rows, channels)
+
+    def rollout(self, states: Tensor, num_steps: int) -> Tensor:
+        """[B, T, N, C, S, S] -> [B, num_steps, N, C, S, S]; the window of T states slides by one per step."""
+        batch, t_ref, num_objects, channels, size, _ = states.shape
+        spatial = states.permute(4, 5, 1, 0, 2, 3).reshape(self.positions, t_ref, batch * num_objects, channels)
+        window = self.to_frequency(spatial)  # [F, T, n, C]
+        predicted = []
+        for _ in range(num_steps):
+            nxt = self.step(window, batch, num_objects)  # [P, n, C]
+            predicted.append(nxt)
+            window = torch.cat([window[:, 1:], self.to_frequency(nxt).unsqueeze(1)], dim=1)  # [F, T, n, C]
+        out = torch.stack(predicted).view(num_steps, size, size, batch, num_objects, channels)
+        return out.permute(3, 0, 4, 5, 1, 2)  # [B, steps, N, C, S, S]
+
+
+class RPCIN(nn.Module):
+    """Region Proposal Convolutional Interaction Network: boxes choose where states are pooled from."""
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        config.validate()
+        self.config = config
+        channels = config.state_channels
+        self.backbone = HourglassBackbone(config)
+        self.object_state = nn.Sequential(
+            nn.Conv2d(config.feature_channels, channels, kernel_size=3, padding=1),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(channels, channels, kernel_size=3, padding=1),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(channels, channels, kernel_size=3, padding=1),
+            nn.ReLU(inplace=True),
+        )
+        self.interactions = nn.ModuleList(InteractionBlock(channels) for _ in range(config.t_ref))
+        self.predictor = nn.Conv2d(config.t_ref * channels, channels, kernel_size=1)  # f_P, then ReLU
+        self.decoder = nn.Linear(channels * config.roi_size**2, 4)
+
+    def features(self, frames_flat: Tensor) -> Tensor:  # [B*, 3, H, W] -> [B*, F, H/4, W/4]
+        """The map that boxes are RoI-pooled from."""
+        return self.backbone(frames_flat)
+
+    def feature_maps(self, frames_flat: Tensor) -> dict[str, Tensor]:
+        """hourglass_input, hourglass_output and features maps [B*, C, H/4, W/4], for pictures/probes."""
+        return self.backbone.feature_maps(frames_flat)
+
+    def hourglass_output(self, frames_flat: Tensor) -> Tensor:  # [B*, 3, H, W] -> [B*, C, H/4, W/4]
+        """The hourglass module's output (after the padding_size crop)."""
+        return self.backbone.hourglass(self.backbone.hourglass_input(frames_flat))
+
+    def pool(self, feature_map: Tensor, boxes: Tensor) -> Tensor:
+        """RoIAlign: feature_map [M, F, h, w], boxes [M, N, 4] pixels -> [M, N, F, S, S]."""
+        images, num_objects, _ = boxes.shape
+        image_index = torch.arange(images, device=boxes.device, dtype=boxes.dtype).repeat_interleave(num_objects)
+        rois = torch.cat([image_index[:, None], boxes.reshape(-1, 4)], dim=1)  # [M*N, 5]
+        size = self.config.roi_size
+        pooled = roi_align(
+            feature_map,
+            rois,
+            output_size=(size, size),
+            spatial_scale=self.config.spatial_scale,
+            sampling_ratio=self.config.roi_sampling_ratio,
+            aligned=False,
+        )  # [M*N, F, S, S]
+        return pooled.view(images, num_objects, *pooled.shape[1:])
+
+    def encode(self, frames: Tensor, ref_boxes: Tensor) -> Tensor:
+        """Object states of the reference frames: [B, T, 3, H, W], [B, T, N, 4] -> [B, T, N, C, S, S]."""
+        batch, t_ref = frames.shape[:2]
+        num_objects = ref_boxes.shape[2]
+        feature_map = self.features(frames.flatten(0, 1))  # [B*T, F, H/4, W/4]
+        pooled = self.pool(feature_map, ref_boxes.flatten(0, 1))  # [B*T, N, F, S, S]
+        states = self.object_state(pooled.flatten(0, 1))  # [B*T*N, C, S, S]
+        return states.view(batch, t_ref, num_objects, *states.shape[1:])
+
+    def rollout(self, states: Tensor, num_steps: int) -> Tensor:
+        """Carry states forward in feature space: [B, T, N, C, S, S] -> [B, num_steps, N, C, S, S].
+
+        The window of T states slides by one each step; nothing is re-pooled from images.
+        """
+        fused = FusedInteraction(self.interactions, self.predictor, self.config.roi_size)
+        return fused.rollout(states, num_steps)
+
+    def rollout_reference(self, states: Tensor, num_steps: int) -> Tensor:
+        """The same rollout with the InteractionBlock convs applied directly (slower; for checks)."""
+        window = list(states.unbind(1))  # T x [B, N, C, S, S]
+        predicted = []
+        for _ in range(num_steps):
+            outputs = torch.cat([block(s) for block, s in zip(self.interactions, window)], dim=2)  # [B, N, T*C, S, S]
+            nxt = F.relu(self.predictor(outputs.flatten(0, 1))).view_as(window[0])  # [B, N, C, S, S]
+            predicted.append(nxt)
+            window = window[1:] + [nxt]
+        return torch.stack(predicted, dim=1)  # [B, steps, N, C, S, S]
+
+    def decode(self, states: Tensor) -> Tensor:  # [..., C, S, S] -> [..., 4] normalised (cx, cy, w, h)
+        return self.decoder(states.flatten(-3))
+
+    def forward(self, frames: Tensor, ref_boxes: Tensor, num_steps: int) -> Tensor:
+        """frames [B, T, 3, H, W] in [0, 1], ref_boxes [B, T, N, 4] pixel (x1, y1, x2, y2) ->
+        predicted normalised (cx, cy, w, h) boxes [B, num_steps, N, 4]."""
+        if frames.shape[1] != self.config.t_ref or ref_boxes.shape[1] != self.config.t_ref:
+            raise ValueError(
+                f"expected {self.config.t_ref} reference frames, got frames {tuple(frames.shape)} "
+                f"and boxes {tuple(ref_boxes.shape)}"
+            )
+        states = self.encode(frames, ref_boxes)  # [B, T, N, C, S, S]
+        return self.decode(self.rollout(states, num_steps))  # [B, steps, N, 4]
