@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
-from typing import Callable
+from pathlib import Path
 
 from kernels.config import PRESETS, ConfigError, SPLIT_STREAMS, preset
 
@@ -45,6 +45,74 @@ def scene_config_from_args(a: argparse.Namespace):
 
 
 # --------------------------------------------------------------------------------------------------
+def cmd_train(a: argparse.Namespace) -> int:
+    from .configs import overrides_from_args, resolve_config
+    from .evaluate import evaluate_run, one_line
+    from .train import Trainer, TrainingError
+
+    cfg = resolve_config(overrides_from_args(a))
+    run_dir = Path(a.run_dir) if a.run_dir else Path("runs") / default_run_name(cfg)
+    try:
+        result = Trainer(cfg, run_dir, progress=not a.quiet, force=a.force).run()
+    except TrainingError as e:
+        print(f"simb train: error: {e}", file=sys.stderr)
+        return 3
+    print(f"{run_dir}: {result.steps} steps, final loss {result.final_loss:.5g}, "
+          f"{result.samples_per_s:.1f} samples/s, data wait {100 * result.data_wait_fraction:.1f}% of step time")
+    if not a.no_eval:
+        print(f"{run_dir}: " + one_line(evaluate_run(run_dir, progress=not a.quiet)))
+    return 0
+
+
+def default_run_name(cfg) -> str:
+    m = cfg.model
+    bias = "bias" if m.hourglass_bias else "nobias"
+    return f"{cfg.preset}-{m.hourglass_input}-{m.padding_mode}-p{m.padding_size}-{bias}-{m.norm}-{cfg.protocol}-s{cfg.seed}"
+
+
+def cmd_eval(a: argparse.Namespace) -> int:
+    from .evaluate import evaluate_run, one_line
+
+    if not (Path(a.run_dir) / "checkpoint.pt").exists():
+        raise CliError(f"{a.run_dir!r}: no checkpoint.pt there (not a training run directory)")
+    overrides = {k: v for k, v in dict(test_data=a.test_data, eval_window_stride=a.eval_window_stride).items()
+                 if v is not None}
+    results = evaluate_run(a.run_dir, progress=not a.quiet, overrides=overrides)
+    print(f"{a.run_dir}: " + one_line(results))
+    return 0
+
+
+def cmd_study(a: argparse.Namespace) -> int:
+    from .configs import overrides_from_args
+    from .study import EXPERIMENTS, feature_map_picture, run_study, write_report
+
+    out = Path(a.out) if a.out else Path("studies") / a.experiment
+    if a.experiment == "maps":
+        pic = feature_map_picture(out / "feature_maps.png", preset=a.preset or "simb", runs_dir=a.runs)
+        print(f"wrote {pic}")
+        return 0
+    if a.experiment not in EXPERIMENTS:
+        raise CliError(f"--experiment {a.experiment!r}: choose one of {', '.join(EXPERIMENTS)}, maps")
+    if a.report_only:
+        report = write_report(a.experiment, out)
+    else:
+        base = overrides_from_args(a)
+        report = run_study(a.experiment, out, a.seeds, base, progress=not a.quiet, cells=a.cells)
+    print(report.read_text())
+    print(f"wrote {report}")
+    return 0
+
+
+def cmd_demo(a: argparse.Namespace) -> int:
+    from .demo import format_side_by_side, run_demo
+
+    summary = run_demo(a.out, steps=a.steps, progress=not a.quiet)
+    print(format_side_by_side(summary))
+    print(f"picture of predicted against true trajectories: {summary['picture']}  "
+          f"(whole demo {summary['wall_time_s']:.0f} s)")
+    return 0
+
+
 def cmd_generate(a: argparse.Namespace) -> int:
     from kernels.generate import generate_dataset
 
@@ -72,6 +140,42 @@ def cmd_show(a: argparse.Namespace) -> int:
     out = show_video(a.dir, a.video, a.out, frames=a.frames)
     print(f"wrote {out}")
     return 0
+
+
+def register_training_commands(sub) -> None:
+    from .configs import add_config_arguments
+
+    t = sub.add_parser("train", help="train RPCIN on passive rollouts (resumes a killed run with the same command)")
+    t.add_argument("--run-dir", help="run directory (default runs/<preset>-<knobs>-<protocol>-s<seed>)")
+    t.add_argument("--force", action="store_true", help="start over in a run directory that holds another config")
+    t.add_argument("--no-eval", action="store_true", help="skip the evaluation at the end")
+    t.add_argument("--quiet", action="store_true", help="no progress bars")
+    add_config_arguments(t)
+    t.set_defaults(func=cmd_train)
+
+    e = sub.add_parser("eval", help="P1, P2, S1, S2 of a run's last checkpoint on every test window")
+    e.add_argument("run_dir")
+    e.add_argument("--test-data", help="test dataset directory (default: the run's)")
+    e.add_argument("--eval-window-stride", type=int, help="every k-th window start (default: the run's)")
+    e.add_argument("--quiet", action="store_true")
+    e.set_defaults(func=cmd_eval)
+
+    st = sub.add_parser("study", help="run an experiment of the study (E1..E5) or draw feature maps (maps)")
+    st.add_argument("--experiment", required=True, help="E1, E2, E3, E4, E5, or maps")
+    st.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="seeds per cell (default 0 1 2)")
+    st.add_argument("--cells", nargs="+", help="only these cells (names as in the report)")
+    st.add_argument("--out", help="study directory (default studies/<experiment>)")
+    st.add_argument("--runs", help="maps: a study's runs/ directory to take trained models from")
+    st.add_argument("--report-only", action="store_true", help="rebuild the report from finished runs")
+    st.add_argument("--quiet", action="store_true")
+    add_config_arguments(st)
+    st.set_defaults(func=cmd_study)
+
+    d = sub.add_parser("demo", help="the quick demo: generate, train two contrasting cells, evaluate, draw")
+    d.add_argument("--out", default="demo")
+    d.add_argument("--steps", type=int, help="training steps per cell (default 300)")
+    d.add_argument("--quiet", action="store_true")
+    d.set_defaults(func=cmd_demo)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -102,30 +206,16 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--frames", type=int, default=16, help="frames on the contact sheet")
     s.set_defaults(func=cmd_show)
 
-    for register in _EXTRA_COMMANDS:
-        register(sub)
+    register_training_commands(sub)
     return p
 
 
-_EXTRA_COMMANDS: list[Callable] = []
-
-
-def _register_training_commands() -> None:
-    """Training-side subcommands live beside their code; a missing module only hides its commands."""
-    try:
-        from . import commands  # noqa: F401  (registers into _EXTRA_COMMANDS)
-    except ImportError as e:  # pragma: no cover - only while a module is missing
-        if "commands" not in str(e):
-            raise
-
-
 def main(argv: list[str] | None = None) -> int:
-    _register_training_commands()
     parser = build_parser()
     a = parser.parse_args(argv)
     try:
         return int(a.func(a) or 0)
-    except (ConfigError, CliError) as e:
+    except (ConfigError, CliError, ValueError, FileNotFoundError) as e:
         print(f"simb {a.command}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -1,0 +1,108 @@
+"""The P1/P2 (and S1/S2) evaluator of the RPCIN reference, batched and deterministic, plus the constant baseline."""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from .configs import TrainConfig
+from .train import RESULTS, atomic_write_text, load_trained_model, normalise_boxes, to_model_frames
+
+P1_STEPS = 20
+"""P1 averages steps 1..20, P2 steps 21..40 (rpcin-reference.md)."""
+
+FAILS_FRACTION = 0.9
+"""A cell fails to encode position when its P1 is above this fraction of the constant predictor's P1."""
+
+
+def box_errors(pred: Tensor, target: Tensor) -> tuple[Tensor, Tensor]:
+    """Per window, step and ball: centre error (cx, cy) and size error (w, h), squared and summed.
+
+    pred, target [B, T, N, 4] normalised (cx, cy, w, h) -> two [B, T, N] tensors.
+    """
+    d2 = (pred - target).pow(2)
+    return d2[..., :2].sum(-1), d2[..., 2:].sum(-1)
+
+
+def summarise(centre_err: Tensor, size_err: Tensor) -> dict[str, float]:
+    """1000 x mean over windows, balls and steps 1..20 (P1, S1) and 21..40 (P2, S2): inputs [W, T, N]."""
+    k = P1_STEPS
+    return {
+        "P1": 1000 * centre_err[:, :k].mean().item(),
+        "P2": 1000 * centre_err[:, k : 2 * k].mean().item(),
+        "S1": 1000 * size_err[:, :k].mean().item(),
+        "S2": 1000 * size_err[:, k : 2 * k].mean().item(),
+    }
+
+
+@torch.no_grad()
+def evaluate_model(model, cfg: TrainConfig, progress: bool = True) -> dict:
+    """Every test window with eval_t_pred steps: P1, P2, S1, S2, and the same for predicting the mean centre."""
+    from tqdm import tqdm
+
+    from .data import EvalWindows
+
+    torch.set_num_threads(cfg.threads)
+    model.eval()
+    windows = EvalWindows(cfg, progress=progress)
+    H, W, T = cfg.model.image_height, cfg.model.image_width, cfg.eval_t_pred
+    centre, size, targets = [], [], []
+    t0 = time.perf_counter()
+    # `random` hourglass input draws from torch's global generator: fix it so evaluation is deterministic.
+    rng = torch.get_rng_state()
+    torch.manual_seed(cfg.seed + 2)
+    try:
+        bar = tqdm(total=len(windows), desc="eval", unit="window", disable=not progress)
+        for pixels, boxes in windows.batches(cfg.eval_batch_size):
+            frames = to_model_frames(pixels[:, : cfg.t_ref])  # [B, T_ref, 3, H, W]
+            target = normalise_boxes(boxes[:, cfg.t_ref :], H, W)  # [B, T, N, 4]
+            pred = model(frames, boxes[:, : cfg.t_ref], T)  # [B, T, N, 4]
+            c, s = box_errors(pred, target)
+            centre.append(c)
+            size.append(s)
+            targets.append(target)
+            bar.update(len(pixels))
+        bar.close()
+    finally:
+        torch.set_rng_state(rng)
+    centre_err, size_err = torch.cat(centre), torch.cat(size)  # [W, T, N]
+    target = torch.cat(targets)  # [W, T, N, 4]
+    results = summarise(centre_err, size_err)
+    # The constant predictor: every ball, every step at the test set's mean box.
+    mean_box = target.mean((0, 1, 2))  # [4]
+    cc, cs = box_errors(mean_box.expand_as(target), target)
+    const = summarise(cc, cs)
+    results.update({f"{k}_constant": v for k, v in const.items()})
+    results["fails_to_encode_position"] = bool(results["P1"] > FAILS_FRACTION * results["P1_constant"])
+    results["windows"] = int(centre_err.shape[0])
+    results["eval_t_pred"] = T
+    results["eval_time_s"] = round(time.perf_counter() - t0, 3)
+    return results
+
+
+def evaluate_run(run_dir: str | os.PathLike, progress: bool = True, overrides: dict | None = None) -> dict:
+    """Evaluate a run's last checkpoint and write results.json beside it."""
+    run_dir = Path(run_dir)
+    model, cfg, step = load_trained_model(run_dir)
+    if overrides:
+        from dataclasses import replace
+
+        cfg = replace(cfg, **overrides)
+    results = {"run": str(run_dir), "step": step, "protocol": cfg.protocol, "seed": cfg.seed,
+               **evaluate_model(model, cfg, progress=progress)}
+    old = json.loads((run_dir / RESULTS).read_text()) if (run_dir / RESULTS).exists() else {}
+    old.update({"eval": results})
+    atomic_write_text(run_dir / RESULTS, json.dumps(old, indent=1))
+    return results
+
+
+def one_line(results: dict) -> str:
+    flag = "  FAILS to encode position" if results.get("fails_to_encode_position") else ""
+    return (f"P1 {results['P1']:.2f}  P2 {results['P2']:.2f}  S1 {results['S1']:.3f}  S2 {results['S2']:.3f}  "
+            f"(constant predictor P1 {results['P1_constant']:.2f}, P2 {results['P2_constant']:.2f}; "
+            f"{results['windows']} windows){flag}")
