@@ -49,6 +49,39 @@ def bench_env(name: str, scenes: int, steps: int, seed: int) -> tuple[float, tor
     return scenes * steps / elapsed, rollout.batch_size
 
 
+def bench_env_steps(name: str, scenes: int, steps: int, seed: int) -> float:
+    """env.rollout's own loop (reset, then policy + step_and_maybe_reset, keeping every step) without its final stack."""
+    env = BilliardsEnv(name, num_scenes=scenes, seed=seed, max_steps=steps, pixels=True, masks=False)
+    policy = PassivePolicy(env)
+    kept = []
+    t0 = time.perf_counter()
+    td = env.reset()
+    for _ in range(steps):
+        step, td = env.step_and_maybe_reset(policy(td))
+        kept.append(step)
+    elapsed = time.perf_counter() - t0
+    return scenes * steps / elapsed
+
+
+def bench_single_collector(name: str, scenes: int, steps: int, seed: int, batches: int, compact_obs: bool) -> float:
+    """An in-process Collector (it writes every step into one preallocated [B, T] buffer); frames/s after a warm-up."""
+    from torchrl.collectors import Collector
+
+    env = BilliardsEnv(name, num_scenes=scenes, seed=seed, max_steps=steps, pixels=True, masks=False)
+    frames_per_batch = scenes * steps
+    collector = Collector(env, PassivePolicy(env), frames_per_batch=frames_per_batch, total_frames=frames_per_batch * (batches + 1),
+                          compact_obs=compact_obs, auto_register_policy_transforms=False)
+    try:
+        it = iter(collector)
+        next(it)
+        t0 = time.perf_counter()
+        n = sum(batch.numel() for batch in it)
+        elapsed = time.perf_counter() - t0
+    finally:
+        collector.shutdown()
+    return n / elapsed
+
+
 def bench_collector(name: str, scenes: int, steps: int, seed: int, batches: int) -> float:
     """2 worker processes of scenes/2 scenes each (disjoint scene ranges); frames/s over `batches` after a warm-up."""
     from torchrl.collectors import MultiSyncCollector
@@ -103,15 +136,24 @@ def main(argv=None) -> None:
     bench_kernels(cfg, args.scenes, 2, args.seed)
     bench_env(args.preset, args.scenes, 2, args.seed)
 
-    kernel_fps, env_fps = [], []
-    for _ in range(args.repeats):  # interleaved, so drifts in machine load hit both paths alike
+    kernel_fps, env_fps, step_fps = [], [], []
+    for _ in range(args.repeats):  # interleaved, so drifts in machine load hit every path alike
         kernel_fps.append(bench_kernels(cfg, args.scenes, args.steps, args.seed))
         fps, shape = bench_env(args.preset, args.scenes, args.steps, args.seed)
         env_fps.append(fps)
+        step_fps.append(bench_env_steps(args.preset, args.scenes, args.steps, args.seed))
+
+    def runs(xs):
+        return f"best of {len(xs)}: {', '.join(f'{x:.0f}' for x in xs)}"
+
     k, e = max(kernel_fps), max(env_fps)
-    print(f"kernels_direct_fps={k:.0f}  (step+render+copies, best of {args.repeats}: {', '.join(f'{x:.0f}' for x in kernel_fps)})")
-    print(f"env_rollout_fps={e:.0f}  (env.rollout({args.steps}) -> {list(shape)}, best of {args.repeats}: {', '.join(f'{x:.0f}' for x in env_fps)})")
+    print(f"kernels_direct_fps={k:.0f}  (BilliardSim step+render+the env's copies, {runs(kernel_fps)})")
+    print(f"env_rollout_fps={e:.0f}  (env.rollout({args.steps}) -> {list(shape)}, {runs(env_fps)})")
+    print(f"env_steps_without_final_stack_fps={max(step_fps):.0f}  (rollout's loop, no torch.stack of the steps, {runs(step_fps)})")
     if not args.no_collector:
+        for compact in (False, True):
+            c = bench_single_collector(args.preset, args.scenes, args.steps, args.seed, args.collector_batches, compact)
+            print(f"collector_1_process_compact_obs={compact}_fps={c:.0f}")
         c = bench_collector(args.preset, args.scenes, args.steps, args.seed, args.collector_batches)
         print(f"multisync_collector_2_workers_fps={c:.0f}  ({args.scenes // 2} scenes per worker)")
     print(f"ratio_env_to_kernels={e / k:.3f}")

@@ -259,6 +259,7 @@ def test_single_collector_gives_generator_videos():
     assert torch.equal(batches[1]["episode"], torch.ones(B, T, dtype=torch.int64))
 
 
+@pytest.mark.filterwarnings("ignore:SharedMemWeightSyncScheme was created without:FutureWarning")  # the policy has no weights
 def test_multisync_collector_two_workers_disjoint_scenes():
     from torchrl.collectors import MultiSyncCollector
 
