@@ -66,6 +66,12 @@ class TrainConfig:
     """Random horizontal and vertical flips (p = 0.5 each) of whole training windows."""
     seed: int = 0
     """Run seed: initial weights, data order, flips, and the fixed_random hourglass input."""
+    nonfinite_grads: str = "zero"
+    """What to do with non-finite gradient entries (loss still finite): zero them (counted in the log) or stop.
+
+    A cell whose hourglass map is exactly constant (ones/zeros input with reflect/replicate/circular padding) gives
+    BatchNorm zero variance: its backward multiplies gradients by 1/sqrt(eps) ~ 316 per layer and overflows float32
+    inside the hourglass. Zeroing those entries lets the rest of the network train (and the cell fail honestly)."""
     threads: int = 2
     """Torch intra-op threads for the training step."""
     data_workers: int = 1
@@ -93,6 +99,7 @@ PROTOCOLS: dict[str, dict[str, Any]] = {
 CHOICES: dict[str, tuple[str, ...]] = {
     "protocol": tuple(PROTOCOLS),
     "source": ("dataset", "env"),
+    "nonfinite_grads": ("zero", "stop"),
 }
 
 

@@ -110,8 +110,11 @@ class TrainBatches:
         cfg = self.cfg
         ds = _StepBatches(cfg, self.root, start)
         if cfg.data_workers > 0:
+            # Its own generator: a loader otherwise draws its base seed from torch's global RNG, which the model's
+            # `random` hourglass input uses too, and a resumed run would then see another stream of inputs.
             self._loader = DataLoader(ds, batch_size=None, num_workers=cfg.data_workers, prefetch_factor=4,
-                                      worker_init_fn=_one_thread, multiprocessing_context="fork")
+                                      worker_init_fn=_one_thread, multiprocessing_context="fork",
+                                      generator=torch.Generator().manual_seed(cfg.seed))
         else:
             self._loader = ds
         it = iter(self._loader)

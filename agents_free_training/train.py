@@ -82,6 +82,16 @@ def prediction_loss(pred: Tensor, target: Tensor, weights: Tensor) -> Tensor:
     return (per_step * weights).sum()
 
 
+def nonfinite_gradients(model: torch.nn.Module) -> list[str]:
+    """Names of parameters with non-finite gradient entries; those entries are set to 0 in place."""
+    bad = []
+    for name, p in model.named_parameters():
+        if p.grad is not None and not torch.isfinite(p.grad).all():
+            torch.nan_to_num_(p.grad, nan=0.0, posinf=0.0, neginf=0.0)
+            bad.append(name)
+    return bad
+
+
 # --------------------------------------------------------------------------------------------------
 # Run directory bookkeeping
 def git_commit() -> str:
@@ -195,6 +205,7 @@ class Trainer:
                    disable=not self.progress, dynamic_ncols=True)
         wall, wait = wall_before, wait_before
         last_loss = float("nan")
+        nonfinite_steps, nonfinite_log = 0, 0
         t_log, n_log, wait_log = time.perf_counter(), 0, 0.0
         try:
             for step, (pixels, boxes) in batches.iterate(start):
@@ -213,6 +224,15 @@ class Trainer:
                     )
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
+                bad = nonfinite_gradients(model)
+                if bad:
+                    if cfg.nonfinite_grads == "stop":
+                        raise TrainingError(
+                            f"non-finite gradients in {len(bad)} parameter tensors (first: {bad[0]}) at step {step}: "
+                            f"stopped; the last good checkpoint (step {self._ckpt_step()}) is kept"
+                        )
+                    nonfinite_steps += 1
+                    nonfinite_log = len(bad)
                 opt.step()
                 last_loss = loss.item()
                 dt = time.perf_counter() - t0
@@ -226,7 +246,9 @@ class Trainer:
                     elapsed = now - t_log
                     rec = {"step": done, "loss": last_loss, "lr": lr_at(cfg, step), "tau": tau_at(cfg, step),
                            "samples_per_s": n_log * cfg.batch_size / elapsed,
-                           "data_wait_fraction": wait_log / elapsed, "wall_time_s": round(wall, 3)}
+                           "data_wait_fraction": wait_log / elapsed, "wall_time_s": round(wall, 3),
+                           "nonfinite_grad_steps": nonfinite_steps, "nonfinite_grad_params": nonfinite_log}
+                    nonfinite_steps, nonfinite_log = 0, 0
                     log.write(json.dumps(rec) + "\n")
                     log.flush()
                     t_log, n_log, wait_log = now, 0, 0.0
