@@ -123,7 +123,7 @@ class BilliardSim:
         self._w_boxes = v(fb.boxes.view(B * T, N, 4), dtype=wp.vec4f)
         self._w_pos_out = v(fb.position.view(B * T, N, 2), dtype=wp.vec2f)
         self._w_vel_out = v(fb.velocity.view(B * T, N, 2), dtype=wp.vec2f)
-        u8 = fb.pixels.view(B * T, H, W, 3) if fb.pixels is not None else self._dummy_u8[0]
+        u8 = fb.pixels.view(B * T, H, W, 3) if fb.pixels is not None else self._dummy_u8
         self._w_u8 = v(u8, dtype=wp.vec3ub)
         fl = fb.pixels_float.view(B * T, 3, H, W) if fb.pixels_float is not None else self._dummy_f
         self._w_float = v(fl)
@@ -283,6 +283,11 @@ class BilliardSim:
         fb = self.buffers
         if fill:
             self.fill_background(frame)
+        if not hasattr(self, "_w_lut"):
+            # The exact 8-bit table of the ball profile (the same for every radius and preset), on this device.
+            lut = K.profile_tables()
+            self._lut = lut
+            self._w_lut = wp.array(lut["cells"], dtype=wp.vec2d, device=self.wp_device)
         wp.launch(
             K.render_frame,
             dim=(self.num_scenes, cfg.num_balls),
@@ -301,6 +306,10 @@ class BilliardSim:
                 int(fb.pixels is not None),
                 int(fb.pixels_float is not None),
                 int(fb.ball_mask is not None),
+                self._lut["scale"],
+                self._w_lut,
+                self._lut["q_visible"],
+                self._lut["q_zero"],
             ],
             outputs=[self._w_u8, self._w_float, self._w_mask, self._w_boxes, self._w_pos_out, self._w_vel_out],
             device=self.wp_device,

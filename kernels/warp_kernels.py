@@ -7,6 +7,10 @@ the published generators' float64 trajectories (shared/golden) to ~1e-9 px; outp
 
 from __future__ import annotations
 
+import functools
+import math
+import struct
+
 import warp as wp
 
 # No start-up banner; no adjoint code (nothing here is differentiated), which also halves compile time.
@@ -258,6 +262,118 @@ def step_frame(
                         collided[b, i, j] = wp.uint8(1)
 
 
+# --------------------------------------------------------------------------------------------------
+# Exact 8-bit lookup of the ball profile
+#
+# A pixel reached by one ball only, whose colour channels are each exactly 0 or 1, stores in every lit channel
+#     level(q) = floor(255 * exp(-(q^2)^2) + 0.5),   q = d^2 / r^2  (the float64 arithmetic of the exp path)
+# and the ball is "seen" there (mask) while exp(-(q^2)^2) >= 1/510. Both are monotone step functions of the float64 q,
+# so they are decided by comparing q with thresholds: the smallest q at which the level drops below v (v = 1..255) and
+# the smallest q at which the term drops below 1/510. The thresholds are found on the host by bisection over the
+# float64 numbers with the same libm exp (math.exp; Warp's CPU exp is the same function), and tabulated on a grid of
+# cells of width 1/LUT_CELLS_PER_UNIT (a power of two, so q * scale is exact) holding at most one threshold each.
+
+LUT_CELLS_PER_UNIT = 512
+"""Cells per unit of q; the steepest part of the profile drops one level per ~1/388 in q, so one threshold a cell."""
+
+VISIBLE_TERM = 1.0 / 510.0
+"""A ball is seen at a pixel (ball mask) while its own term is at least this: half an 8-bit step."""
+
+
+def _profile(q: float) -> float:
+    q2 = q * q
+    return math.exp(-(q2 * q2))
+
+
+def profile_level_exact(q: float) -> int:
+    """The 8-bit level of the exp path at q (host reference of profile_level)."""
+    return math.floor(_profile(q) * 255.0 + 0.5)
+
+
+def _first_true(pred, lo: float, hi: float) -> float:
+    """The smallest float64 in (lo, hi] where the monotone predicate holds (pred(lo) false, pred(hi) true)."""
+    a = struct.unpack("<q", struct.pack("<d", lo))[0]
+    b = struct.unpack("<q", struct.pack("<d", hi))[0]
+    assert not pred(lo) and pred(hi)
+    while b - a > 1:
+        m = (a + b) // 2
+        if pred(struct.unpack("<d", struct.pack("<q", m))[0]):
+            b = m
+        else:
+            a = m
+    return struct.unpack("<d", struct.pack("<q", b))[0]
+
+
+@functools.lru_cache(maxsize=None)
+def profile_tables(cells_per_unit: int = LUT_CELLS_PER_UNIT) -> dict:
+    """Host tables of profile_level.
+
+    `cells`: per cell c (q in [c, c + 1) / cells_per_unit) a pair (threshold, level): the level at the cell's start,
+    which holds for q below the threshold, one less from the threshold on (+inf where the level does not change in
+    the cell; the last cell lies wholly past the last threshold, at level 0). `q_visible`: the smallest q whose term is
+    below VISIBLE_TERM; `q_zero`: the smallest q at level 0. Python floats (float64).
+    """
+    drops = [_first_true(lambda q, v=v: profile_level_exact(q) < v, 0.0, 4.0) for v in range(1, 256)]
+    q_visible = _first_true(lambda q: _profile(q) < VISIBLE_TERM, 0.0, 4.0)
+    if len(set(drops)) != len(drops):
+        raise ValueError("profile_tables: the level drops by more than one at a single q")
+    scale = float(cells_per_unit)
+    n = int(drops[0] * scale) + 2
+    cells = [[math.inf, float(profile_level_exact(c / scale))] for c in range(n)]
+    for t in drops:
+        c = int(t * scale)
+        if t == c / scale:
+            continue  # the drop happens at the cell's start: already in its level
+        if cells[c][0] != math.inf:
+            raise ValueError(f"profile_tables: two level thresholds in cell {c}; use more cells per unit")
+        cells[c][0] = t
+        if profile_level_exact(t) != cells[c][1] - 1:
+            raise ValueError(f"profile_tables: level of cell {c} does not drop by one at its threshold")
+    return {"scale": scale, "cells": [tuple(x) for x in cells], "q_visible": q_visible, "q_zero": drops[0]}
+
+
+@wp.func
+def profile_level(q: wp.float64, lut_scale: wp.float64, lut: wp.array(dtype=wp.vec2d)) -> wp.int32:
+    """floor(255 * exp(-(q^2)^2) + 0.5) for q >= 0, bit for bit as the exp path computes it, by table lookup."""
+    cell = lut[wp.int32(wp.min(q * lut_scale, wp.float64(lut.shape[0] - 1)))]
+    level = wp.int32(cell[1])
+    # A select, not a branch: which side of the threshold q falls on is unpredictable.
+    return wp.where(q < cell[0], level, level - 1)
+
+
+@wp.func
+def is_unit_channel(x: wp.float64) -> wp.bool:
+    return x == wp.float64(0.0) or x == wp.float64(1.0)
+
+
+@wp.func
+def store_pixel(
+    f: wp.int32,
+    row: wp.int32,
+    col: wp.int32,
+    r8: wp.int32,
+    g8: wp.int32,
+    b8: wp.int32,
+    owner: wp.int32,
+    write_u8: wp.int32,
+    write_float: wp.int32,
+    write_mask: wp.int32,
+    pixels_u8: wp.array3d(dtype=wp.vec3ub),
+    pixels_float: wp.array4d(dtype=wp.float32),
+    ball_mask: wp.array3d(dtype=wp.uint8),
+):
+    """Write one lit pixel to every enabled output."""
+    if write_u8 != 0:
+        pixels_u8[f, row, col] = wp.vec3ub(wp.uint8(r8), wp.uint8(g8), wp.uint8(b8))
+    if write_float != 0:
+        # Quantised like the stored frames, so a model sees the same input from a dataset or a live env.
+        pixels_float[f, 0, row, col] = wp.float32(wp.float64(r8) / wp.float64(255.0))
+        pixels_float[f, 1, row, col] = wp.float32(wp.float64(g8) / wp.float64(255.0))
+        pixels_float[f, 2, row, col] = wp.float32(wp.float64(b8) / wp.float64(255.0))
+    if write_mask != 0:
+        ball_mask[f, row, col] = wp.uint8(owner)
+
+
 @wp.kernel
 def render_frame(
     frame: wp.int32,
@@ -274,6 +390,10 @@ def render_frame(
     write_u8: wp.int32,
     write_float: wp.int32,
     write_mask: wp.int32,
+    lut_scale: wp.float64,
+    lut: wp.array(dtype=wp.vec2d),
+    q_visible: wp.float64,
+    q_zero: wp.float64,
     pixels_u8: wp.array3d(dtype=wp.vec3ub),
     pixels_float: wp.array4d(dtype=wp.float32),
     ball_mask: wp.array3d(dtype=wp.uint8),
@@ -287,6 +407,10 @@ def render_frame(
     background; a thread writes only the lit pixels whose centres lie within 1.6 r of its ball (beyond that the
     profile is below 1e-18), summing every ball that reaches the pixel, so pixels shared by two windows get the
     same value from both threads.
+
+    A pixel that only its own ball reaches, when that ball's colour channels are 0 or 1, takes its level from the
+    exact table of profile_level (lut and lut_scale, from profile_tables) instead of exp; q_visible and q_zero are
+    the q where the ball stops being seen and where its level reaches 0. Other pixels are summed with exp.
     """
     b, i = wp.tid()
     f = b * frames_per_scene + frame
@@ -310,6 +434,46 @@ def render_frame(
             d = position[b, k] - c
             if wp.dot(d, d) < wp.float64(4.0) * reach2:
                 neighbours = neighbours | (wp.uint64(1) << wp.uint64(k))
+    own = colors[i]
+    unit_colour = is_unit_channel(own[0]) and is_unit_channel(own[1]) and is_unit_channel(own[2])
+    cr = wp.int32(own[0])
+    cg = wp.int32(own[1])
+    cb = wp.int32(own[2])
+    lit_colour = wp.max(cr, wp.max(cg, cb))
+
+    if neighbours == wp.uint64(0) and unit_colour:
+        # Common case: every pixel of this disc is this ball's alone. Beyond q_zero and q_visible it leaves the
+        # background as it is, so only the disc out to sqrt(max(q_zero, q_visible)) r (plus a margin) is visited.
+        fast_reach = radius * wp.sqrt(wp.max(q_zero, q_visible)) * wp.float64(1.000001)
+        fast_reach2 = fast_reach * fast_reach
+        # Exactly the rows and columns whose centres lie within fast_reach (the margin covers the rounding here).
+        row0 = wp.max(0, wp.int32(wp.ceil(c[1] - wp.float64(0.5) - fast_reach)))
+        row1 = wp.min(height - 1, wp.int32(wp.floor(c[1] - wp.float64(0.5) + fast_reach)))
+        for row in range(row0, row1 + 1):
+            dy = (wp.float64(row) + wp.float64(0.5)) - c[1]
+            dy2 = dy * dy
+            h2 = fast_reach2 - dy2
+            if h2 <= wp.float64(0.0):
+                continue
+            half = wp.sqrt(h2)
+            col0 = wp.max(0, wp.int32(wp.ceil(c[0] - wp.float64(0.5) - half)))
+            col1 = wp.min(width - 1, wp.int32(wp.floor(c[0] - wp.float64(0.5) + half)))
+            for col in range(col0, col1 + 1):
+                if has_env != 0:
+                    if env_mask[b, row, col] != wp.uint8(0):
+                        continue
+                dx = (wp.float64(col) + wp.float64(0.5)) - c[0]
+                q = (dx * dx + dy2) * inv_r2
+                level = profile_level(q, lut_scale, lut)
+                owner = wp.int32(0)
+                if q < q_visible:
+                    owner = i + 1
+                elif level * lit_colour == 0:
+                    continue
+                store_pixel(f, row, col, level * cr, level * cg, level * cb, owner, write_u8, write_float, write_mask,
+                            pixels_u8, pixels_float, ball_mask)
+        return
+
     row0 = wp.max(0, wp.int32(wp.floor(c[1] - wp.float64(0.5) - reach)))
     row1 = wp.min(height - 1, wp.int32(wp.ceil(c[1] - wp.float64(0.5) + reach)))
     # 1/510: below this a ball's own term rounds to 0 on the 8-bit scale, so it is not "seen" at that pixel.
@@ -329,11 +493,35 @@ def render_frame(
                 if env_mask[b, row, col] != wp.uint8(0):
                     continue
             px = wp.float64(col) + wp.float64(0.5)
+            # Does any other ball reach this pixel? (Ascending k in every thread, so shared pixels get the same sum.)
+            others = wp.int32(0)
+            for k in range(num_balls):
+                if k != i and (neighbours & (wp.uint64(1) << wp.uint64(k))) != wp.uint64(0):
+                    ck = position[b, k]
+                    dx = px - ck[0]
+                    dy = py - ck[1]
+                    if dx * dx + dy * dy < reach2:
+                        others = others + 1
+            if others == 0 and unit_colour:
+                # At most this ball: the exact table, as on the fast path (nothing at all beyond its own reach).
+                dx = px - c[0]
+                d2 = dx * dx + dy0 * dy0
+                if d2 >= reach2:
+                    continue
+                q = d2 * inv_r2
+                level = profile_level(q, lut_scale, lut)
+                owner = wp.int32(0)
+                if q < q_visible:
+                    owner = i + 1
+                elif level * lit_colour == 0:
+                    continue
+                store_pixel(f, row, col, level * cr, level * cg, level * cb, owner, write_u8, write_float, write_mask,
+                            pixels_u8, pixels_float, ball_mask)
+                continue
             total = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
             best = wp.float64(0.0)
             owner = wp.int32(0)
             for k in range(num_balls):
-                # Ascending k in every thread, so a pixel shared by two windows gets the same sum and owner.
                 if k == i or (neighbours & (wp.uint64(1) << wp.uint64(k))) != wp.uint64(0):
                     ck = position[b, k]
                     dx = px - ck[0]
@@ -353,12 +541,5 @@ def render_frame(
             b8 = wp.floor(wp.min(total[2], wp.float64(1.0)) * wp.float64(255.0) + wp.float64(0.5))
             if owner == 0 and r8 + g8 + b8 == wp.float64(0.0):
                 continue
-            if write_u8 != 0:
-                pixels_u8[f, row, col] = wp.vec3ub(wp.uint8(r8), wp.uint8(g8), wp.uint8(b8))
-            if write_float != 0:
-                # Quantised like the stored frames, so a model sees the same input from a dataset or a live env.
-                pixels_float[f, 0, row, col] = wp.float32(r8 / wp.float64(255.0))
-                pixels_float[f, 1, row, col] = wp.float32(g8 / wp.float64(255.0))
-                pixels_float[f, 2, row, col] = wp.float32(b8 / wp.float64(255.0))
-            if write_mask != 0:
-                ball_mask[f, row, col] = wp.uint8(owner)
+            store_pixel(f, row, col, wp.int32(r8), wp.int32(g8), wp.int32(b8), owner, write_u8, write_float,
+                        write_mask, pixels_u8, pixels_float, ball_mask)
