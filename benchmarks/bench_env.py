@@ -156,6 +156,8 @@ def main(argv=None) -> None:
             print(f"collector_1_process_compact_obs={compact}_fps={c:.0f}")
         c = bench_collector(args.preset, args.scenes, args.steps, args.seed, args.collector_batches)
         print(f"multisync_collector_2_workers_fps={c:.0f}  ({args.scenes // 2} scenes per worker)")
+    # The env's own bookkeeping alone, then the figure asked for (env.rollout, including TorchRL's final stack).
+    print(f"ratio_env_steps_to_kernels={max(step_fps) / k:.3f}")
     print(f"ratio_env_to_kernels={e / k:.3f}")
 
 

@@ -114,9 +114,8 @@ class BilliardsEnv(EnvBase):
         self.scene_offset = scene_offset
         self.reward_fn = reward_fn
         self.with_pixels, self.with_pixels_float, self.with_masks = pixels, pixels_float, masks
-        # BilliardSim.render fails without the "pixels" output (its stand-in uint8 array has one dimension too few),
-        # so the simulator always renders 8-bit frames; the env only exposes them when asked.
-        outputs = tuple(k for k, on in zip(IMAGE_KEYS, (True, pixels_float, masks)) if on)
+        # The simulator renders only the images asked for: a state-only env costs no pixel writes.
+        outputs = tuple(k for k, on in zip(IMAGE_KEYS, (pixels, pixels_float, masks)) if on)
         # frames=1: the simulator renders every step into the same buffer, which _step copies out.
         self.sim = BilliardSim(config, B, device=device, frames=1, outputs=outputs)
         self._frame = self.sim.buffers
@@ -180,7 +179,7 @@ class BilliardsEnv(EnvBase):
             "scene_index": self._scene_index,  # [B]
             "episode": self._episode,  # [B]
         }
-        if self.with_pixels:
+        if fb.pixels is not None:
             obs["pixels"] = fb.pixels[:, 0].clone()  # [B, H, W, 3]
         if fb.pixels_float is not None:
             obs["pixels_float"] = fb.pixels_float[:, 0].clone()  # [B, 3, H, W]
