@@ -13,8 +13,11 @@ Prints, one figure a line:
                             frame, on a few scenes; one timed run after a warm-up frame.
   (d) write_baseline_fps    filling B*T*(H*W*3 + N*16) bytes (the pixels + boxes of the same frames) of a preallocated
                             numpy uint8 array with ndarray.fill; best of --repeats after a warm-up fill.
+  (e) write_2proc_fps       (d) split over 2 spawned processes (half the bytes each), timed like (b): how far the
+                            memory-bound part of (b) can scale on this machine.
 then the per-frame cost of each phase in one process (fill_background, render, step), the 2-worker speed-up (b)/(a),
-and as the last line ratio_to_write_baseline=(a)/(d).
+and as the last line ratio_to_write_baseline=(a)/(d). The first line shows the 1-minute load average: other processes
+on the machine share its cores and memory bandwidth, and every figure here moves with them.
 
 Everything runs on the CPU with one torch thread per process (Warp CPU kernels are single-threaded), so (a) and (d)
 are one-core figures.
@@ -167,6 +170,34 @@ def bench_write(cfg, scenes: int, frames: int, repeats: int) -> list[float]:
     return fps
 
 
+def _write_worker(nbytes: int, repeats: int, barrier, queue) -> None:
+    buf = np.empty(nbytes, np.uint8)
+    buf.fill(0)
+    spans = []
+    for k in range(repeats):
+        barrier.wait()
+        t0 = time.perf_counter()
+        buf.fill(k + 1)
+        spans.append((t0, time.perf_counter()))
+    queue.put(spans)
+
+
+def bench_write_two_processes(cfg, scenes: int, frames: int, repeats: int) -> list[float]:
+    """(e): frames/s of (d)'s bytes written by 2 processes at once, half each; wall from a shared barrier."""
+    per_frame = cfg.height * cfg.width * 3 + cfg.num_balls * 4 * 4
+    ctx = mp.get_context("spawn")
+    barrier, queue = ctx.Barrier(2), ctx.Queue()
+    procs = [ctx.Process(target=_write_worker, args=(scenes // 2 * frames * per_frame, repeats, barrier, queue))
+             for _ in range(2)]
+    for p in procs:
+        p.start()
+    results = [queue.get() for _ in procs]
+    for p in procs:
+        p.join()
+    total = 2 * (scenes // 2) * frames
+    return [total / (max(r[k][1] for r in results) - min(r[k][0] for r in results)) for k in range(repeats)]
+
+
 def _fmt(xs) -> str:
     return ", ".join(f"{x:.0f}" for x in xs)
 
@@ -191,14 +222,16 @@ def main(argv=None) -> None:
     B, T = args.scenes, args.frames
     frame_bytes = cfg.height * cfg.width * 3 + cfg.num_balls * 16
     print(f"preset={args.preset} {cfg.height}x{cfg.width} balls={cfg.num_balls} B={B} T={T} "
-          f"bytes/frame={frame_bytes} (pixels+boxes) repeats={args.repeats} cpus={os.cpu_count()} torch_threads=1 device=cpu")
+          f"bytes/frame={frame_bytes} (pixels+boxes) repeats={args.repeats} cpus={os.cpu_count()} torch_threads=1 "
+          f"device=cpu loadavg_1min={os.getloadavg()[0]:.2f}")
 
     a = bench_one_process(cfg, B, T, args.repeats)
     phases = bench_phases(cfg, B, T, args.repeats)
     d = bench_write(cfg, B, T, args.repeats)
     c = bench_reference(cfg, args.ref_scenes, args.ref_frames)
     fa, fd = max(a), max(d)
-    print(f"(a) warp_1proc_fps={fa:.0f} frames/s  (B={B}, sim.run(), best of {len(a)}: {_fmt(a)}; median {statistics.median(a):.0f})")
+    print(f"(a) warp_1proc_fps={fa:.0f} frames/s  (B={B}, sim.run(), best of {len(a)}: {_fmt(a)}; "
+          f"median {statistics.median(a):.0f})")
     if not args.no_workers:
         b = bench_two_workers(args.preset, B, T, args.repeats, args.worker_scenes == "full")
         per = B if args.worker_scenes == "full" else B // 2
@@ -208,6 +241,11 @@ def main(argv=None) -> None:
     print(f"(c) numpy_reference_fps={c:.1f} frames/s  ({args.ref_scenes} scenes x {args.ref_frames} frames, one run)")
     print(f"(d) write_baseline_fps={fd:.0f} frames/s  ({fd * frame_bytes / 1e9:.2f} GB/s, ndarray.fill of "
           f"{B * T * frame_bytes / 1e6:.0f} MB, best of {len(d)}: {_fmt(d)})")
+    if not args.no_workers:
+        e = bench_write_two_processes(cfg, B, T, args.repeats)
+        fe = max(e)
+        print(f"(e) write_2proc_fps={fe:.0f} frames/s  ({fe * frame_bytes / 1e9:.2f} GB/s together, "
+              f"{fe / fd:.2f}x of (d), best of {len(e)}: {_fmt(e)})")
     for name, us in phases.items():
         print(f"phase_{name}_us_per_frame={us:.3f} us  (one process, best of {args.repeats})")
     print(f"write_baseline_us_per_frame={1e6 / fd:.3f} us")

@@ -441,37 +441,46 @@ def render_frame(
     cb = wp.int32(own[2])
     lit_colour = wp.max(cr, wp.max(cg, cb))
 
-    if neighbours == wp.uint64(0) and unit_colour:
-        # Common case: every pixel of this disc is this ball's alone. Beyond q_zero and q_visible it leaves the
-        # background as it is, so only the disc out to sqrt(max(q_zero, q_visible)) r (plus a margin) is visited.
+    if neighbours == wp.uint64(0) and unit_colour and write_float == 0:
+        # Common case: every pixel of this disc is this ball's alone, and its level is the table's. Beyond q_zero and
+        # q_visible the ball leaves the background as it is, so only the disc out to sqrt(max(q_zero, q_visible)) r
+        # is visited: exactly the rows and columns whose centres lie within fast_reach (its margin covers the
+        # rounding of the bounds). Float frames take the general path below, which keeps this loop lean.
         fast_reach = radius * wp.sqrt(wp.max(q_zero, q_visible)) * wp.float64(1.000001)
         fast_reach2 = fast_reach * fast_reach
-        # Exactly the rows and columns whose centres lie within fast_reach (the margin covers the rounding here).
-        row0 = wp.max(0, wp.int32(wp.ceil(c[1] - wp.float64(0.5) - fast_reach)))
+        row = wp.max(0, wp.int32(wp.ceil(c[1] - wp.float64(0.5) - fast_reach)))
         row1 = wp.min(height - 1, wp.int32(wp.floor(c[1] - wp.float64(0.5) + fast_reach)))
-        for row in range(row0, row1 + 1):
+        # while loops, with the pixel centre stepped by 1.0 (exact: integers + 0.5): leaner than range() here.
+        while row <= row1:
             dy = (wp.float64(row) + wp.float64(0.5)) - c[1]
             dy2 = dy * dy
             h2 = fast_reach2 - dy2
-            if h2 <= wp.float64(0.0):
-                continue
-            half = wp.sqrt(h2)
-            col0 = wp.max(0, wp.int32(wp.ceil(c[0] - wp.float64(0.5) - half)))
-            col1 = wp.min(width - 1, wp.int32(wp.floor(c[0] - wp.float64(0.5) + half)))
-            for col in range(col0, col1 + 1):
-                if has_env != 0:
-                    if env_mask[b, row, col] != wp.uint8(0):
-                        continue
-                dx = (wp.float64(col) + wp.float64(0.5)) - c[0]
-                q = (dx * dx + dy2) * inv_r2
-                level = profile_level(q, lut_scale, lut)
-                owner = wp.int32(0)
-                if q < q_visible:
-                    owner = i + 1
-                elif level * lit_colour == 0:
-                    continue
-                store_pixel(f, row, col, level * cr, level * cg, level * cb, owner, write_u8, write_float, write_mask,
-                            pixels_u8, pixels_float, ball_mask)
+            if h2 > wp.float64(0.0):
+                half = wp.sqrt(h2)
+                col = wp.max(0, wp.int32(wp.ceil(c[0] - wp.float64(0.5) - half)))
+                col1 = wp.min(width - 1, wp.int32(wp.floor(c[0] - wp.float64(0.5) + half)))
+                px = wp.float64(col) + wp.float64(0.5)
+                while col <= col1:
+                    lit = True
+                    if has_env != 0:
+                        lit = env_mask[b, row, col] == wp.uint8(0)
+                    dx = px - c[0]
+                    q = (dx * dx + dy2) * inv_r2
+                    level = profile_level(q, lut_scale, lut)
+                    owner = wp.int32(0)
+                    if q < q_visible:
+                        owner = i + 1
+                    elif level * lit_colour == 0:
+                        lit = False
+                    if lit:
+                        if write_u8 != 0:
+                            rgb = wp.vec3ub(wp.uint8(level * cr), wp.uint8(level * cg), wp.uint8(level * cb))
+                            pixels_u8[f, row, col] = rgb
+                        if write_mask != 0:
+                            ball_mask[f, row, col] = wp.uint8(owner)
+                    col = col + 1
+                    px = px + wp.float64(1.0)
+            row = row + 1
         return
 
     row0 = wp.max(0, wp.int32(wp.floor(c[1] - wp.float64(0.5) - reach)))
