@@ -3,7 +3,8 @@
 Prints, one figure a line:
   (a) warp_1proc_fps        BilliardSim(cfg, B, frames=T, outputs=("pixels",)); reset (untimed), then time sim.run()
                             (background fill of all T frames, then render + step per frame); best of --repeats runs
-                            after one warm-up run (which also faults in every page of the buffers).
+                            after one warm-up run (which also faults in every page of the buffers). Its repeats
+                            alternate with those of (d), so that the ratio compares runs under the same load.
   (b) warp_2workers_fps     the same B scenes split over 2 spawned worker processes (B/2 each, disjoint scene ranges;
                             --worker-scenes full gives each worker all B). Each worker warms up, then per repeat: reset
                             (untimed), barrier, time its sim.run(). A repeat's figure is (frames of both workers) /
@@ -56,17 +57,27 @@ def reset(sim: BilliardSim, offset: int = 0) -> None:
     sim.reset(SEED, split_stream("train"), torch.arange(offset, offset + sim.num_scenes))
 
 
-def bench_one_process(cfg, scenes: int, frames: int, repeats: int) -> list[float]:
-    """(a): frames/s of sim.run() (fill + render/step of every frame), one per repeat, after a warm-up run."""
+def bench_one_process_and_write(cfg, scenes: int, frames: int, repeats: int) -> tuple[list[float], list[float]]:
+    """(a) and (d), one of each per repeat, alternating, so that both see the same load on the machine.
+
+    (a): frames/s of sim.run() (fill + render/step of every frame), after a warm-up run.
+    (d): frames/s of writing the same frames' output bytes (pixels + boxes) into a preallocated numpy array.
+    """
     sim = make_sim(cfg, scenes, frames)
     sim.run()  # warm-up: kernel load, page faults of the output buffers
-    fps = []
-    for _ in range(repeats):
+    per_frame = cfg.height * cfg.width * 3 + cfg.num_balls * 4 * 4
+    buf = np.empty(scenes * frames * per_frame, np.uint8)
+    buf.fill(0)  # warm-up: fault in every page
+    fps_a, fps_d = [], []
+    for k in range(repeats):
         reset(sim)
         t0 = time.perf_counter()
         sim.run()
-        fps.append(scenes * frames / (time.perf_counter() - t0))
-    return fps
+        fps_a.append(scenes * frames / (time.perf_counter() - t0))
+        t0 = time.perf_counter()
+        buf.fill(k + 1)
+        fps_d.append(scenes * frames / (time.perf_counter() - t0))
+    return fps_a, fps_d
 
 
 def bench_phases(cfg, scenes: int, frames: int, repeats: int) -> dict[str, float]:
@@ -157,19 +168,6 @@ def bench_reference(cfg, scenes: int, frames: int) -> float:
     return scenes * frames / (time.perf_counter() - t0)
 
 
-def bench_write(cfg, scenes: int, frames: int, repeats: int) -> list[float]:
-    """(d): frames/s of writing the frames' output bytes (pixels + boxes) into a preallocated array."""
-    per_frame = cfg.height * cfg.width * 3 + cfg.num_balls * 4 * 4
-    buf = np.empty(scenes * frames * per_frame, np.uint8)
-    buf.fill(0)  # warm-up: fault in every page
-    fps = []
-    for k in range(repeats):
-        t0 = time.perf_counter()
-        buf.fill(k + 1)
-        fps.append(scenes * frames / (time.perf_counter() - t0))
-    return fps
-
-
 def _write_worker(nbytes: int, repeats: int, barrier, queue) -> None:
     buf = np.empty(nbytes, np.uint8)
     buf.fill(0)
@@ -225,9 +223,8 @@ def main(argv=None) -> None:
           f"bytes/frame={frame_bytes} (pixels+boxes) repeats={args.repeats} cpus={os.cpu_count()} torch_threads=1 "
           f"device=cpu loadavg_1min={os.getloadavg()[0]:.2f}")
 
-    a = bench_one_process(cfg, B, T, args.repeats)
+    a, d = bench_one_process_and_write(cfg, B, T, args.repeats)
     phases = bench_phases(cfg, B, T, args.repeats)
-    d = bench_write(cfg, B, T, args.repeats)
     c = bench_reference(cfg, args.ref_scenes, args.ref_frames)
     fa, fd = max(a), max(d)
     print(f"(a) warp_1proc_fps={fa:.0f} frames/s  (B={B}, sim.run(), best of {len(a)}: {_fmt(a)}; "
