@@ -1,0 +1,451 @@
+"""Tests of the RPCIN model: shapes, parameter count, each study knob, the fused rollout and equivariance."""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from agents_free_training.model import (
+    RPCIN,
+    HourglassModule,
+    InteractionBlock,
+    count_parameters,
+    winograd_2d,
+    winograd_matrices,
+)
+from agents_free_training.model_config import HOURGLASS_INPUTS, PADDING_MODES, ModelConfig
+
+SIZES = [(64, 64), (96, 192)]
+PUBLISHED_PARAMETERS = 1_198_820  # the default config; the reference says "about 1.2 M"
+
+
+def make_inputs(batch: int, num_balls: int, height: int, width: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Random frames [B, 4, 3, H, W] and 4-px ball boxes [B, 4, N, 4] inside the image."""
+    generator = torch.Generator().manual_seed(seed)
+    frames = torch.rand(batch, 4, 3, height, width, generator=generator)
+    centres = torch.rand(batch, 4, num_balls, 2, generator=generator)
+    centres = 2 + centres * torch.tensor([width - 5.0, height - 5.0])
+    boxes = torch.cat([centres - 2, centres + 2], dim=-1)
+    return frames, boxes
+
+
+def build(seed: int = 0, **knobs: object) -> RPCIN:
+    torch.manual_seed(seed)
+    return RPCIN(ModelConfig(**knobs))  # type: ignore[arg-type]
+
+
+def hourglass_convs(model: RPCIN) -> list[nn.Conv2d]:
+    return [m for m in model.backbone.hourglass.modules() if isinstance(m, nn.Conv2d)]
+
+
+def convs_outside_hourglass(model: RPCIN) -> list[nn.Conv2d]:
+    inside = {id(m) for m in hourglass_convs(model)}
+    return [m for m in model.modules() if isinstance(m, nn.Conv2d) and id(m) not in inside]
+
+
+# ---------------------------------------------------------------- shapes and size
+
+
+def test_parameter_count_matches_reference() -> None:
+    count = count_parameters(build())
+    print(f"RPCIN default parameters: {count}")
+    assert 1_100_000 <= count <= 1_300_000
+    assert count == PUBLISHED_PARAMETERS
+
+
+KNOB_SETTINGS = (
+    [{"hourglass_input": v} for v in HOURGLASS_INPUTS]
+    + [{"padding_mode": v} for v in PADDING_MODES]
+    + [{"padding_size": p} for p in (2, 3, 4)]
+    + [{"hourglass_bias": False}, {"norm": "group"}]
+)
+
+
+@pytest.mark.parametrize("size", SIZES, ids=lambda s: f"{s[0]}x{s[1]}")
+@pytest.mark.parametrize("knobs", KNOB_SETTINGS, ids=lambda k: ",".join(f"{a}={b}" for a, b in k.items()))
+def test_output_shape_for_every_knob(knobs: dict, size: tuple[int, int]) -> None:
+    height, width = size
+    model = build(image_height=height, image_width=width, **knobs)
+    frames, boxes = make_inputs(2, 3, height, width)
+    pred = model(frames, boxes, 3)
+    assert pred.shape == (2, 3, 3, 4)
+    assert torch.isfinite(pred).all()
+    assert model.features(frames[:, 0]).shape == (2, 64, height // 4, width // 4)
+
+
+@pytest.mark.parametrize("size", SIZES, ids=lambda s: f"{s[0]}x{s[1]}")
+@pytest.mark.parametrize("num_balls", [1, 3, 6])
+def test_output_shape_for_ball_counts(num_balls: int, size: tuple[int, int]) -> None:
+    height, width = size
+    model = build(image_height=height, image_width=width)
+    frames, boxes = make_inputs(2, num_balls, height, width)
+    pred = model(frames, boxes, 4)
+    assert pred.shape == (2, 4, num_balls, 4)
+    assert torch.isfinite(pred).all()
+
+
+def test_forward_rejects_wrong_number_of_reference_frames() -> None:
+    model = build()
+    frames, boxes = make_inputs(1, 3, 64, 64)
+    with pytest.raises(ValueError, match="4 reference frames"):
+        model(frames[:, :3], boxes[:, :3], 2)
+
+
+# ---------------------------------------------------------------- config validation
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "message"),
+    [
+        ("hourglass_input", "foo", "hourglass_input='foo' is not one of visual, zeros, ones, fixed_random, random"),
+        ("padding_mode", "same", "padding_mode='same' is not one of zeros, reflect, replicate, circular"),
+        ("norm", "layer", "norm='layer' is not one of batch, group"),
+        ("padding_size", 0, "padding_size=0 must be an integer >= 1"),
+        ("image_height", 100, "image_height=100 must be a positive multiple of 32"),
+        ("image_width", 48, "image_width=48 must be a positive multiple of 32"),
+        ("t_ref", 0, "t_ref=0 must be an integer >= 1"),
+    ],
+)
+def test_config_rejects_bad_values(field: str, value: object, message: str) -> None:
+    with pytest.raises(ValueError) as raised:
+        ModelConfig(**{field: value})  # type: ignore[arg-type]
+    text = str(raised.value)
+    assert message in text
+    assert "\n" not in text
+
+
+def test_config_accepts_both_scene_sizes_and_derives_map_size() -> None:
+    for height, width in SIZES:
+        config = ModelConfig(image_height=height, image_width=width)
+        assert (config.feature_height, config.feature_width) == (height // 4, width // 4)
+        assert config.spatial_scale == 0.25
+        assert config.size_multiple == 32
+
+
+# ---------------------------------------------------------------- hourglass input knob
+
+
+STEM_PARTS = ("stem_conv", "stem_norm", "stem_block1", "stem_block2", "stem_block3")
+
+
+def stem_call_counter(model: RPCIN) -> dict[str, int]:
+    calls = {name: 0 for name in STEM_PARTS}
+    for name in STEM_PARTS:
+        def hook(module: nn.Module, args: object, output: object, name: str = name) -> None:
+            calls[name] += 1
+        getattr(model.backbone, name).register_forward_hook(hook)
+    return calls
+
+
+@pytest.mark.parametrize("kind", ["zeros", "ones", "fixed_random", "random"])
+def test_synthetic_inputs_never_run_the_stem(kind: str) -> None:
+    model = build(hourglass_input=kind)
+    calls = stem_call_counter(model)
+    frames, boxes = make_inputs(2, 3, 64, 64)
+    model(frames, boxes, 2).square().sum().backward()
+    assert all(count == 0 for count in calls.values()), calls
+    stem_params = [p for name in STEM_PARTS for p in getattr(model.backbone, name).parameters()]
+    assert stem_params and all(p.grad is None for p in stem_params)
+    # The hourglass itself does get gradient: the knob replaces only its input.
+    assert all(p.grad is not None for p in model.backbone.hourglass.parameters())
+
+
+def test_visual_input_runs_the_stem_once_per_forward() -> None:
+    model = build()
+    calls = stem_call_counter(model)
+    frames, boxes = make_inputs(2, 3, 64, 64)
+    model(frames, boxes, 2).square().sum().backward()
+    assert all(count == 1 for count in calls.values()), calls
+    assert all(p.grad is not None for p in model.backbone.stem_conv.parameters())
+
+
+@pytest.mark.parametrize(("kind", "value"), [("zeros", 0.0), ("ones", 1.0)])
+def test_constant_inputs_are_constant_maps_of_stem_shape(kind: str, value: float) -> None:
+    model = build(hourglass_input=kind, image_height=96, image_width=192)
+    frames, _ = make_inputs(2, 1, 96, 192)
+    hg_in = model.feature_maps(frames[:, 0])["hourglass_input"]
+    assert hg_in.shape == (2, 64, 24, 48)
+    assert torch.equal(hg_in, torch.full_like(hg_in, value))
+
+
+def test_fixed_random_is_fixed_saved_and_seeded() -> None:
+    model = build(hourglass_input="fixed_random", seed=0)
+    frames, boxes = make_inputs(3, 3, 64, 64)
+    first = model.feature_maps(frames[:, 0])["hourglass_input"]
+    second = model.feature_maps(frames[:, 1])["hourglass_input"]
+    assert first.shape == (3, 64, 16, 16)
+    assert torch.equal(first, second)  # same across forwards ...
+    assert torch.equal(first[0], first[2])  # ... and across samples
+    expected = torch.randn((64, 16, 16), generator=torch.Generator().manual_seed(0))
+    assert torch.equal(first[0], expected)  # drawn from Generator().manual_seed(config.seed)
+
+    state = model.state_dict()
+    assert "backbone.fixed_input" in state
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    other_seed = RPCIN(ModelConfig(hourglass_input="fixed_random", seed=1))
+    assert not torch.equal(other_seed.backbone.fixed_input, model.backbone.fixed_input)  # seeds differ
+    buffer.seek(0)
+    other_seed.load_state_dict(torch.load(buffer))
+    assert torch.equal(other_seed.backbone.fixed_input, model.backbone.fixed_input)
+    model.eval(), other_seed.eval()
+    with torch.no_grad():
+        assert torch.equal(model(frames, boxes, 2), other_seed(frames, boxes, 2))
+
+
+def test_only_fixed_random_has_an_input_buffer() -> None:
+    for kind in HOURGLASS_INPUTS:
+        has_buffer = "backbone.fixed_input" in build(hourglass_input=kind).state_dict()
+        assert has_buffer == (kind == "fixed_random")
+
+
+def test_random_input_is_fresh_every_forward() -> None:
+    model = build(hourglass_input="random")
+    frames, _ = make_inputs(2, 1, 64, 64)
+    first = model.feature_maps(frames[:, 0])["hourglass_input"]
+    second = model.feature_maps(frames[:, 0])["hourglass_input"]
+    assert first.shape == (2, 64, 16, 16)
+    assert not torch.equal(first, second)
+    assert not torch.equal(first[0], first[1])
+    assert abs(first.mean().item()) < 0.05 and abs(first.std().item() - 1) < 0.05  # standard normal
+
+
+# ---------------------------------------------------------------- padding knobs
+
+
+@pytest.mark.parametrize("mode", PADDING_MODES)
+def test_padding_mode_sets_exactly_the_hourglass_3x3_convs(mode: str) -> None:
+    model = build(padding_mode=mode)
+    hourglass_3x3 = [m for m in hourglass_convs(model) if m.kernel_size == (3, 3)]
+    assert len(hourglass_3x3) == 10  # one per bottleneck, 10 blocks at depth 3
+    assert all(m.padding_mode == mode and m.padding == (1, 1) for m in hourglass_3x3)
+    assert all(m.padding_mode == "zeros" for m in convs_outside_hourglass(model))
+    assert all(m.padding_mode == "zeros" for m in hourglass_convs(model) if m.kernel_size == (1, 1))
+
+
+def published_hourglass(hourglass: HourglassModule, x: torch.Tensor) -> torch.Tensor:
+    """The published recursion: no extra padding, upsampling by scale_factor=2."""
+
+    def level(index: int, inp: torch.Tensor) -> torch.Tensor:
+        upper = hourglass.upper[index](inp)
+        lower = hourglass.lower_in[index](F.max_pool2d(inp, 2, stride=2))
+        lower = level(index + 1, lower) if index + 1 < hourglass.depth else hourglass.innermost(lower)
+        return upper + F.interpolate(hourglass.lower_out[index](lower), scale_factor=2)
+
+    return level(0, x)
+
+
+@pytest.mark.parametrize("size", SIZES, ids=lambda s: f"{s[0]}x{s[1]}")
+@pytest.mark.parametrize("mode", PADDING_MODES)
+def test_padding_size_one_is_the_plain_network_bit_for_bit(mode: str, size: tuple[int, int]) -> None:
+    model = build(padding_mode=mode, image_height=size[0], image_width=size[1]).eval()
+    frames, _ = make_inputs(2, 1, *size)
+    with torch.no_grad():
+        hg_in = model.backbone.hourglass_input(frames[:, 0])
+        assert torch.equal(model.backbone.hourglass(hg_in), published_hourglass(model.backbone.hourglass, hg_in))
+
+
+@pytest.mark.parametrize("size", SIZES, ids=lambda s: f"{s[0]}x{s[1]}")
+@pytest.mark.parametrize("mode", PADDING_MODES)
+def test_padding_size_pads_the_hourglass_and_keeps_the_map(mode: str, size: tuple[int, int]) -> None:
+    height, width = size
+    plain = build(padding_mode=mode, image_height=height, image_width=width).eval()
+    frames, _ = make_inputs(1, 1, height, width)
+    with torch.no_grad():
+        reference = plain.hourglass_output(frames[:, 0])
+    for p in (1, 2, 3, 4):
+        padded = RPCIN(ModelConfig(padding_mode=mode, padding_size=p, image_height=height, image_width=width))
+        padded.load_state_dict(plain.state_dict())  # same weights: padding_size adds none
+        padded.eval()
+        seen: list[tuple[int, ...]] = []
+        padded.backbone.hourglass.upper[0].register_forward_hook(lambda m, a, o: seen.append(tuple(a[0].shape)))
+        with torch.no_grad():
+            out = padded.hourglass_output(frames[:, 0])
+            features = padded.features(frames[:, 0])
+        assert seen[0] == (1, 64, height // 4 + 2 * (p - 1), width // 4 + 2 * (p - 1))
+        assert out.shape == reference.shape == (1, 64, height // 4, width // 4)
+        assert features.shape == (1, 64, height // 4, width // 4)
+        if p == 1:
+            assert torch.equal(out, reference)
+        else:
+            assert not torch.allclose(out, reference, atol=1e-4)
+
+
+def test_extra_padding_uses_the_padding_mode() -> None:
+    model = build(padding_mode="circular", padding_size=3)
+    x = torch.arange(2 * 64 * 16 * 16, dtype=torch.float32).view(2, 64, 16, 16)
+    seen: list[torch.Tensor] = []
+    model.backbone.hourglass.upper[0].register_forward_hook(lambda m, a, o: seen.append(a[0]))
+    with torch.no_grad():
+        model.backbone.hourglass(x)
+    assert torch.equal(seen[0], F.pad(x, (2, 2, 2, 2), mode="circular"))
+
+
+# ---------------------------------------------------------------- bias and norm knobs
+
+
+def test_hourglass_bias_false_removes_exactly_the_hourglass_conv_biases() -> None:
+    with_bias, without_bias = build(), build(hourglass_bias=False)
+    inside = hourglass_convs(without_bias)
+    assert len(inside) == 30  # 10 bottlenecks x 3 convs, no projections (64 -> 64 everywhere)
+    assert all(m.bias is None for m in inside)
+    assert all(m.bias is not None for m in hourglass_convs(with_bias))
+    assert all(m.bias is not None for m in convs_outside_hourglass(without_bias))
+    removed = sum(m.out_channels for m in inside)
+    assert count_parameters(with_bias) - count_parameters(without_bias) == removed
+    # Norm layers keep their affine shift: only conv biases are the knob.
+    assert all(m.bias is not None for m in without_bias.modules() if isinstance(m, nn.BatchNorm2d))
+
+
+def test_group_norm_replaces_every_batch_norm_with_8_groups() -> None:
+    batch_model, group_model = build(), build(norm="group")
+    batch_norms = {n: m for n, m in batch_model.named_modules() if isinstance(m, nn.BatchNorm2d)}
+    group_norms = {n: m for n, m in group_model.named_modules() if isinstance(m, nn.GroupNorm)}
+    assert len(batch_norms) == 44
+    assert set(batch_norms) == set(group_norms)
+    assert not any(isinstance(m, nn.BatchNorm2d) for m in group_model.modules())
+    for name, gn in group_norms.items():
+        assert gn.num_groups == 8 and gn.num_channels == batch_norms[name].num_features
+    assert count_parameters(batch_model) == count_parameters(group_model)
+
+
+@pytest.mark.parametrize(
+    "knobs", [{"padding_mode": "reflect"}, {"padding_size": 3}, {"hourglass_input": "zeros"}, {"norm": "group"}]
+)
+def test_weight_preserving_knobs_keep_the_state_dict_layout(knobs: dict) -> None:
+    default = build().state_dict()
+    other = build(**knobs).state_dict()
+    parameters = {k: v.shape for k, v in default.items() if "running" not in k and "num_batches" not in k}
+    assert {k: v.shape for k, v in other.items() if k in parameters} == parameters
+
+
+# ---------------------------------------------------------------- interaction network
+
+
+def slow_block(block: InteractionBlock, states: torch.Tensor) -> torch.Tensor:
+    """Explicit double loop over balls i and partners j != i."""
+    batch, num_balls = states.shape[:2]
+    out = torch.empty_like(states)
+    for b in range(batch):
+        for i in range(num_balls):
+            s_i = states[b, i : i + 1]
+            relation = torch.zeros_like(s_i)
+            for j in range(num_balls):
+                if j != i:
+                    relation = relation + F.relu(block.relation(torch.cat([s_i, states[b, j : j + 1]], dim=1)))
+            own = F.relu(block.self_dynamics(s_i))
+            affected = F.relu(block.affector(own + relation))
+            out[b, i] = F.relu(block.aggregator(torch.cat([affected, s_i], dim=1)))[0]
+    return out
+
+
+def slow_rollout(model: RPCIN, states: torch.Tensor, num_steps: int) -> torch.Tensor:
+    window = list(states.unbind(1))
+    predicted = []
+    for _ in range(num_steps):
+        outputs = torch.cat([slow_block(blk, s) for blk, s in zip(model.interactions, window)], dim=2)
+        nxt = F.relu(model.predictor(outputs.flatten(0, 1))).view_as(window[0])
+        predicted.append(nxt)
+        window = window[1:] + [nxt]
+    return torch.stack(predicted, dim=1)
+
+
+@pytest.mark.parametrize("num_balls", [1, 2, 3, 5])
+def test_batched_pair_relation_equals_double_loop(num_balls: int) -> None:
+    torch.manual_seed(1)
+    block = InteractionBlock(64)
+    states = torch.randn(2, num_balls, 64, 3, 3).relu()
+    with torch.no_grad():
+        assert torch.allclose(block(states), slow_block(block, states), atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("num_balls", [1, 3, 4])
+def test_fused_rollout_equals_double_loop(num_balls: int) -> None:
+    model = build(seed=2)
+    states = torch.randn(2, 4, num_balls, 64, 3, 3, generator=torch.Generator().manual_seed(3)).relu()
+    with torch.no_grad():
+        fused = model.rollout(states, 5)
+        slow = slow_rollout(model, states, 5)
+        direct = model.rollout_reference(states, 5)
+    assert fused.shape == (2, 5, num_balls, 64, 3, 3)
+    assert (fused - slow).abs().max().item() < 1e-5
+    assert (direct - slow).abs().max().item() < 1e-5
+
+
+def test_fused_rollout_gradients_match_the_direct_convs() -> None:
+    model = build(seed=4)
+    states = torch.randn(2, 4, 3, 64, 3, 3, generator=torch.Generator().manual_seed(5)).relu()
+    weights = torch.randn(2, 6, 3, 64, 3, 3, generator=torch.Generator().manual_seed(6))
+    params = list(model.interactions.parameters()) + list(model.predictor.parameters())
+    grads = {}
+    for name, rollout in (("fused", model.rollout), ("direct", model.rollout_reference)):
+        leaf = states.clone().requires_grad_()
+        grads[name] = torch.autograd.grad((rollout(leaf, 6) * weights).sum(), params + [leaf])
+    for fused, direct in zip(grads["fused"], grads["direct"]):
+        scale = direct.abs().max().item() + 1e-12
+        assert (fused - direct).abs().max().item() <= 1e-4 * scale
+
+
+@pytest.mark.parametrize("size", [1, 2, 3, 4, 5])
+def test_winograd_matrices_compute_the_padded_correlation(size: int) -> None:
+    input_t, kernel_t, output_t = winograd_matrices(size)
+    generator = torch.Generator().manual_seed(size)
+    for _ in range(5):
+        taps = torch.randn(3, dtype=torch.float64, generator=generator)
+        signal = torch.randn(size, dtype=torch.float64, generator=generator)
+        padded = F.pad(signal, (1, 1))
+        direct = torch.stack([(taps * padded[j : j + 3]).sum() for j in range(size)])
+        fast = output_t @ ((kernel_t @ taps) * (input_t @ signal))
+        assert torch.allclose(fast, direct, atol=1e-10)
+
+
+def test_winograd_2d_matches_conv2d() -> None:
+    input_2d, kernel_2d, output_2d = winograd_2d(3)
+    generator = torch.Generator().manual_seed(0)
+    x = torch.randn(5, 8, 3, 3, dtype=torch.float64, generator=generator)
+    w = torch.randn(6, 8, 3, 3, dtype=torch.float64, generator=generator)
+    transformed = torch.einsum("fp,ncp->fnc", input_2d, x.flatten(2))  # [25, n, I]
+    kernel = torch.einsum("ft,oit->fio", kernel_2d, w.flatten(2))  # [25, I, O]
+    out = torch.einsum("pf,fno->nop", output_2d, torch.bmm(transformed, kernel)).view(5, 6, 3, 3)
+    assert torch.allclose(out, F.conv2d(x, w, padding=1), atol=1e-10)
+
+
+# ---------------------------------------------------------------- equivariance
+
+
+@pytest.mark.parametrize("num_balls", [3, 6])
+def test_predictions_are_permutation_equivariant_over_balls(num_balls: int) -> None:
+    model = build(seed=7).eval()
+    frames, boxes = make_inputs(2, num_balls, 64, 64, seed=8)
+    permutation = torch.randperm(num_balls, generator=torch.Generator().manual_seed(9))
+    with torch.no_grad():
+        pred = model(frames, boxes, 6)
+        permuted = model(frames, boxes[:, :, permutation], 6)
+        states = model.encode(frames, boxes)  # [B, T, N, C, S, S]
+        permuted_states = model.encode(frames, boxes[:, :, permutation])
+    assert torch.allclose(permuted, pred[:, :, permutation], atol=1e-6, rtol=0)
+    assert torch.allclose(permuted_states, states[:, :, permutation], atol=1e-6, rtol=0)
+    # Not trivially satisfied: balls differ by far more than the tolerance, so a mix-up would show.
+    assert (pred[:, :, 0] - pred[:, :, 1]).abs().max().item() > 2e-5
+    assert (states[:, :, 0] - states[:, :, 1]).abs().max().item() > 1e-3
+
+
+def test_prediction_depends_on_where_boxes_are() -> None:
+    model = build(seed=10).eval()
+    frames, boxes = make_inputs(1, 3, 64, 64, seed=11)
+    with torch.no_grad():
+        moved = boxes.clone()
+        moved[..., [0, 2]] += 8.0
+        assert not torch.allclose(model(frames, boxes, 2), model(frames, moved, 2), atol=1e-5)
+
+
+def test_config_is_kept_and_copyable() -> None:
+    config = ModelConfig(hourglass_input="random", padding_mode="reflect")
+    model = RPCIN(config)
+    assert model.config == config
+    assert dataclasses.replace(config, seed=3).seed == 3
