@@ -16,6 +16,8 @@ Prints, one figure a line:
                             numpy uint8 array with ndarray.fill; best of --repeats after a warm-up fill.
   (e) write_2proc_fps       (d) split over 2 spawned processes (half the bytes each), timed like (b): how far the
                             memory-bound part of (b) can scale on this machine.
+  (f) cpu_2proc_scaling     a pure-Python loop in 2 spawned processes at once against the same loop alone: ~2x on an
+                            idle 2-core machine, ~1x when other processes hold a core (then (b) cannot scale either).
 then the per-frame cost of each phase in one process (fill_background, render, step), the 2-worker speed-up (b)/(a),
 and as the last line ratio_to_write_baseline=(a)/(d). The first line shows the 1-minute load average: other processes
 on the machine share its cores and memory bandwidth, and every figure here moves with them.
@@ -196,6 +198,37 @@ def bench_write_two_processes(cfg, scenes: int, frames: int, repeats: int) -> li
     return [total / (max(r[k][1] for r in results) - min(r[k][0] for r in results)) for k in range(repeats)]
 
 
+def _spin(n: int) -> int:
+    x = 0
+    for k in range(n):
+        x += k
+    return x
+
+
+def _spin_worker(n: int, barrier, queue) -> None:
+    _spin(10_000)
+    barrier.wait()
+    t0 = time.perf_counter()
+    _spin(n)
+    queue.put((t0, time.perf_counter()))
+
+
+def bench_cpu_scaling(n: int = 4_000_000) -> float:
+    """(f): work rate of 2 processes spinning at once over one spinning alone."""
+    t0 = time.perf_counter()
+    _spin(n)
+    alone = time.perf_counter() - t0
+    ctx = mp.get_context("spawn")
+    barrier, queue = ctx.Barrier(2), ctx.Queue()
+    procs = [ctx.Process(target=_spin_worker, args=(n, barrier, queue)) for _ in range(2)]
+    for p in procs:
+        p.start()
+    spans = [queue.get() for _ in procs]
+    for p in procs:
+        p.join()
+    return 2 * alone / (max(e for _, e in spans) - min(s for s, _ in spans))
+
+
 def _fmt(xs) -> str:
     return ", ".join(f"{x:.0f}" for x in xs)
 
@@ -243,6 +276,7 @@ def main(argv=None) -> None:
         fe = max(e)
         print(f"(e) write_2proc_fps={fe:.0f} frames/s  ({fe * frame_bytes / 1e9:.2f} GB/s together, "
               f"{fe / fd:.2f}x of (d), best of {len(e)}: {_fmt(e)})")
+        print(f"(f) cpu_2proc_scaling={bench_cpu_scaling():.2f}x  (2 processes spinning at once vs one alone)")
     for name, us in phases.items():
         print(f"phase_{name}_us_per_frame={us:.3f} us  (one process, best of {args.repeats})")
     print(f"write_baseline_us_per_frame={1e6 / fd:.3f} us")

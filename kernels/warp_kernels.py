@@ -272,6 +272,8 @@ def step_frame(
 # the smallest q at which the term drops below 1/510. The thresholds are found on the host by bisection over the
 # float64 numbers with the same libm exp (math.exp; Warp's CPU exp is the same function), and tabulated on a grid of
 # cells of width 1/LUT_CELLS_PER_UNIT (a power of two, so q * scale is exact) holding at most one threshold each.
+# On CUDA the table still gives the libm result (so lone-ball pixels come out the same on every device); only pixels
+# left on the exp path use the device's exp, as before.
 
 LUT_CELLS_PER_UNIT = 512
 """Cells per unit of q; the steepest part of the profile drops one level per ~1/388 in q, so one threshold a cell."""
