@@ -40,11 +40,11 @@ def bench_kernels(cfg, scenes: int, steps: int, seed: int) -> float:
     return scenes * steps / elapsed
 
 
-def bench_env(name: str, scenes: int, steps: int, seed: int) -> tuple[float, torch.Size]:
+def bench_env(name: str, scenes: int, steps: int, seed: int, **rollout_kwargs) -> tuple[float, torch.Size]:
     env = BilliardsEnv(name, num_scenes=scenes, seed=seed, max_steps=steps, pixels=True, masks=False)
     policy = PassivePolicy(env)
     t0 = time.perf_counter()
-    rollout = env.rollout(steps, policy=policy, break_when_any_done=False)
+    rollout = env.rollout(steps, policy=policy, break_when_any_done=False, **rollout_kwargs)
     elapsed = time.perf_counter() - t0
     return scenes * steps / elapsed, rollout.batch_size
 
@@ -136,11 +136,13 @@ def main(argv=None) -> None:
     bench_kernels(cfg, args.scenes, 2, args.seed)
     bench_env(args.preset, args.scenes, 2, args.seed)
 
-    kernel_fps, env_fps, step_fps = [], [], []
+    kernel_fps, env_fps, generic_fps, step_fps = [], [], [], []
     for _ in range(args.repeats):  # interleaved, so drifts in machine load hit every path alike
         kernel_fps.append(bench_kernels(cfg, args.scenes, args.steps, args.seed))
         fps, shape = bench_env(args.preset, args.scenes, args.steps, args.seed)
         env_fps.append(fps)
+        # return_contiguous=True takes TorchRL's generic loop + stack (separate root and next copies of every frame).
+        generic_fps.append(bench_env(args.preset, args.scenes, args.steps, args.seed, return_contiguous=True)[0])
         step_fps.append(bench_env_steps(args.preset, args.scenes, args.steps, args.seed))
 
     def runs(xs):
@@ -148,15 +150,16 @@ def main(argv=None) -> None:
 
     k, e = max(kernel_fps), max(env_fps)
     print(f"kernels_direct_fps={k:.0f}  (BilliardSim step+render+the env's copies, {runs(kernel_fps)})")
-    print(f"env_rollout_fps={e:.0f}  (env.rollout({args.steps}) -> {list(shape)}, {runs(env_fps)})")
-    print(f"env_steps_without_final_stack_fps={max(step_fps):.0f}  (rollout's loop, no torch.stack of the steps, {runs(step_fps)})")
+    print(f"env_rollout_fps={e:.0f}  (env.rollout({args.steps}) -> {list(shape)}, shared-frame path, {runs(env_fps)})")
+    print(f"env_rollout_generic_fps={max(generic_fps):.0f}  (env.rollout({args.steps}, return_contiguous=True): TorchRL's loop + stack, {runs(generic_fps)})")
+    print(f"env_steps_without_final_stack_fps={max(step_fps):.0f}  (step_and_maybe_reset loop keeping every step, no stack, {runs(step_fps)})")
     if not args.no_collector:
         for compact in (False, True):
             c = bench_single_collector(args.preset, args.scenes, args.steps, args.seed, args.collector_batches, compact)
             print(f"collector_1_process_compact_obs={compact}_fps={c:.0f}")
         c = bench_collector(args.preset, args.scenes, args.steps, args.seed, args.collector_batches)
         print(f"multisync_collector_2_workers_fps={c:.0f}  ({args.scenes // 2} scenes per worker)")
-    # The env's own bookkeeping alone, then the figure asked for (env.rollout, including TorchRL's final stack).
+    # The env's step bookkeeping alone, then the figure asked for (env.rollout as a user calls it).
     print(f"ratio_env_steps_to_kernels={max(step_fps) / k:.3f}")
     print(f"ratio_env_to_kernels={e / k:.3f}")
 

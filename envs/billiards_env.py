@@ -17,6 +17,8 @@ from kernels import preset as preset_config
 ACTION_KEY = "impulse"
 IMAGE_KEYS = ("pixels", "pixels_float", "ball_mask")
 """Per-frame image observations, each optional."""
+FRAME_KEYS = ("pixels", "pixels_float", "ball_mask", "boxes", "position", "velocity")
+"""Every observation that changes from frame to frame (the others are per episode or bookkeeping)."""
 
 
 def _need(ok: bool, message: str) -> None:
@@ -68,6 +70,14 @@ class BilliardsEnv(EnvBase):
     `ball_mask` uint8 [B, H, W] (0 = no ball, k = ball k-1) and `env_mask` uint8 [B, H, W] (0 free, 1 border, 2 bar).
     Returned tensors are never written again by the env (the per-step images are copies of the simulator's
     reused frame buffer), so tensordicts from earlier steps stay valid.
+
+    Rollouts: `env.rollout(T)` with T <= max_steps (no reset inside; other arguments at their defaults apart from
+    policy, break_when_any_done/all_done and trust_policy) writes each frame once, straight into one
+    [B, T+1] buffer per frame key, and returns `rollout[key] = buffer[:, :T]`, `rollout["next", key] = buffer[:, 1:]`:
+    the same values as TorchRL's generic rollout, without its stack of two more copies of every frame. The two
+    entries are overlapping views (an in-place edit of one shows in the other; `.clone()` to separate them), and
+    `env_mask` is one tensor shared by both. Longer rollouts, `return_contiguous=True` and every other option take
+    TorchRL's generic path (separate, contiguous tensors).
 
     Reward: zeros [B, 1] unless `reward_fn(next_td) -> [B, 1]` is given; it sees the step's new observations
     and the `impulse` that led to them.
@@ -127,6 +137,10 @@ class BilliardsEnv(EnvBase):
         self._step_count = torch.zeros(B, 1, dtype=torch.int64, device=dev)  # [B, 1]
         self._env_mask = None  # [B, H, W] uint8 snapshot of the current episodes' masks
         self._initialised = False
+        # While a shared-frame rollout runs: its [B, T+1, ...] buffer per frame key, and the next frame's slot.
+        self._frame_sink: dict[str, torch.Tensor] | None = None
+        self._sink_frames = 0
+        self._sink_slot = 0
         self._action_shape = torch.Size([B, config.num_balls, 2])
         self._make_specs()
 
@@ -169,27 +183,43 @@ class BilliardsEnv(EnvBase):
 
     # ----------------------------------------------------------------------------------------------
     def _observation(self) -> dict[str, torch.Tensor]:
-        """The frame just rendered, as fresh tensors (the simulator reuses its buffer at the next render)."""
+        """The frame just rendered, as tensors nobody writes again (the simulator reuses its buffer at the next render)."""
         fb = self._frame
-        obs = {
-            "boxes": fb.boxes[:, 0].clone(),  # [B, N, 4]
-            "position": fb.position[:, 0].clone(),  # [B, N, 2]
-            "velocity": fb.velocity[:, 0].clone(),  # [B, N, 2]
-            "step_count": self._step_count,  # [B, 1]
-            "scene_index": self._scene_index,  # [B]
-            "episode": self._episode,  # [B]
+        frame = {
+            "boxes": fb.boxes[:, 0],  # [B, N, 4]
+            "position": fb.position[:, 0],  # [B, N, 2]
+            "velocity": fb.velocity[:, 0],  # [B, N, 2]
         }
         if fb.pixels is not None:
-            obs["pixels"] = fb.pixels[:, 0].clone()  # [B, H, W, 3]
+            frame["pixels"] = fb.pixels[:, 0]  # [B, H, W, 3]
         if fb.pixels_float is not None:
-            obs["pixels_float"] = fb.pixels_float[:, 0].clone()  # [B, 3, H, W]
+            frame["pixels_float"] = fb.pixels_float[:, 0]  # [B, 3, H, W]
         if fb.ball_mask is not None:
-            obs["ball_mask"] = fb.ball_mask[:, 0].clone()  # [B, H, W]
+            frame["ball_mask"] = fb.ball_mask[:, 0]  # [B, H, W]
+        if self._frame_sink is None:
+            obs = {k: v.clone() for k, v in frame.items()}
+        else:
+            obs = {k: self._to_sink(k, v) for k, v in frame.items()}
+            self._sink_slot += 1
+        obs.update(step_count=self._step_count, scene_index=self._scene_index, episode=self._episode)  # [B, 1], [B], [B]
+        if fb.ball_mask is not None:
             obs["env_mask"] = self._env_mask  # [B, H, W]
         return obs
 
+    def _to_sink(self, key: str, frame: torch.Tensor) -> torch.Tensor:
+        """Copy a frame into its slot of the rollout's buffer [B, T+1, ...]; the slot is written only this once."""
+        buf = self._frame_sink.get(key)
+        if buf is None:
+            B = self.num_scenes
+            buf = self._frame_sink[key] = torch.empty((B, self._sink_frames, *frame.shape[1:]), dtype=frame.dtype, device=frame.device)
+        slot = buf[:, self._sink_slot]
+        slot.copy_(frame)
+        return slot
+
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         B, dev = self.num_scenes, self.device
+        if self._frame_sink is not None and self._sink_slot != 0:
+            raise RuntimeError("BilliardsEnv: reset during a shared-frame rollout (its frames would be misplaced)")
         reset = None if tensordict is None else tensordict.get("_reset", None)
         if reset is None or not self._initialised:
             mask = None
@@ -263,6 +293,72 @@ class BilliardsEnv(EnvBase):
             f"reward_fn returned shape {tuple(getattr(reward, 'shape', ()))}: must return one reward per scene, [{B}, 1]",
         )
         return reward.reshape(B, 1).to(device=self.device, dtype=torch.float32)
+
+    # ----------------------------------------------------------------------------------------------
+    _SHARED_ROLLOUT_DEFAULTS = {
+        "auto_reset": True,
+        "auto_cast_to_device": False,
+        "return_contiguous": False,
+        "tensordict": None,
+        "set_truncated": False,
+        "out": None,
+        "storing_device": None,
+        "set_state": False,
+        "actions": None,
+    }
+    """rollout() options the shared-frame path supports only at these values (others: break_when_*, trust_policy)."""
+
+    def rollout(self, max_steps: int, policy=None, callback=None, **kwargs) -> TensorDictBase:
+        """TorchRL's rollout; up to max_steps steps from a fresh reset, frames are written once (see the class doc)."""
+        free = {"break_when_any_done", "break_when_all_done", "trust_policy"}
+        shared = (
+            callback is None
+            and _is_int(max_steps)
+            and 1 <= max_steps <= self.max_steps
+            and all(k in free or (k in self._SHARED_ROLLOUT_DEFAULTS and v is self._SHARED_ROLLOUT_DEFAULTS[k])
+                    for k, v in kwargs.items())
+            and not (kwargs.get("break_when_any_done") and kwargs.get("break_when_all_done"))
+        )
+        if not shared:
+            return super().rollout(max_steps, policy, callback, **kwargs)
+        return self._rollout_shared_frames(max_steps, policy, bool(kwargs.get("trust_policy", False)))
+
+    def _rollout_shared_frames(self, steps: int, policy, trust_policy: bool) -> TensorDictBase:
+        """No reset can happen before the last step (it truncates at the earliest), so frame t+1 of step t is the root
+        frame of step t+1 and both can live in one buffer; TorchRL's loop and stack handle every other entry."""
+        from torchrl.envs.utils import _make_compatible_policy
+
+        if policy is None:
+            policy = self.rand_action
+        else:
+            policy = _make_compatible_policy(policy, self.observation_spec, env=self, fast_wrap=True, trust_policy=trust_policy)
+        sink: dict[str, torch.Tensor] = {}
+        shared_keys = [*FRAME_KEYS, "env_mask"]
+        skip = [*shared_keys, *(("next", k) for k in shared_keys)]
+        kept = []
+        self._frame_sink, self._sink_frames, self._sink_slot = sink, steps + 1, 0
+        try:
+            td = self.reset()
+            env_mask = td.get("env_mask", None)  # [B, H, W], the same for every step (no reset inside)
+            for i in range(steps):
+                td.update(policy(td))
+                if i == steps - 1:
+                    step_td = self.step(td)
+                else:
+                    step_td, td = self.step_and_maybe_reset(td)
+                kept.append(step_td.exclude(*skip))
+        finally:
+            self._frame_sink = None
+        out = torch.stack(kept, 1)  # [B, steps]: actions, done flags, rewards, counters
+        for key, buf in sink.items():  # buf [B, steps + 1, ...]
+            out.set(key, buf[:, :steps])
+            out.set(("next", key), buf[:, 1:])
+        if env_mask is not None:
+            mask = env_mask[:, None].expand(self.num_scenes, steps, *env_mask.shape[1:]).clone()  # [B, steps, H, W]
+            out.set("env_mask", mask)
+            out.set(("next", "env_mask"), mask)
+        out.refine_names(..., "time")
+        return out
 
     def set_next_episode(self, episode: int) -> None:
         """Make the next reset a full one that starts every slot at `episode` (e.g. to resume a stream of episodes)."""

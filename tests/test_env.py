@@ -100,6 +100,28 @@ def test_rollout_shapes_and_auto_reset_over_several_episodes():
     assert torch.equal(r["pixels_float"], r["pixels"].permute(0, 1, 4, 2, 3).float() / 255)
 
 
+@pytest.mark.parametrize("options", [dict(), dict(pixels_float=True), dict(masks=False)], ids=["default", "float", "no-masks"])
+@pytest.mark.parametrize("steps", [3, 6])
+@pytest.mark.parametrize("random_policy", [False, True])
+def test_shared_frame_rollout_equals_torchrl_generic_rollout(options, steps, random_policy):
+    fast_env = BilliardsEnv("simb-border", num_scenes=3, max_steps=6, seed=4, **options)
+    slow_env = BilliardsEnv("simb-border", num_scenes=3, max_steps=6, seed=4, **options)
+    policy = None if random_policy else PassivePolicy(fast_env)
+    torch.manual_seed(0)
+    fast = fast_env.rollout(steps, policy)  # TorchRL's default break_when_any_done=True: same run, no done before the end
+    torch.manual_seed(0)
+    slow = slow_env.rollout(steps, policy, return_contiguous=True)  # TorchRL's generic loop and stack
+    assert fast.batch_size == slow.batch_size == (3, steps) and fast.names == slow.names == [None, "time"]
+    assert set(fast.keys(True, True)) == set(slow.keys(True, True))
+    for key in slow.keys(True, True):
+        assert_same_bytes(fast[key], slow[key], str(key))
+    # Root frame t+1 and next frame t are one piece of memory in the shared-frame rollout, separate in the generic one.
+    assert fast["pixels"][:, 1:].data_ptr() == fast["next", "pixels"][:, :-1].data_ptr()
+    assert slow["pixels"][:, 1:].data_ptr() != slow["next", "pixels"][:, :-1].data_ptr()
+    # Both envs end in the same state: the next rollout (new episodes) agrees too.
+    assert (fast_env.rollout(2, PassivePolicy(fast_env)) == slow_env.rollout(2, PassivePolicy(slow_env), return_contiguous=True)).all()
+
+
 def test_returned_observations_are_never_overwritten():
     env = BilliardsEnv("simb", num_scenes=3, max_steps=50, pixels_float=True)
     policy = PassivePolicy(env)
