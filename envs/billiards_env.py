@@ -68,8 +68,8 @@ class BilliardsEnv(EnvBase):
     start of the frame), `step_count` [B, 1], `scene_index`, `episode` [B] (int64, which scene this is), and, by
     option, `pixels` uint8 [B, H, W, 3], `pixels_float` float32 [B, 3, H, W] in [0, 1] (quantised like `pixels`),
     `ball_mask` uint8 [B, H, W] (0 = no ball, k = ball k-1) and `env_mask` uint8 [B, H, W] (0 free, 1 border, 2 bar).
-    Returned tensors are never written again by the env (the per-step images are copies of the simulator's
-    reused frame buffer), so tensordicts from earlier steps stay valid.
+    Returned tensors are never written again by the env (frames are copied out of the simulator's reused frame
+    buffer, or into a rollout's buffer slot written once), so tensordicts from earlier steps stay valid.
 
     Rollouts: `env.rollout(T)` with T <= max_steps (no reset inside; other arguments at their defaults apart from
     policy, break_when_any_done/all_done and trust_policy) writes each frame once, straight into one
