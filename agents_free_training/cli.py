@@ -106,11 +106,64 @@ def cmd_study(a: argparse.Namespace) -> int:
 def cmd_demo(a: argparse.Namespace) -> int:
     from .demo import format_side_by_side, run_demo
 
-    summary = run_demo(a.out, steps=a.steps, progress=not a.quiet)
+    extra = {k: v for k, v in dict(train_videos=a.train_videos, test_videos=a.test_videos).items() if v is not None}
+    summary = run_demo(a.out, steps=a.steps, progress=not a.quiet, extra=extra)
     print(format_side_by_side(summary))
     print(f"picture of predicted against true trajectories: {summary['picture']}  "
           f"(whole demo {summary['wall_time_s']:.0f} s)")
     return 0
+
+
+def cmd_probe(a: argparse.Namespace) -> int:
+    import json as _json
+    import time
+
+    from .configs import resolve_config
+    from .model_config import HOURGLASS_INPUTS, PADDING_MODES
+    from .probe import format_probe_table, probe_grid, probe_position
+
+    t0 = time.perf_counter()
+    kw = dict(num_boxes=a.num_boxes, seed=a.seed, source=a.source)
+    if a.run:
+        from .train import load_trained_model
+
+        model, cfg, step = load_trained_model(a.run)
+        rows = [probe_position(cfg.model, model=model, frames_fn=_scene_frames(cfg.preset, a.frames), **kw)]
+    else:
+        cfg = resolve_config({"preset": a.preset, "seed": a.seed, "model": {"padding_size": a.padding_size,
+                                                                             "norm": a.norm}})
+        inputs = a.inputs or list(HOURGLASS_INPUTS)
+        modes = a.padding_modes or list(PADDING_MODES)
+        biases = [True, False] if a.bias == "both" else [a.bias == "on"]
+        rows = probe_grid(cfg.model, inputs, modes, biases, frames_fn=_scene_frames(a.preset, a.frames), **kw)
+    print(format_probe_table(rows))
+    print(f"({len(rows)} configuration(s), {a.num_boxes} boxes each, held-out R2 of a ridge fit box features -> "
+          f"centres; {time.perf_counter() - t0:.1f} s)")
+    if a.out:
+        Path(a.out).write_text(_json.dumps(rows, indent=1))
+        print(f"wrote {a.out}")
+    return 0
+
+
+def _scene_frames(preset_name: str, kind: str):
+    """Frames for `visual` input: rendered scenes of the preset (test split), or uniform noise."""
+    if kind == "noise":
+        return None
+    import torch
+
+    from kernels.config import PRESETS
+    from kernels.generate import render_videos
+
+    cfg = PRESETS[preset_name]
+    counter = {"next": 0}
+
+    def frames(count: int, generator: torch.Generator) -> torch.Tensor:
+        k = counter["next"]
+        counter["next"] += count
+        pixels = render_videos(cfg, 9_999, "test", k, k + count, 1)["pixels"][:, 0]  # [count, H, W, 3]
+        return pixels.permute(0, 3, 1, 2).float().div_(255.0)
+
+    return frames
 
 
 def cmd_generate(a: argparse.Namespace) -> int:
@@ -171,9 +224,26 @@ def register_training_commands(sub) -> None:
     add_config_arguments(st)
     st.set_defaults(func=cmd_study)
 
+    pr = sub.add_parser("probe", help="can position be read from a backbone's pooled features? (ridge R2, seconds)")
+    pr.add_argument("--run", help="probe this training run's model (default: fresh models over a grid of knobs)")
+    pr.add_argument("--preset", default="simb", help="scene family: image size and the frames for visual input")
+    pr.add_argument("--inputs", nargs="+", help="hourglass inputs of the grid (default all)")
+    pr.add_argument("--padding-modes", nargs="+", help="padding modes of the grid (default all)")
+    pr.add_argument("--bias", choices=["on", "off", "both"], default="both")
+    pr.add_argument("--padding-size", type=int, default=1)
+    pr.add_argument("--norm", default="batch", choices=["batch", "group"])
+    pr.add_argument("--source", default="features", choices=["features", "hourglass_output", "hourglass_input"])
+    pr.add_argument("--frames", default="scenes", choices=["scenes", "noise"], help="images for visual input")
+    pr.add_argument("--num-boxes", type=int, default=2048)
+    pr.add_argument("--seed", type=int, default=0)
+    pr.add_argument("--out", help="also write the rows as JSON")
+    pr.set_defaults(func=cmd_probe)
+
     d = sub.add_parser("demo", help="the quick demo: generate, train two contrasting cells, evaluate, draw")
     d.add_argument("--out", default="demo")
     d.add_argument("--steps", type=int, help="training steps per cell (default 300)")
+    d.add_argument("--train-videos", type=int, help="training videos (default 200)")
+    d.add_argument("--test-videos", type=int, help="test videos (default 20)")
     d.add_argument("--quiet", action="store_true")
     d.set_defaults(func=cmd_demo)
 

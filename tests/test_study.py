@@ -1,0 +1,76 @@
+"""The study runner, its report and pictures, live-env training, and the demo: end to end on tiny budgets."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from agents_free_training.configs import resolve_config
+from agents_free_training.study import EXPERIMENTS, experiment_cells, run_study, write_report
+from agents_free_training.train import Trainer
+
+
+def simb(*args, timeout=600):
+    return subprocess.run([sys.executable, "-m", "agents_free_training.cli", *map(str, args)],
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def test_every_experiment_has_the_protocols_cells():
+    counts = {e: len(experiment_cells(e)) for e in EXPERIMENTS}
+    assert counts == {"E1": 20, "E2": 20, "E3": 16, "E4": 6, "E5": 8}
+    e2 = experiment_cells("E2")
+    assert all(c.overrides["model"]["hourglass_bias"] is False for c in e2)
+    e3 = {(c.overrides["model"]["padding_mode"], c.overrides["model"]["padding_size"]) for c in experiment_cells("E3")}
+    assert len(e3) == 16 and all(c.overrides["model"]["hourglass_input"] == "fixed_random" for c in experiment_cells("E3"))
+    assert {c.overrides["preset"] for c in experiment_cells("E5")} == {"simb-border", "simb-split"}
+    with pytest.raises(ValueError, match="experiment='E9' is not one of E1"):
+        experiment_cells("E9")
+
+
+def test_study_runs_resumes_and_reports(tmp_path):
+    base = {"protocol": "tiny", "data_root": str(tmp_path / "data"), "steps": 3, "threads": 1}
+    cells = ["simb-fixed_random-zeros-p1-bias", "simb-fixed_random-zeros-p2-bias"]
+    report = run_study("E3", tmp_path / "E3", [0, 1], base, progress=False, cells=cells)
+    text = report.read_text()
+    assert "## P1" in text and "p=1" in text and "p=2" in text and "±" in text
+    assert (tmp_path / "E3" / "E3_P1.png").stat().st_size > 1000
+    rows = json.loads((tmp_path / "E3" / "summary.json").read_text())
+    assert [len(r["seeds"]) for r in rows] == [2, 2]
+    # A second call finds every run done and trains nothing.
+    mtimes = {p: p.stat().st_mtime_ns for p in (tmp_path / "E3" / "runs").glob("*/checkpoint.pt")}
+    run_study("E3", tmp_path / "E3", [0, 1], base, progress=False, cells=cells)
+    assert {p: p.stat().st_mtime_ns for p in mtimes} == mtimes
+    assert write_report("E3", tmp_path / "E3").exists()
+    with pytest.raises(ValueError, match="not in E3"):
+        run_study("E3", tmp_path / "E3", [0], base, progress=False, cells=["nope"])
+
+
+def test_training_from_a_live_env(tmp_path):
+    cfg = resolve_config({"protocol": "tiny", "source": "env", "data_root": str(tmp_path / "data"), "steps": 4,
+                          "threads": 1, "preset": "simb-split"})
+    res = Trainer(cfg, tmp_path / "run", progress=False).run()
+    assert res.steps == 4 and res.final_loss == res.final_loss  # finite
+
+
+def test_study_and_maps_commands(tmp_path):
+    r = simb("study", "--experiment", "E4", "--protocol", "tiny", "--steps", "2", "--seeds", "0", "--cells",
+             "simb-border-visual-zeros-p1-bias", "--data-root", tmp_path / "data", "--out", tmp_path / "E4", "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert "| simb-border |" in r.stdout
+    r = simb("study", "--experiment", "maps", "--out", tmp_path / "maps")
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "maps" / "feature_maps.png").stat().st_size > 10_000
+    r = simb("study", "--experiment", "E7")
+    assert r.returncode == 2 and "--experiment 'E7'" in r.stderr
+
+
+def test_demo_end_to_end(tmp_path):
+    r = simb("demo", "--out", tmp_path / "demo", "--steps", "2", "--train-videos", "8", "--test-videos", "2", "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert "visual-zeros" in r.stdout and "ones-replicate" in r.stdout and "constant" in r.stdout
+    assert (tmp_path / "demo" / "trajectories.png").stat().st_size > 10_000
+    summary = json.loads((tmp_path / "demo" / "summary.json").read_text())
+    assert set(summary["cells"]) == {"visual-zeros", "ones-replicate"}
