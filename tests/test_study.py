@@ -74,3 +74,14 @@ def test_demo_end_to_end(tmp_path):
     assert (tmp_path / "demo" / "trajectories.png").stat().st_size > 10_000
     summary = json.loads((tmp_path / "demo" / "summary.json").read_text())
     assert set(summary["cells"]) == {"visual-zeros", "ones-replicate"}
+
+
+def test_probe_command(tmp_path):
+    r = simb("probe", "--inputs", "ones", "visual", "--padding-modes", "replicate", "--bias", "on", "--num-boxes", "256",
+             "--source", "hourglass_output", "--out", tmp_path / "probe.json")
+    assert r.returncode == 0, r.stderr
+    rows = {row["hourglass_input"]: row for row in json.loads((tmp_path / "probe.json").read_text())}
+    # A constant input through replicate padding leaves the hourglass output constant: nothing to read.
+    assert abs(rows["ones"]["r2"]) < 0.05 and rows["ones"]["spatial_std"] < 1e-3
+    assert rows["visual"]["r2"] > 0.5
+    assert "R2(cx)" in r.stdout
