@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import functools
 import os
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -120,7 +121,7 @@ def main(argv=None) -> None:
     p.add_argument("--preset", default="simb", help="scene preset (simb-split at 1024 x 100 needs ~17 GB for a rollout)")
     p.add_argument("--scenes", type=int, default=1024)
     p.add_argument("--steps", type=int, default=100)
-    p.add_argument("--repeats", type=int, default=3, help="best of this many timed runs of each path")
+    p.add_argument("--repeats", type=int, default=5, help="timed runs of each path; figures are medians (the machine is shared)")
     p.add_argument("--collector-batches", type=int, default=3)
     p.add_argument("--no-collector", action="store_true")
     p.add_argument("--quick", action="store_true", help="small sizes (64 scenes x 20 steps) for a smoke run")
@@ -146,13 +147,14 @@ def main(argv=None) -> None:
         step_fps.append(bench_env_steps(args.preset, args.scenes, args.steps, args.seed))
 
     def runs(xs):
-        return f"best of {len(xs)}: {', '.join(f'{x:.0f}' for x in xs)}"
+        return f"median of {len(xs)}: {', '.join(f'{x:.0f}' for x in xs)}"
 
-    k, e = max(kernel_fps), max(env_fps)
+    # Medians: on a shared machine a single quiet (or busy) moment must not decide the ratio.
+    k, e = statistics.median(kernel_fps), statistics.median(env_fps)
     print(f"kernels_direct_fps={k:.0f}  (BilliardSim step+render+the env's copies, {runs(kernel_fps)})")
     print(f"env_rollout_fps={e:.0f}  (env.rollout({args.steps}) -> {list(shape)}, shared-frame path, {runs(env_fps)})")
-    print(f"env_rollout_generic_fps={max(generic_fps):.0f}  (env.rollout({args.steps}, return_contiguous=True): TorchRL's loop + stack, {runs(generic_fps)})")
-    print(f"env_steps_without_final_stack_fps={max(step_fps):.0f}  (step_and_maybe_reset loop keeping every step, no stack, {runs(step_fps)})")
+    print(f"env_rollout_generic_fps={statistics.median(generic_fps):.0f}  (env.rollout({args.steps}, return_contiguous=True): TorchRL's loop + stack, {runs(generic_fps)})")
+    print(f"env_steps_without_final_stack_fps={statistics.median(step_fps):.0f}  (step_and_maybe_reset loop keeping every step, no stack, {runs(step_fps)})")
     if not args.no_collector:
         for compact in (False, True):
             c = bench_single_collector(args.preset, args.scenes, args.steps, args.seed, args.collector_batches, compact)
@@ -160,7 +162,7 @@ def main(argv=None) -> None:
         c = bench_collector(args.preset, args.scenes, args.steps, args.seed, args.collector_batches)
         print(f"multisync_collector_2_workers_fps={c:.0f}  ({args.scenes // 2} scenes per worker)")
     # The env's step bookkeeping alone, then the figure asked for (env.rollout as a user calls it).
-    print(f"ratio_env_steps_to_kernels={max(step_fps) / k:.3f}")
+    print(f"ratio_env_steps_to_kernels={statistics.median(step_fps) / k:.3f}")
     print(f"ratio_env_to_kernels={e / k:.3f}")
 
 
