@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from functools import lru_cache
 from typing import Callable
 
 import torch
@@ -267,10 +268,33 @@ def winograd_matrices(size: int) -> tuple[Tensor, Tensor, Tensor]:
     return input_transform, evaluation(3), evaluation(size).t()
 
 
-def winograd_2d(size: int) -> tuple[Tensor, Tensor, Tensor]:
-    """2-D (row-major flattened) Winograd matrices for a zero-padded 3x3 conv on a size x size map:
-    input [A*A, P], kernel [A*A, 9], output [P, A*A], P = size*size (nested 1-D transforms)."""
-    input_1d, kernel_1d, output_1d = winograd_matrices(size)
+def same_conv3_rank4() -> tuple[Tensor, Tensor, Tensor]:
+    """A 4-multiplication algorithm for the zero-padded 3-tap correlation of length 3 (float64).
+
+    y0 = w1 x0 + w2 x1, y1 = w0 x0 + w1 x1 + w2 x2, y2 = w0 x1 + w1 x2 needs only 4 products,
+    not Winograd F(3,3)'s 5, because the padded samples are zero. Product k is
+    (w0 + t_k w1 + r_k w2) (r_k x0 + t_k x1 + x2) with (t, r) = (1, -3/2), (-1, -3/2), (2, 3/2),
+    (-2, 3/2): the even pair sums give y1, the odd differences give y0 and y2 (derived by matching
+    the coefficients of w_a x_b; the tests check it exactly). Same (input, kernel, output) layout
+    as `winograd_matrices`; in float32 it is as accurate as the direct conv (~3e-7 relative).
+    """
+    t_r = [(1.0, -1.5), (-1.0, -1.5), (2.0, 1.5), (-2.0, 1.5)]
+    kernel = torch.tensor([[1.0, t, r] for t, r in t_r], dtype=torch.float64)  # [4, 3]
+    input_transform = torch.tensor([[r, t, 1.0] for t, r in t_r], dtype=torch.float64)  # [4, 3]
+    output = torch.tensor(
+        [[-1 / 6, 1 / 6, 1 / 12, -1 / 12], [-1 / 6, -1 / 6, 1 / 6, 1 / 6], [1 / 4, -1 / 4, 1 / 8, -1 / 8]],
+        dtype=torch.float64,
+    )  # [3, 4]
+    return input_transform, kernel, output
+
+
+@lru_cache(maxsize=None)
+def conv3x3_transforms(size: int) -> tuple[Tensor, Tensor, Tensor]:
+    """2-D (row-major flattened) fast-conv matrices for a zero-padded 3x3 conv on a size x size map:
+    input [F, P], kernel [F, 9], output [P, F], P = size*size, built by nesting a 1-D algorithm:
+    the 4-product one for size 3 (F = 16), Winograd F(size, 3) otherwise (F = (size+2)^2).
+    Cached (built once per size): treat the returned tensors as read-only."""
+    input_1d, kernel_1d, output_1d = same_conv3_rank4() if size == 3 else winograd_matrices(size)
     return (
         torch.kron(input_1d, input_1d),
         torch.kron(kernel_1d, kernel_1d),
@@ -283,13 +307,14 @@ class FusedInteraction:
 
     Built once per forward from the modules' conv weights (autograd reaches them through it).
     Same function as `InteractionBlock.forward`, computed differently, for speed on CPU:
-    - every 3x3 conv on the 3x3 states runs in the Winograd domain: A*A = 25 per-frequency
-      channel GEMMs instead of 81 (or 49 non-padding) tap products, batched over the K = t_ref
-      blocks (separate weights) and the 25 frequencies in one bmm;
+    - every 3x3 conv on the 3x3 states runs as a fast (Winograd-style) convolution: F = 16
+      per-"frequency" channel GEMMs (`same_conv3_rank4` nested in 2-D) instead of 81 (or 49
+      non-padding) tap products, batched over the K = t_ref blocks (separate weights) and the
+      frequencies in one bmm;
     - conv(concat(s_i, s_j)) = W_i s_i + W_j s_j, so f_R costs one product per object, not per
       pair; pair (i, j)'s pre-activation is R_i[i] + R_j[j] + b, and f_O, R_i, R_j share one GEMM;
     - the window is kept in the frequency domain, so each new state is transformed once.
-    Layouts: spatial [P, K, n, C] and frequency [F, K, n, C] with P = S*S positions, F = (S+2)^2
+    Layouts: spatial [P, K, n, C] and frequency [F, K, n, C] with P = S*S positions, F
     frequencies, n = B*N objects; position-first so each transform is one plain 2-D GEMM.
     Agrees with the direct convs to float32 rounding (~1e-6 relative).
     """
@@ -298,7 +323,7 @@ class FusedInteraction:
         weight = predictor.weight
         channels = predictor.out_channels
         num_blocks = len(blocks)
-        input_2d, kernel_2d, output_2d = winograd_2d(state_size)
+        input_2d, kernel_2d, output_2d = conv3x3_transforms(state_size)
         self.channels = channels
         self.positions = state_size * state_size
         self.frequencies = input_2d.shape[0]

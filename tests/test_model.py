@@ -15,7 +15,8 @@ from agents_free_training.model import (
     HourglassModule,
     InteractionBlock,
     count_parameters,
-    winograd_2d,
+    conv3x3_transforms,
+    same_conv3_rank4,
     winograd_matrices,
 )
 from agents_free_training.model_config import HOURGLASS_INPUTS, PADDING_MODES, ModelConfig
@@ -391,28 +392,47 @@ def test_fused_rollout_gradients_match_the_direct_convs() -> None:
         assert (fused - direct).abs().max().item() <= 1e-4 * scale
 
 
-@pytest.mark.parametrize("size", [1, 2, 3, 4, 5])
-def test_winograd_matrices_compute_the_padded_correlation(size: int) -> None:
-    input_t, kernel_t, output_t = winograd_matrices(size)
+def padded_correlation(taps: torch.Tensor, signal: torch.Tensor) -> torch.Tensor:
+    padded = F.pad(signal, (1, 1))
+    return torch.stack([(taps * padded[j : j + 3]).sum() for j in range(len(signal))])
+
+
+@pytest.mark.parametrize("algorithm", ["winograd-1", "winograd-2", "winograd-3", "winograd-4", "winograd-5", "rank4"])
+def test_fast_1d_algorithms_compute_the_padded_correlation(algorithm: str) -> None:
+    if algorithm == "rank4":
+        size, (input_t, kernel_t, output_t) = 3, same_conv3_rank4()
+        assert input_t.shape == (4, 3)  # four products, one fewer than Winograd F(3, 3)
+    else:
+        size = int(algorithm.split("-")[1])
+        input_t, kernel_t, output_t = winograd_matrices(size)
+        assert input_t.shape == (size + 2, size)
     generator = torch.Generator().manual_seed(size)
     for _ in range(5):
         taps = torch.randn(3, dtype=torch.float64, generator=generator)
         signal = torch.randn(size, dtype=torch.float64, generator=generator)
-        padded = F.pad(signal, (1, 1))
-        direct = torch.stack([(taps * padded[j : j + 3]).sum() for j in range(size)])
         fast = output_t @ ((kernel_t @ taps) * (input_t @ signal))
-        assert torch.allclose(fast, direct, atol=1e-10)
+        assert torch.allclose(fast, padded_correlation(taps, signal), atol=1e-12)
 
 
-def test_winograd_2d_matches_conv2d() -> None:
-    input_2d, kernel_2d, output_2d = winograd_2d(3)
+@pytest.mark.parametrize("size", [2, 3, 4])
+def test_fast_2d_transforms_match_conv2d(size: int) -> None:
+    input_2d, kernel_2d, output_2d = conv3x3_transforms(size)
+    frequencies = 16 if size == 3 else (size + 2) ** 2
+    assert input_2d.shape == (frequencies, size * size) and output_2d.shape == (size * size, frequencies)
     generator = torch.Generator().manual_seed(0)
-    x = torch.randn(5, 8, 3, 3, dtype=torch.float64, generator=generator)
+    x = torch.randn(5, 8, size, size, dtype=torch.float64, generator=generator)
     w = torch.randn(6, 8, 3, 3, dtype=torch.float64, generator=generator)
-    transformed = torch.einsum("fp,ncp->fnc", input_2d, x.flatten(2))  # [25, n, I]
-    kernel = torch.einsum("ft,oit->fio", kernel_2d, w.flatten(2))  # [25, I, O]
-    out = torch.einsum("pf,fno->nop", output_2d, torch.bmm(transformed, kernel)).view(5, 6, 3, 3)
+    transformed = torch.einsum("fp,ncp->fnc", input_2d, x.flatten(2))  # [F, n, I]
+    kernel = torch.einsum("ft,oit->fio", kernel_2d, w.flatten(2))  # [F, I, O]
+    out = torch.einsum("pf,fno->nop", output_2d, torch.bmm(transformed, kernel)).view(5, 6, size, size)
     assert torch.allclose(out, F.conv2d(x, w, padding=1), atol=1e-10)
+
+
+def test_fused_rollout_handles_other_state_sizes() -> None:
+    model = build(seed=12, roi_size=2)
+    states = torch.randn(1, 4, 3, 64, 2, 2, generator=torch.Generator().manual_seed(13)).relu()
+    with torch.no_grad():
+        assert (model.rollout(states, 3) - slow_rollout(model, states, 3)).abs().max().item() < 1e-5
 
 
 # ---------------------------------------------------------------- equivariance
