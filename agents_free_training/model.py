@@ -178,10 +178,8 @@ class HourglassBackbone(nn.Module):
             return self.stem(frames)
         shape = (frames.shape[0], self.hourglass_channels, *self.map_size)
         if kind in ("zeros", "ones"):
-            value = 0.0 if kind == "zeros" else 1.0
-            return torch.full(shape, value, device=frames.device, dtype=frames.dtype).contiguous(
-                memory_format=torch.channels_last
-            )
+            constant = torch.empty(shape, device=frames.device, dtype=frames.dtype, memory_format=torch.channels_last)
+            return constant.fill_(0.0 if kind == "zeros" else 1.0)
         if kind == "fixed_random":
             return self.fixed_input.to(frames.dtype).expand(shape).contiguous(memory_format=torch.channels_last)
         if kind == "random":
@@ -316,7 +314,7 @@ class FusedInteraction:
     - the window is kept in the frequency domain, so each new state is transformed once.
     Layouts: spatial [P, K, n, C] and frequency [F, K, n, C] with P = S*S positions, F
     frequencies, n = B*N objects; position-first so each transform is one plain 2-D GEMM.
-    Agrees with the direct convs to float32 rounding (~1e-6 relative).
+    Agrees with the direct convs to float32 rounding (~3e-7 relative on 3x3 states).
     """
 
     def __init__(self, blocks: nn.ModuleList, predictor: nn.Conv2d, state_size: int) -> None:

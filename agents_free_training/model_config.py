@@ -8,6 +8,7 @@ NORMS = ("batch", "group")
 HOURGLASS_INPUTS = ("visual", "zeros", "ones", "fixed_random", "random")
 PADDING_MODES = ("zeros", "reflect", "replicate", "circular")
 GROUP_NORM_GROUPS = 8
+MAX_ROI_SIZE = 5
 
 
 @dataclass
@@ -64,7 +65,7 @@ class ModelConfig:
     """Channels of an object state (and of every interaction-network conv)."""
 
     roi_size: int = 3
-    """RoIAlign output side: an object state is state_channels x roi_size x roi_size."""
+    """RoIAlign output side: an object state is state_channels x roi_size x roi_size (1..5)."""
 
     roi_sampling_ratio: int = 1
     """RoIAlign sampling points per bin side (torchvision semantics, aligned=False)."""
@@ -112,6 +113,11 @@ class ModelConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"{name}={value!r} must be an integer >= 1")
+        if self.roi_size > MAX_ROI_SIZE:
+            raise ValueError(
+                f"roi_size={self.roi_size} must be <= {MAX_ROI_SIZE}: the rollout's fast 3x3 convolution "
+                f"loses float32 accuracy on larger states"
+            )
         if not isinstance(self.hourglass_bias, bool):
             raise ValueError(f"hourglass_bias={self.hourglass_bias!r} must be True or False")
         if not isinstance(self.seed, int) or isinstance(self.seed, bool):
