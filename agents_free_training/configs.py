@@ -89,7 +89,7 @@ PROTOCOLS: dict[str, dict[str, Any]] = {
     "paper": dict(batch_size=200, steps=100_000, train_videos=1000, test_videos=1000, t_pred=20,
                   warmup_steps=200, eval_window_stride=1, checkpoint_every=1000, log_every=50),
     # Sized for a 2-core CPU: about 15 minutes a run (measured in benchmarks/bench_train.py and the study notes).
-    "cpu": dict(batch_size=32, steps=1200, train_videos=1000, test_videos=100, t_pred=10,
+    "cpu": dict(batch_size=32, steps=1400, train_videos=1000, test_videos=100, t_pred=20,
                 warmup_steps=100, eval_window_stride=4, checkpoint_every=100, log_every=10),
     # Seconds: for tests and the quick demo's smoke runs.
     "tiny": dict(batch_size=8, steps=20, train_videos=8, test_videos=4, t_pred=4, frames=40,
