@@ -166,6 +166,18 @@ def _scene_frames(preset_name: str, kind: str):
     return frames
 
 
+BENCHMARKS = ("generate", "env", "train")
+
+
+def cmd_bench(a: argparse.Namespace) -> int:
+    import subprocess
+
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / f"bench_{a.which}.py"
+    if not script.exists():
+        raise CliError(f"{script}: not found (benchmarks run from a source checkout)")
+    return subprocess.call([sys.executable, str(script), *(["--quick"] if a.quick else [])])
+
+
 def cmd_generate(a: argparse.Namespace) -> int:
     from kernels.generate import generate_dataset
 
@@ -238,6 +250,11 @@ def register_training_commands(sub) -> None:
     pr.add_argument("--seed", type=int, default=0)
     pr.add_argument("--out", help="also write the rows as JSON")
     pr.set_defaults(func=cmd_probe)
+
+    b = sub.add_parser("bench", help="run a benchmark script (prints its figures and, last, its ratio)")
+    b.add_argument("which", choices=BENCHMARKS)
+    b.add_argument("--quick", action="store_true", help="a small, fast size (smoke test, not a measurement)")
+    b.set_defaults(func=cmd_bench)
 
     d = sub.add_parser("demo", help="the quick demo: generate, train two contrasting cells, evaluate, draw")
     d.add_argument("--out", default="demo")
