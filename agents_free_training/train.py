@@ -182,6 +182,9 @@ class Trainer:
         torch.set_num_threads(cfg.threads)
         ckpt = self._prepare_dir()
         model = build_model(cfg)
+        if self.progress:
+            print(f"RPCIN: {count_parameters(model):,} parameters; {cfg.protocol} protocol, {cfg.steps} steps of "
+                  f"batch {cfg.batch_size}, T_pred {cfg.t_pred}, source {cfg.source}")
         opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
         start, wall_before, samples_before, wait_before = 0, 0.0, 0, 0.0
         if ckpt is not None:
