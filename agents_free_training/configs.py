@@ -72,6 +72,8 @@ class TrainConfig:
     A cell whose hourglass map is exactly constant (ones/zeros input with reflect/replicate/circular padding) gives
     BatchNorm zero variance: its backward multiplies gradients by 1/sqrt(eps) ~ 316 per layer and overflows float32
     inside the hourglass. Zeroing those entries lets the rest of the network train (and the cell fail honestly)."""
+    device: str = "cpu"
+    """Torch device of the model and its batches: cpu, or cuda[:i] where a GPU is present."""
     threads: int = 2
     """Torch intra-op threads for the training step."""
     data_workers: int = 1
@@ -120,6 +122,8 @@ def validate_train_config(cfg: TrainConfig) -> None:
         v = getattr(cfg, name)
         if not isinstance(v, int) or isinstance(v, bool) or v < 1:
             raise ConfigValueError(f"{name}={v!r} must be an integer >= 1")
+    if not (cfg.device == "cpu" or cfg.device.startswith("cuda")):
+        raise ConfigValueError(f"device={cfg.device!r} is not cpu or cuda[:i]")
     if cfg.warmup_steps < 0 or cfg.data_workers < 0:
         raise ConfigValueError("warmup_steps and data_workers must be >= 0")
     if not (cfg.lr > 0 and math.isfinite(cfg.lr)):

@@ -58,14 +58,16 @@ def evaluate_model(model, cfg: TrainConfig, progress: bool = True) -> dict:
     torch.manual_seed(cfg.seed + 2)
     try:
         bar = tqdm(total=len(windows), desc="eval", unit="window", disable=not progress)
+        device = next(model.parameters()).device
         for pixels, boxes in windows.batches(cfg.eval_batch_size):
+            pixels, boxes = pixels.to(device), boxes.to(device)
             frames = to_model_frames(pixels[:, : cfg.t_ref])  # [B, T_ref, 3, H, W]
             target = normalise_boxes(boxes[:, cfg.t_ref :], H, W)  # [B, T, N, 4]
             pred = model(frames, boxes[:, : cfg.t_ref], T)  # [B, T, N, 4]
             c, s = box_errors(pred, target)
-            centre.append(c)
-            size.append(s)
-            targets.append(target)
+            centre.append(c.cpu())
+            size.append(s.cpu())
+            targets.append(target.cpu())
             bar.update(len(pixels))
         bar.close()
     finally:

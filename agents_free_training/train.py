@@ -161,7 +161,7 @@ class Trainer:
                 for p in (CHECKPOINT, METRICS, RESULTS):
                     (d / p).unlink(missing_ok=True)
         d.mkdir(parents=True, exist_ok=True)
-        ckpt = torch.load(d / CHECKPOINT, weights_only=False) if (d / CHECKPOINT).exists() else None
+        ckpt = torch.load(d / CHECKPOINT, weights_only=False, map_location="cpu") if (d / CHECKPOINT).exists() else None
         meta = {
             "config": json.loads(config_json(self.cfg)),
             "git_commit": git_commit(),
@@ -181,7 +181,10 @@ class Trainer:
         cfg = self.cfg
         torch.set_num_threads(cfg.threads)
         ckpt = self._prepare_dir()
-        model = build_model(cfg)
+        if cfg.device.startswith("cuda") and not torch.cuda.is_available():
+            raise TrainingError(f"device={cfg.device!r}: no CUDA device here; use --device cpu")
+        device = torch.device(cfg.device)
+        model = build_model(cfg).to(device)
         if self.progress:
             print(f"RPCIN: {count_parameters(model):,} parameters; {cfg.protocol} protocol, {cfg.steps} steps of "
                   f"batch {cfg.batch_size}, T_pred {cfg.t_pred}, source {cfg.source}")
@@ -216,6 +219,7 @@ class Trainer:
                 wait_step = batches.last_wait_s
                 for g in opt.param_groups:
                     g["lr"] = lr_at(cfg, step)
+                pixels, boxes = pixels.to(device, non_blocking=True), boxes.to(device, non_blocking=True)
                 frames = to_model_frames(pixels)  # [B, T, 3, H, W]
                 target = normalise_boxes(boxes[:, cfg.t_ref:], H, W)  # [B, T_pred, N, 4]
                 pred = model(frames[:, : cfg.t_ref], boxes[:, : cfg.t_ref], cfg.t_pred)  # [B, T_pred, N, 4]
@@ -295,9 +299,11 @@ def load_trained_model(run_dir: str | os.PathLike) -> tuple[RPCIN, TrainConfig, 
     """The model of a run directory at its last checkpoint, in eval mode, with its config and step."""
     run_dir = Path(run_dir)
     cfg = read_run_config(run_dir)
-    ckpt = torch.load(run_dir / CHECKPOINT, weights_only=False)
+    ckpt = torch.load(run_dir / CHECKPOINT, weights_only=False, map_location="cpu")
     model = RPCIN(cfg.model)
     model.load_state_dict(ckpt["model"])
+    if cfg.device.startswith("cuda") and torch.cuda.is_available():
+        model = model.to(cfg.device)
     model.eval()
     return model, cfg, ckpt["step"]
 
