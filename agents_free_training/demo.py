@@ -11,8 +11,9 @@ import torch
 DEMO_CELLS = {
     # The baseline: visual input, so the map carries the balls' appearance and position.
     "visual-zeros": {"hourglass_input": "visual", "padding_mode": "zeros"},
-    # No image content and a padding that hides the borders: nothing varies across the map.
-    "ones-replicate": {"hourglass_input": "ones", "padding_mode": "replicate"},
+    # Fresh noise instead of the image, and a padding without borders: nothing in the hourglass tells positions.
+    # (ones + replicate makes the map exactly constant, and BatchNorm's eval mode then diverges: see the README.)
+    "random-circular": {"hourglass_input": "random", "padding_mode": "circular"},
 }
 
 DEMO_PROTOCOL = dict(protocol="cpu", batch_size=16, steps=300, t_pred=10, train_videos=200, test_videos=20,

@@ -80,7 +80,14 @@ def evaluate_model(model, cfg: TrainConfig, progress: bool = True) -> dict:
     cc, cs = box_errors(mean_box.expand_as(target), target)
     const = summarise(cc, cs)
     results.update({f"{k}_constant": v for k, v in const.items()})
-    results["fails_to_encode_position"] = bool(results["P1"] > FAILS_FRACTION * results["P1_constant"])
+    # Non-finite predictions (e.g. BatchNorm's eval mode on an exactly constant hourglass map, which amplifies the
+    # gap between the map and the running mean by gamma / sqrt(eps) per layer) count as a failure, not as NaN < x.
+    finite = torch.isfinite(centre_err).all(-1).all(-1)  # [W]
+    results["nonfinite_windows"] = int((~finite).sum())
+    results["diverged"] = bool(results["nonfinite_windows"] > 0)
+    results["fails_to_encode_position"] = bool(
+        results["diverged"] or not results["P1"] <= FAILS_FRACTION * results["P1_constant"]
+    )
     results["windows"] = int(centre_err.shape[0])
     results["eval_t_pred"] = T
     results["eval_time_s"] = round(time.perf_counter() - t0, 3)
@@ -105,6 +112,9 @@ def evaluate_run(run_dir: str | os.PathLike, progress: bool = True, overrides: d
 
 def one_line(results: dict) -> str:
     flag = "  FAILS to encode position" if results.get("fails_to_encode_position") else ""
+    if results.get("diverged"):
+        flag += (f"  (DIVERGED: non-finite predictions in {results['nonfinite_windows']} of {results['windows']} "
+                 f"windows)")
     return (f"P1 {results['P1']:.2f}  P2 {results['P2']:.2f}  S1 {results['S1']:.3f}  S2 {results['S2']:.3f}  "
             f"(constant predictor P1 {results['P1_constant']:.2f}, P2 {results['P2_constant']:.2f}; "
             f"{results['windows']} windows){flag}")

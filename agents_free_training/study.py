@@ -106,6 +106,8 @@ def collect(experiment: str, out: Path, cells: list[Cell] | None = None) -> list
 def _fmt(row: dict, key: str) -> str:
     if row[key] is None:
         return "–"
+    if row[key] != row[key]:  # NaN: some seed's predictions were not finite
+        return "diverged ✗"
     fail = " ✗" if row["fails"] and all(row["fails"]) else ""
     return f"{row[key]:.1f} ± {row[key + '_std']:.1f}{fail}"
 

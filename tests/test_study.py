@@ -70,10 +70,10 @@ def test_study_and_maps_commands(tmp_path):
 def test_demo_end_to_end(tmp_path):
     r = simb("demo", "--out", tmp_path / "demo", "--steps", "2", "--train-videos", "8", "--test-videos", "2", "--quiet")
     assert r.returncode == 0, r.stderr
-    assert "visual-zeros" in r.stdout and "ones-replicate" in r.stdout and "constant" in r.stdout
+    assert "visual-zeros" in r.stdout and "random-circular" in r.stdout and "constant" in r.stdout
     assert (tmp_path / "demo" / "trajectories.png").stat().st_size > 10_000
     summary = json.loads((tmp_path / "demo" / "summary.json").read_text())
-    assert set(summary["cells"]) == {"visual-zeros", "ones-replicate"}
+    assert set(summary["cells"]) == {"visual-zeros", "random-circular"}
 
 
 def test_probe_command(tmp_path):

@@ -245,3 +245,21 @@ def test_killed_cli_run_resumes(tmp_path, data_root):
     a = torch.load(tmp_path / "full" / "checkpoint.pt", weights_only=False)["model"]
     b = torch.load(ckpt, weights_only=False)["model"]
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_non_finite_predictions_count_as_failing(data_root):
+    from agents_free_training.evaluate import evaluate_model, one_line
+
+    class Broken(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.w = torch.nn.Parameter(torch.zeros(1))
+
+        def forward(self, frames, boxes, steps):
+            out = torch.full((frames.shape[0], steps, boxes.shape[2], 4), 0.5)
+            out[0] = float("nan")  # one window diverges
+            return out
+
+    r = evaluate_model(Broken(), tiny(data_root), progress=False)
+    assert r["diverged"] and r["nonfinite_windows"] == 1 and r["fails_to_encode_position"]
+    assert "DIVERGED" in one_line(r)
