@@ -34,6 +34,11 @@ def _cell(preset: str, hourglass_input: str, padding_mode: str, bias: bool = Tru
     return Cell(name, {"preset": preset, "model": model}, row or hourglass_input, col or padding_mode)
 
 
+def run_name(cell: Cell, seed: int) -> str:
+    """The run directory name of one (cell, seed) under a study's runs/."""
+    return f"{cell.name}-s{seed}"
+
+
 def experiment_cells(experiment: str) -> list[Cell]:
     """The cells of one experiment."""
     if experiment == "E1":
@@ -72,7 +77,7 @@ def run_study(experiment: str, out: str | Path, seeds: list[int], base_overrides
     jobs = [(c, s) for c in todo for s in seeds]
     bar = tqdm(jobs, desc=f"study {experiment}", unit="run", disable=not progress)
     for cell, seed in bar:
-        run_dir = out / "runs" / f"{cell.name}-s{seed}"
+        run_dir = out / "runs" / run_name(cell, seed)
         results = run_dir / RESULTS
         if results.exists() and "eval" in json.loads(results.read_text()):
             continue
@@ -206,8 +211,7 @@ def feature_map_picture(out: str | Path, preset: str = "simb", runs_dir: str | P
     sources = {}
     for i, hin in enumerate(inputs):
         for j, mode in enumerate(modes):
-            name = f"{preset}-{hin}-{mode}-p1-{'bias' if bias else 'nobias'}-s{seed}"
-            run = Path(runs_dir) / name if runs_dir else None
+            run = Path(runs_dir) / run_name(_cell(preset, hin, mode, bias), seed) if runs_dir else None
             if run is not None and (run / "checkpoint.pt").exists():
                 model, _, step = load_trained_model(run)
                 sources[(hin, mode)] = f"trained {step} steps"

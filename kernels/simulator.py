@@ -188,7 +188,7 @@ class BilliardSim:
             device=self.wp_device,
         )
         if self._has_border:
-            self._refresh_background(mask)
+            self._refresh_background()
 
     def failed_scenes(self) -> torch.Tensor:
         """Indices of scenes whose initial state could not be placed within init_max_tries (host sync)."""
@@ -209,7 +209,7 @@ class BilliardSim:
         if bar_center is not None:
             self.bar_center.copy_(bar_center.to(self.device, torch.int32))
         self.env_mask.copy_(self._env_mask_from_params())
-        self._refresh_background(None)
+        self._refresh_background()
 
     def _env_mask_from_params(self) -> torch.Tensor:
         """The environment mask implied by `borders` and `bar_center` (same rule as init_scenes)."""
@@ -225,13 +225,12 @@ class BilliardSim:
             mask = torch.where(bar.expand_as(mask), torch.full_like(mask, 2), mask)
         return mask
 
-    def _refresh_background(self, mask: torch.Tensor | None) -> None:
-        """Cache the static background (grey wherever the environment mask is not free) of the given scenes."""
-        bg = (self.env_mask != 0).to(torch.uint8) * GREY_U8  # [B, H, W]
-        if not hasattr(self, "_background") or mask is None:
-            self._background = bg
-        else:
-            self._background = torch.where(mask.to(self.device, torch.bool)[:, None, None], bg, self._background)
+    def _refresh_background(self) -> None:
+        """Cache the static background: grey wherever the environment mask is not free.
+
+        Recomputed whole after partial resets too: unmasked scenes keep their env_mask, hence their background.
+        """
+        self._background = (self.env_mask != 0).to(torch.uint8) * GREY_U8  # [B, H, W]
 
     # ----------------------------------------------------------------------------------------------
     def step(self, impulse: torch.Tensor | None = None) -> None:
