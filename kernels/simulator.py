@@ -24,6 +24,9 @@ def init_warp() -> None:
 OUTPUTS = ("pixels", "pixels_float", "ball_mask")
 """Optional image outputs; boxes, positions and velocities are always recorded."""
 
+STREAMING_MIN_BYTES = 64 << 20
+"""Image buffers larger than this (bytes, all outputs together) are written with streaming stores on the CPU."""
+
 
 @dataclass
 class FrameBuffers:
@@ -60,6 +63,7 @@ class BilliardSim:
         device: str | torch.device = "cpu",
         frames: int = 1,
         outputs: tuple[str, ...] = ("pixels",),
+        one_pass: bool | None = None,
     ) -> None:
         if not isinstance(num_scenes, int) or num_scenes < 1:
             raise ConfigError(f"num_scenes={num_scenes!r}: must be an integer >= 1")
@@ -105,6 +109,22 @@ class BilliardSim:
             ball_mask=torch.zeros(B, T, H, W, dtype=torch.uint8, device=dev) if "ball_mask" in outputs else None,
         )
         self._has_border = config.border_range[1] > 0 or config.has_bar
+        # The CPU renders each frame in one pass through a cache-sized scratch image (warp_kernels.render_frame_one_pass);
+        # other devices fill the background and then run the (scene, ball)-parallel render_frame.
+        # (one_pass=False forces the parallel form anywhere, e.g. to compare the two; True on CUDA is correct but slow.)
+        self.one_pass = self.device.type == "cpu" if one_pass is None else bool(one_pass)
+        # Streaming stores pay off when the buffers are far larger than the caches (a dataset's frames); an env's
+        # single frame is read back at once, so it stays in cache instead.
+        image_bytes = sum(t.numel() * t.element_size() for t in (self.buffers.pixels, self.buffers.pixels_float,
+                                                                  self.buffers.ball_mask) if t is not None)
+        self.streaming_stores = image_bytes > STREAMING_MIN_BYTES
+        if self.one_pass:
+            # One scratch slot (a few hundred KB) on the CPU, whose Warp backend runs a launch's threads one after
+            # another; one a scene elsewhere, where they run at once.
+            slots = 1 if self.device.type == "cpu" else B
+            self._scratch_pixels = torch.zeros(slots, H, W, 3, dtype=torch.uint8, device=dev)
+            self._scratch_float = torch.zeros(slots, 3, H, W, dtype=torch.float32, device=dev)
+            self._scratch_mask = torch.zeros(slots, H, W, dtype=torch.uint8, device=dev)
         self._make_views()
 
     # ----------------------------------------------------------------------------------------------
@@ -137,6 +157,15 @@ class BilliardSim:
         self._w_float = v(fl)
         bm = fb.ball_mask.view(B * T, H, W) if fb.ball_mask is not None else self._dummy_mask
         self._w_mask = v(bm)
+
+        def as_bytes(t: torch.Tensor | None) -> wp.array:
+            return v((t if t is not None else self._dummy_mask).view(-1).view(torch.uint8))
+
+        # The same memory as flat bytes, for the one-pass kernel's copies.
+        self._w_u8_bytes, self._w_float_bytes, self._w_mask_bytes = map(as_bytes, (u8, fl, bm))
+        if self.one_pass:
+            sp, sf, sm = self._scratch_pixels, self._scratch_float, self._scratch_mask
+            self._w_scratch = (v(sp, dtype=wp.vec3ub), as_bytes(sp), v(sf), as_bytes(sf), v(sm), as_bytes(sm))
 
     # ----------------------------------------------------------------------------------------------
     def reset(
@@ -282,50 +311,49 @@ class BilliardSim:
     def render(self, frame: int = 0, fill: bool = True) -> None:
         """Record the current state as frame `frame` of the buffers (boxes, state, and the enabled images).
 
-        With fill=False the caller promises the frame already holds the background (e.g. after fill_background()).
+        With fill=False the caller promises the frame already holds the background (e.g. after fill_background());
+        the CPU's one-pass render writes whole frames and needs no fill either way.
         """
         if not 0 <= frame < self.frames:
             raise ConfigError(f"frame={frame}: buffers hold frames 0..{self.frames - 1}")
         cfg = self.config
         fb = self.buffers
-        if fill:
-            self.fill_background(frame)
         if not hasattr(self, "_w_lut"):
             # The exact 8-bit table of the ball profile (the same for every radius and preset), on this device.
             lut = K.profile_tables()
             self._lut = lut
             self._w_lut = wp.array(lut["cells"], dtype=wp.vec2d, device=self.wp_device)
+        lut_args = [self._lut["scale"], self._w_lut, self._lut["q_visible"], self._lut["q_zero"]]
+        writes = [int(fb.pixels is not None), int(fb.pixels_float is not None), int(fb.ball_mask is not None)]
+        scene = [frame, self.frames, cfg.height, cfg.width, cfg.num_balls, float(cfg.radius), self._w_colors,
+                 self._w_pos, self._w_vel, self._w_env]
+        state_out = [self._w_boxes, self._w_pos_out, self._w_vel_out]
+        if self.one_pass:
+            # Background and balls in one pass: the frame is written whole, whatever `fill` says.
+            wp.launch(
+                K.render_frame_one_pass,
+                dim=self.num_scenes,
+                inputs=[*scene, self._w_borders, self._w_bar, int(self._has_border), int(cfg.has_bar), cfg.bar_half,
+                        GREY_U8, *writes, int(self.streaming_stores), *lut_args, *self._w_scratch],
+                outputs=[self._w_u8_bytes, self._w_float_bytes, self._w_mask_bytes, *state_out],
+                device=self.wp_device,
+            )
+            return
+        if fill:
+            self.fill_background(frame)
         wp.launch(
             K.render_frame,
             dim=(self.num_scenes, cfg.num_balls),
-            inputs=[
-                frame,
-                self.frames,
-                cfg.height,
-                cfg.width,
-                cfg.num_balls,
-                float(cfg.radius),
-                self._w_colors,
-                self._w_pos,
-                self._w_vel,
-                self._w_env,
-                int(self._has_border),
-                int(fb.pixels is not None),
-                int(fb.pixels_float is not None),
-                int(fb.ball_mask is not None),
-                self._lut["scale"],
-                self._w_lut,
-                self._lut["q_visible"],
-                self._lut["q_zero"],
-            ],
-            outputs=[self._w_u8, self._w_float, self._w_mask, self._w_boxes, self._w_pos_out, self._w_vel_out],
+            inputs=[*scene, int(self._has_border), *writes, *lut_args],
+            outputs=[self._w_u8, self._w_float, self._w_mask, *state_out],
             device=self.wp_device,
         )
 
     def run(self, frames: int | None = None) -> FrameBuffers:
         """Record `frames` consecutive frames (default: the buffer length) from the current state: render, step, ..."""
         T = self.frames if frames is None else frames
-        self.fill_background()
+        if not self.one_pass:
+            self.fill_background()
         for t in range(T):
             self.render(t, fill=False)
             if t + 1 < T:

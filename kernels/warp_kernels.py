@@ -376,17 +376,39 @@ def store_pixel(
         ball_mask[f, row, col] = wp.uint8(owner)
 
 
-@wp.kernel
-def render_frame(
-    frame: wp.int32,
-    frames_per_scene: wp.int32,
+@wp.func
+def record_ball(
+    b: wp.int32,
+    i: wp.int32,
+    f: wp.int32,
+    radius: wp.float64,
+    position: wp.array2d(dtype=wp.vec2d),
+    velocity: wp.array2d(dtype=wp.vec2d),
+    boxes: wp.array2d(dtype=wp.vec4f),
+    position_out: wp.array2d(dtype=wp.vec2f),
+    velocity_out: wp.array2d(dtype=wp.vec2f),
+):
+    """Record ball i of scene b as frame f: its box (x1, y1, x2, y2), position and velocity in float32."""
+    c = position[b, i]
+    v = velocity[b, i]
+    rf = wp.float32(radius)
+    cf = wp.vec2f(wp.float32(c[0]), wp.float32(c[1]))
+    boxes[f, i] = wp.vec4f(cf[0] - rf, cf[1] - rf, cf[0] + rf, cf[1] + rf)
+    position_out[f, i] = cf
+    velocity_out[f, i] = wp.vec2f(wp.float32(v[0]), wp.float32(v[1]))
+
+
+@wp.func
+def draw_ball(
+    b: wp.int32,
+    i: wp.int32,
+    f: wp.int32,
     height: wp.int32,
     width: wp.int32,
     num_balls: wp.int32,
     radius: wp.float64,
     colors: wp.array(dtype=wp.vec3d),
     position: wp.array2d(dtype=wp.vec2d),
-    velocity: wp.array2d(dtype=wp.vec2d),
     env_mask: wp.array3d(dtype=wp.uint8),
     has_env: wp.int32,
     write_u8: wp.int32,
@@ -399,33 +421,18 @@ def render_frame(
     pixels_u8: wp.array3d(dtype=wp.vec3ub),
     pixels_float: wp.array4d(dtype=wp.float32),
     ball_mask: wp.array3d(dtype=wp.uint8),
-    boxes: wp.array2d(dtype=wp.vec4f),
-    position_out: wp.array2d(dtype=wp.vec2f),
-    velocity_out: wp.array2d(dtype=wp.vec2f),
 ):
-    """Phase 3: record frame `frame` of every scene (one thread a (scene, ball)).
+    """Write the lit pixels of ball i of scene b into image f of the buffers, which hold the background already.
 
-    Frame buffers are indexed [scene * frames_per_scene + frame]. The caller has filled them with the static
-    background; a thread writes only the lit pixels whose centres lie within 1.6 r of its ball (beyond that the
-    profile is below 1e-18), summing every ball that reaches the pixel, so pixels shared by two windows get the
-    same value from both threads.
+    Only pixels whose centres lie within 1.6 r of the ball are visited (beyond that the profile is below 1e-18); a
+    pixel that other balls reach too gets the sum of all of them, so pixels shared by two balls get the same value
+    whichever ball writes them (last).
 
     A pixel that only its own ball reaches, when that ball's colour channels are 0 or 1, takes its level from the
     exact table of profile_level (lut and lut_scale, from profile_tables) instead of exp; q_visible and q_zero are
     the q where the ball stops being seen and where its level reaches 0. Other pixels are summed with exp.
     """
-    b, i = wp.tid()
-    f = b * frames_per_scene + frame
     c = position[b, i]
-    v = velocity[b, i]
-    rf = wp.float32(radius)
-    cf = wp.vec2f(wp.float32(c[0]), wp.float32(c[1]))
-    boxes[f, i] = wp.vec4f(cf[0] - rf, cf[1] - rf, cf[0] + rf, cf[1] + rf)
-    position_out[f, i] = cf
-    velocity_out[f, i] = wp.vec2f(wp.float32(v[0]), wp.float32(v[1]))
-    if write_u8 == 0 and write_float == 0 and write_mask == 0:
-        return
-
     reach = wp.float64(1.6) * radius
     reach2 = reach * reach
     inv_r2 = wp.float64(1.0) / (radius * radius)
@@ -463,23 +470,20 @@ def render_frame(
                 col1 = wp.min(width - 1, wp.int32(wp.floor(c[0] - wp.float64(0.5) + half)))
                 px = wp.float64(col) + wp.float64(0.5)
                 while col <= col1:
-                    lit = True
+                    # Free pixels are written whatever their level: where it is 0 the pixel is the free background
+                    # (0) anyway, and no other ball reaches it, so no branch on the level is needed.
+                    free = True
                     if has_env != 0:
-                        lit = env_mask[b, row, col] == wp.uint8(0)
+                        free = env_mask[b, row, col] == wp.uint8(0)
                     dx = px - c[0]
                     q = (dx * dx + dy2) * inv_r2
                     level = profile_level(q, lut_scale, lut)
-                    owner = wp.int32(0)
-                    if q < q_visible:
-                        owner = i + 1
-                    elif level * lit_colour == 0:
-                        lit = False
-                    if lit:
+                    if free:
                         if write_u8 != 0:
                             rgb = wp.vec3ub(wp.uint8(level * cr), wp.uint8(level * cg), wp.uint8(level * cb))
                             pixels_u8[f, row, col] = rgb
                         if write_mask != 0:
-                            ball_mask[f, row, col] = wp.uint8(owner)
+                            ball_mask[f, row, col] = wp.uint8(wp.where(q < q_visible, i + 1, 0))
                     col = col + 1
                     px = px + wp.float64(1.0)
             row = row + 1
@@ -554,3 +558,279 @@ def render_frame(
                 continue
             store_pixel(f, row, col, wp.int32(r8), wp.int32(g8), wp.int32(b8), owner, write_u8, write_float,
                         write_mask, pixels_u8, pixels_float, ball_mask)
+
+
+@wp.kernel
+def render_frame(
+    frame: wp.int32,
+    frames_per_scene: wp.int32,
+    height: wp.int32,
+    width: wp.int32,
+    num_balls: wp.int32,
+    radius: wp.float64,
+    colors: wp.array(dtype=wp.vec3d),
+    position: wp.array2d(dtype=wp.vec2d),
+    velocity: wp.array2d(dtype=wp.vec2d),
+    env_mask: wp.array3d(dtype=wp.uint8),
+    has_env: wp.int32,
+    write_u8: wp.int32,
+    write_float: wp.int32,
+    write_mask: wp.int32,
+    lut_scale: wp.float64,
+    lut: wp.array(dtype=wp.vec2d),
+    q_visible: wp.float64,
+    q_zero: wp.float64,
+    pixels_u8: wp.array3d(dtype=wp.vec3ub),
+    pixels_float: wp.array4d(dtype=wp.float32),
+    ball_mask: wp.array3d(dtype=wp.uint8),
+    boxes: wp.array2d(dtype=wp.vec4f),
+    position_out: wp.array2d(dtype=wp.vec2f),
+    velocity_out: wp.array2d(dtype=wp.vec2f),
+):
+    """Phase 3 (the parallel form, for CUDA): record frame `frame` of every scene, one thread a (scene, ball).
+
+    Frame buffers are indexed [scene * frames_per_scene + frame]. The caller has filled them with the static
+    background; each thread records its ball and writes its lit pixels (draw_ball).
+    """
+    b, i = wp.tid()
+    f = b * frames_per_scene + frame
+    record_ball(b, i, f, radius, position, velocity, boxes, position_out, velocity_out)
+    if write_u8 == 0 and write_float == 0 and write_mask == 0:
+        return
+    draw_ball(b, i, f, height, width, num_balls, radius, colors, position, env_mask, has_env, write_u8, write_float,
+              write_mask, lut_scale, lut, q_visible, q_zero, pixels_u8, pixels_float, ball_mask)
+
+
+# --------------------------------------------------------------------------------------------------
+# The one-pass render of the CPU
+#
+# On a CPU the frame buffers are far larger than the caches, so a separate background fill sends every frame to
+# memory and the ball pass then reads its lines back. The one-pass kernel instead builds each scene's frame in a
+# small scratch image that stays in the core's cache (background rows by memset, then the balls), and copies it to
+# the buffer once, with non-temporal (streaming) stores where the buffer is large: each output byte crosses the
+# memory bus once and no line is read for ownership first.
+
+_BYTES_NATIVE = """
+#if defined(__CUDA_ARCH__)
+for (long long k = 0; k < n; ++k) ((unsigned char*)dst.data)[offset + k] = (unsigned char)value;
+#else
+memset((unsigned char*)dst.data + offset, value, (size_t)n);
+#endif
+"""
+
+
+@wp.func_native(_BYTES_NATIVE)
+def fill_bytes(dst: wp.array(dtype=wp.uint8), offset: wp.int64, value: wp.int32, n: wp.int64):
+    """dst[offset : offset + n] = value (bytes)."""
+    ...
+
+
+@wp.func_native("""
+float* p = (float*)dst.data + offset;
+for (long long k = 0; k < n; ++k) p[k] = value;
+""")
+def fill_floats(dst: wp.array(dtype=wp.uint8), offset: wp.int64, value: wp.float32, n: wp.int64):
+    """Floats offset .. offset + n - 1 of the float32 buffer whose bytes dst views = value."""
+    ...
+
+
+@wp.func_native("""
+unsigned char* d = (unsigned char*)dst.data + dst_offset;
+const unsigned char* s = (const unsigned char*)src.data + src_offset;
+#if defined(__CUDA_ARCH__)
+for (long long k = 0; k < n; ++k) d[k] = s[k];
+#elif defined(__x86_64__) || defined(_M_X64)
+if (streaming == 0 || n < 64) {
+    memcpy(d, s, (size_t)n);
+} else {
+    // Plain stores up to a 16-byte boundary of d, streaming 16-byte stores for the middle, plain for the tail.
+    typedef long long v2i __attribute__((vector_size(16)));
+    long long head = (16 - ((long long)(unsigned long long)d & 15)) & 15;
+    memcpy(d, s, (size_t)head);
+    long long body = (n - head) & ~15LL;
+    for (long long k = head; k < head + body; k += 16) {
+        v2i x;
+        memcpy(&x, s + k, 16);
+        __builtin_nontemporal_store(x, (v2i*)(d + k));
+    }
+    memcpy(d + head + body, s + head + body, (size_t)(n - head - body));
+    // Streaming stores are weakly ordered: fence them before anyone (this thread included) reads the buffer.
+    __builtin_ia32_sfence();
+}
+#else
+memcpy(d, s, (size_t)n);
+#endif
+""")
+def copy_bytes(
+    dst: wp.array(dtype=wp.uint8),
+    dst_offset: wp.int64,
+    src: wp.array(dtype=wp.uint8),
+    src_offset: wp.int64,
+    n: wp.int64,
+    streaming: wp.int32,
+):
+    """dst[dst_offset : dst_offset + n] = src[src_offset : src_offset + n], with streaming stores if asked (x86)."""
+    ...
+
+
+@wp.func
+def fill_background_u8(
+    b: wp.int32,
+    dst: wp.array(dtype=wp.uint8),
+    offset: wp.int64,
+    height: wp.int32,
+    width: wp.int32,
+    borders: wp.array2d(dtype=wp.int32),
+    bar_center: wp.array(dtype=wp.int32),
+    has_bar: wp.int32,
+    bar_half: wp.int32,
+    grey: wp.int32,
+    channels: wp.int32,
+):
+    """Scene b's background (grey wherever init_scenes' env_mask is not free, else 0), `channels` bytes a pixel.
+
+    By segments from the border widths and bar centre, each one memset: all 0, the top and bottom border rows as
+    one block each, then per interior row its left and right border and the bar's columns.
+    """
+    row_bytes = wp.int64(width * channels)
+    top = wp.min(borders[b, 0], height)
+    left = wp.min(borders[b, 1], width)
+    bottom_start = wp.max(height - borders[b, 2], top)
+    right_start = wp.max(width - borders[b, 3], left)
+    fill_bytes(dst, offset, 0, wp.int64(height) * row_bytes)
+    if top > 0:
+        fill_bytes(dst, offset, grey, wp.int64(top) * row_bytes)
+    if bottom_start < height:
+        fill_bytes(dst, offset + wp.int64(bottom_start) * row_bytes, grey, wp.int64(height - bottom_start) * row_bytes)
+    c0 = wp.int32(0)
+    c1 = wp.int32(-1)
+    if has_bar != 0:
+        c0 = wp.max(bar_center[b] - bar_half, 0)
+        c1 = wp.min(bar_center[b] + bar_half, width - 1)
+    if left > 0 or right_start < width or c1 >= c0:
+        for row in range(top, bottom_start):
+            o = offset + wp.int64(row) * row_bytes
+            if left > 0:
+                fill_bytes(dst, o, grey, wp.int64(left * channels))
+            if right_start < width:
+                fill_bytes(dst, o + wp.int64(right_start * channels), grey, wp.int64((width - right_start) * channels))
+            if c1 >= c0:
+                fill_bytes(dst, o + wp.int64(c0 * channels), grey, wp.int64((c1 - c0 + 1) * channels))
+
+
+@wp.func
+def fill_background_float(
+    b: wp.int32,
+    dst: wp.array(dtype=wp.uint8),
+    offset: wp.int64,
+    height: wp.int32,
+    width: wp.int32,
+    borders: wp.array2d(dtype=wp.int32),
+    bar_center: wp.array(dtype=wp.int32),
+    has_bar: wp.int32,
+    bar_half: wp.int32,
+    grey: wp.float32,
+):
+    """fill_background_u8's rule as one float32 [H, W] plane at float `offset` of the float32 buffer dst views."""
+    top = wp.min(borders[b, 0], height)
+    left = wp.min(borders[b, 1], width)
+    bottom_start = wp.max(height - borders[b, 2], top)
+    right_start = wp.max(width - borders[b, 3], left)
+    w = wp.int64(width)
+    fill_floats(dst, offset, wp.float32(0.0), wp.int64(height) * w)
+    if top > 0:
+        fill_floats(dst, offset, grey, wp.int64(top) * w)
+    if bottom_start < height:
+        fill_floats(dst, offset + wp.int64(bottom_start) * w, grey, wp.int64(height - bottom_start) * w)
+    c0 = wp.int32(0)
+    c1 = wp.int32(-1)
+    if has_bar != 0:
+        c0 = wp.max(bar_center[b] - bar_half, 0)
+        c1 = wp.min(bar_center[b] + bar_half, width - 1)
+    if left > 0 or right_start < width or c1 >= c0:
+        for row in range(top, bottom_start):
+            o = offset + wp.int64(row) * w
+            if left > 0:
+                fill_floats(dst, o, grey, wp.int64(left))
+            if right_start < width:
+                fill_floats(dst, o + wp.int64(right_start), grey, wp.int64(width - right_start))
+            if c1 >= c0:
+                fill_floats(dst, o + wp.int64(c0), grey, wp.int64(c1 - c0 + 1))
+
+
+@wp.kernel
+def render_frame_one_pass(
+    frame: wp.int32,
+    frames_per_scene: wp.int32,
+    height: wp.int32,
+    width: wp.int32,
+    num_balls: wp.int32,
+    radius: wp.float64,
+    colors: wp.array(dtype=wp.vec3d),
+    position: wp.array2d(dtype=wp.vec2d),
+    velocity: wp.array2d(dtype=wp.vec2d),
+    env_mask: wp.array3d(dtype=wp.uint8),
+    borders: wp.array2d(dtype=wp.int32),
+    bar_center: wp.array(dtype=wp.int32),
+    has_env: wp.int32,
+    has_bar: wp.int32,
+    bar_half: wp.int32,
+    grey: wp.int32,
+    write_u8: wp.int32,
+    write_float: wp.int32,
+    write_mask: wp.int32,
+    streaming: wp.int32,
+    lut_scale: wp.float64,
+    lut: wp.array(dtype=wp.vec2d),
+    q_visible: wp.float64,
+    q_zero: wp.float64,
+    scratch_u8: wp.array3d(dtype=wp.vec3ub),
+    scratch_u8_bytes: wp.array(dtype=wp.uint8),
+    scratch_float: wp.array4d(dtype=wp.float32),
+    scratch_float_bytes: wp.array(dtype=wp.uint8),
+    scratch_mask: wp.array3d(dtype=wp.uint8),
+    scratch_mask_bytes: wp.array(dtype=wp.uint8),
+    pixels_u8_bytes: wp.array(dtype=wp.uint8),
+    pixels_float_bytes: wp.array(dtype=wp.uint8),
+    ball_mask_bytes: wp.array(dtype=wp.uint8),
+    boxes: wp.array2d(dtype=wp.vec4f),
+    position_out: wp.array2d(dtype=wp.vec2f),
+    velocity_out: wp.array2d(dtype=wp.vec2f),
+):
+    """Phase 3 (the one-pass form, for the CPU): record frame `frame` of every scene, one thread a scene.
+
+    The thread builds the scene's images in scratch slot b % slots (background, then draw_ball for every ball in
+    ascending order) and copies them to image b * frames_per_scene + frame of the buffers (`*_bytes`: the same
+    memory as flat bytes), with streaming stores when `streaming` is set. Warp's CPU backend runs a launch's
+    threads one after another, so one slot serves them all there; with one slot per scene any device could run it.
+    The output equals fill-then-render_frame's byte for byte (tested): the same draw_ball on the same background.
+    """
+    b = wp.tid()
+    f = b * frames_per_scene + frame
+    for i in range(num_balls):
+        record_ball(b, i, f, radius, position, velocity, boxes, position_out, velocity_out)
+    if write_u8 == 0 and write_float == 0 and write_mask == 0:
+        return
+    slot = b % scratch_u8.shape[0]
+    plane = wp.int64(height * width)
+    if write_u8 != 0:
+        fill_background_u8(b, scratch_u8_bytes, wp.int64(slot) * plane * wp.int64(3), height, width, borders,
+                           bar_center, has_bar, bar_half, grey, 3)
+    if write_float != 0:
+        g = wp.float32(grey) / wp.float32(255.0)
+        for ch in range(3):
+            fill_background_float(b, scratch_float_bytes, wp.int64(slot * 3 + ch) * plane, height, width, borders,
+                                  bar_center, has_bar, bar_half, g)
+    if write_mask != 0:
+        fill_bytes(scratch_mask_bytes, wp.int64(slot) * plane, 0, plane)
+    for i in range(num_balls):
+        draw_ball(b, i, slot, height, width, num_balls, radius, colors, position, env_mask, has_env, write_u8,
+                  write_float, write_mask, lut_scale, lut, q_visible, q_zero, scratch_u8, scratch_float, scratch_mask)
+    if write_u8 != 0:
+        n = plane * wp.int64(3)
+        copy_bytes(pixels_u8_bytes, wp.int64(f) * n, scratch_u8_bytes, wp.int64(slot) * n, n, streaming)
+    if write_float != 0:
+        n = plane * wp.int64(12)
+        copy_bytes(pixels_float_bytes, wp.int64(f) * n, scratch_float_bytes, wp.int64(slot) * n, n, streaming)
+    if write_mask != 0:
+        copy_bytes(ball_mask_bytes, wp.int64(f) * plane, scratch_mask_bytes, wp.int64(slot) * plane, plane, streaming)
