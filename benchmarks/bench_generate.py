@@ -2,7 +2,7 @@
 
 Prints, one figure a line:
   (a) warp_1proc_fps        BilliardSim(cfg, B, frames=T, outputs=("pixels",)); reset (untimed), then time sim.run()
-                            (background fill of all T frames, then render + step per frame); best of --repeats runs
+                            (render + step per frame; the CPU render writes each frame whole); best of --repeats runs
                             after one warm-up run (which also faults in every page of the buffers). Its repeats
                             alternate with those of (d), so that the ratio compares runs under the same load.
   (b) warp_2workers_fps     the same B scenes split over 2 spawned worker processes (B/2 each, disjoint scene ranges;
@@ -18,7 +18,10 @@ Prints, one figure a line:
                             memory-bound part of (b) can scale on this machine.
   (f) cpu_2proc_scaling     a pure-Python loop in 2 spawned processes at once against the same loop alone: ~2x on an
                             idle 2-core machine, ~1x when other processes hold a core (then (b) cannot scale either).
-then the per-frame cost of each phase in one process (fill_background, render, step), the 2-worker speed-up (b)/(a),
+  (g) write_streaming_fps   (d)'s bytes written by a Warp kernel with the streaming (non-temporal) stores the render
+                            uses: numpy's fill is not the fastest way to write memory, so this shows the headroom.
+then the per-frame cost of each phase in one process (on the CPU run() renders in one pass, background included;
+fill_background is timed as the cost a separate fill would have), the 2-worker speed-up (b)/(a),
 and as the last line ratio_to_write_baseline=(a)/(d). The first line shows the 1-minute load average: other processes
 on the machine share its cores and memory bandwidth, and every figure here moves with them.
 
@@ -83,11 +86,18 @@ def bench_one_process_and_write(cfg, scenes: int, frames: int, repeats: int) -> 
 
 
 def bench_phases(cfg, scenes: int, frames: int, repeats: int) -> dict[str, float]:
-    """Microseconds per frame of each phase of sim.run(), timed separately (best of repeats)."""
+    """Microseconds per frame of each phase of sim.run(), timed separately (best of repeats).
+
+    On the CPU sim.run() renders in one pass (background and balls together), so its phases are render and step;
+    fill_background is timed too, as what a separate fill would cost (the form other devices use).
+    """
     sim = make_sim(cfg, scenes, frames)
     sim.run()
     n = scenes * frames
-    best = {"fill_background": float("inf"), "render": float("inf"), "step": float("inf")}
+    best = {"fill_background (not in run on cpu)" if sim.one_pass else "fill_background": float("inf"),
+            "render (one pass, background included)" if sim.one_pass else "render": float("inf"),
+            "step": float("inf")}
+    k_fill, k_render, k_step = best
     for _ in range(repeats):
         reset(sim)
         t0 = time.perf_counter()
@@ -103,10 +113,35 @@ def bench_phases(cfg, scenes: int, frames: int, repeats: int) -> dict[str, float
             c = time.perf_counter()
             tr += b - a
             ts += c - b
-        best["fill_background"] = min(best["fill_background"], (t1 - t0) / n * 1e6)
-        best["render"] = min(best["render"], tr / n * 1e6)
-        best["step"] = min(best["step"], ts / n * 1e6)
+        best[k_fill] = min(best[k_fill], (t1 - t0) / n * 1e6)
+        best[k_render] = min(best[k_render], tr / n * 1e6)
+        best[k_step] = min(best[k_step], ts / n * 1e6)
     return best
+
+
+def bench_streaming_write(cfg, scenes: int, frames: int, repeats: int) -> float:
+    """(g): frames/s of writing the same bytes with the render kernel's streaming stores (warp_kernels.copy_bytes
+    from a one-frame source), for comparison: numpy's fill in (d) is not the fastest way to write memory here."""
+    import warp as wp
+
+    from kernels import warp_kernels as K
+
+    @wp.kernel
+    def stream_frames(dst: wp.array2d(dtype=wp.uint8), src: wp.array(dtype=wp.uint8), n: wp.int64):
+        f = wp.tid()
+        K.copy_bytes(dst, f, src, wp.int64(0), n, 1)
+
+    per_frame = cfg.height * cfg.width * 3 + cfg.num_balls * 4 * 4
+    dst = torch.zeros(scenes * frames, per_frame, dtype=torch.uint8)
+    src = torch.ones(per_frame, dtype=torch.uint8)
+    w_dst, w_src = wp.from_torch(dst), wp.from_torch(src)
+    fps = []
+    for _ in range(repeats + 1):  # the first run compiles and warms up
+        t0 = time.perf_counter()
+        wp.launch(stream_frames, dim=scenes * frames, inputs=[w_dst, w_src, per_frame], device="cpu")
+        fps.append(scenes * frames / (time.perf_counter() - t0))
+    assert int(dst[-1, -1]) == 1
+    return max(fps[1:])
 
 
 def _worker(wid: int, preset_name: str, scenes: int, offset: int, frames: int, repeats: int, barrier, queue) -> None:
@@ -258,6 +293,7 @@ def main(argv=None) -> None:
 
     a, d = bench_one_process_and_write(cfg, B, T, args.repeats)
     phases = bench_phases(cfg, B, T, args.repeats)
+    g = bench_streaming_write(cfg, B, T, args.repeats)
     c = bench_reference(cfg, args.ref_scenes, args.ref_frames)
     fa, fd = max(a), max(d)
     print(f"(a) warp_1proc_fps={fa:.0f} frames/s  (B={B}, sim.run(), best of {len(a)}: {_fmt(a)}; "
@@ -277,6 +313,8 @@ def main(argv=None) -> None:
         print(f"(e) write_2proc_fps={fe:.0f} frames/s  ({fe * frame_bytes / 1e9:.2f} GB/s together, "
               f"{fe / fd:.2f}x of (d), best of {len(e)}: {_fmt(e)})")
         print(f"(f) cpu_2proc_scaling={bench_cpu_scaling():.2f}x  (2 processes spinning at once vs one alone)")
+    print(f"(g) write_streaming_fps={g:.0f} frames/s  ({g * frame_bytes / 1e9:.2f} GB/s, the same bytes by the "
+          f"render kernel's 16-byte streaming stores; (a)/(g) = {fa / g:.3f}; for comparison, not the baseline)")
     for name, us in phases.items():
         print(f"phase_{name}_us_per_frame={us:.3f} us  (one process, best of {args.repeats})")
     print(f"write_baseline_us_per_frame={1e6 / fd:.3f} us")

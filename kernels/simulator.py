@@ -159,10 +159,13 @@ class BilliardSim:
         self._w_mask = v(bm)
 
         def as_bytes(t: torch.Tensor | None) -> wp.array:
-            return v((t if t is not None else self._dummy_mask).view(-1).view(torch.uint8))
+            return v((t if t is not None else self._dummy_mask).reshape(-1).view(torch.uint8))
 
-        # The same memory as flat bytes, for the one-pass kernel's copies.
-        self._w_u8_bytes, self._w_float_bytes, self._w_mask_bytes = map(as_bytes, (u8, fl, bm))
+        def rows_of_bytes(t: torch.Tensor) -> wp.array:
+            return v(t.reshape(t.shape[0], -1).view(torch.uint8))  # [images, bytes of one image]
+
+        # The same memory as bytes, an image a row, for the one-pass kernel's copies.
+        self._w_u8_bytes, self._w_float_bytes, self._w_mask_bytes = map(rows_of_bytes, (u8, fl, bm))
         if self.one_pass:
             sp, sf, sm = self._scratch_pixels, self._scratch_float, self._scratch_mask
             self._w_scratch = (v(sp, dtype=wp.vec3ub), as_bytes(sp), v(sf), as_bytes(sf), v(sm), as_bytes(sm))

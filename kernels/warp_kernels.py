@@ -635,7 +635,7 @@ def fill_floats(dst: wp.array(dtype=wp.uint8), offset: wp.int64, value: wp.float
 
 
 @wp.func_native("""
-unsigned char* d = (unsigned char*)dst.data + dst_offset;
+unsigned char* d = (unsigned char*)dst.data + (long long)row * (long long)dst.strides[0];
 const unsigned char* s = (const unsigned char*)src.data + src_offset;
 #if defined(__CUDA_ARCH__)
 for (long long k = 0; k < n; ++k) d[k] = s[k];
@@ -662,14 +662,17 @@ memcpy(d, s, (size_t)n);
 #endif
 """)
 def copy_bytes(
-    dst: wp.array(dtype=wp.uint8),
-    dst_offset: wp.int64,
+    dst: wp.array2d(dtype=wp.uint8),
+    row: wp.int32,
     src: wp.array(dtype=wp.uint8),
     src_offset: wp.int64,
     n: wp.int64,
     streaming: wp.int32,
 ):
-    """dst[dst_offset : dst_offset + n] = src[src_offset : src_offset + n], with streaming stores if asked (x86)."""
+    """dst[row, :n] = src[src_offset : src_offset + n], with streaming stores if asked (x86).
+
+    dst is 2-D (a row a frame) because Warp array dimensions are 32-bit: a dataset's frames exceed 2**31 bytes.
+    """
     ...
 
 
@@ -790,9 +793,9 @@ def render_frame_one_pass(
     scratch_float_bytes: wp.array(dtype=wp.uint8),
     scratch_mask: wp.array3d(dtype=wp.uint8),
     scratch_mask_bytes: wp.array(dtype=wp.uint8),
-    pixels_u8_bytes: wp.array(dtype=wp.uint8),
-    pixels_float_bytes: wp.array(dtype=wp.uint8),
-    ball_mask_bytes: wp.array(dtype=wp.uint8),
+    pixels_u8_bytes: wp.array2d(dtype=wp.uint8),
+    pixels_float_bytes: wp.array2d(dtype=wp.uint8),
+    ball_mask_bytes: wp.array2d(dtype=wp.uint8),
     boxes: wp.array2d(dtype=wp.vec4f),
     position_out: wp.array2d(dtype=wp.vec2f),
     velocity_out: wp.array2d(dtype=wp.vec2f),
@@ -801,7 +804,7 @@ def render_frame_one_pass(
 
     The thread builds the scene's images in scratch slot b % slots (background, then draw_ball for every ball in
     ascending order) and copies them to image b * frames_per_scene + frame of the buffers (`*_bytes`: the same
-    memory as flat bytes), with streaming stores when `streaming` is set. Warp's CPU backend runs a launch's
+    memory as bytes, a row an image), with streaming stores when `streaming` is set. Warp's CPU backend runs a launch's
     threads one after another, so one slot serves them all there; with one slot per scene any device could run it.
     The output equals fill-then-render_frame's byte for byte (tested): the same draw_ball on the same background.
     """
@@ -828,9 +831,9 @@ def render_frame_one_pass(
                   write_float, write_mask, lut_scale, lut, q_visible, q_zero, scratch_u8, scratch_float, scratch_mask)
     if write_u8 != 0:
         n = plane * wp.int64(3)
-        copy_bytes(pixels_u8_bytes, wp.int64(f) * n, scratch_u8_bytes, wp.int64(slot) * n, n, streaming)
+        copy_bytes(pixels_u8_bytes, f, scratch_u8_bytes, wp.int64(slot) * n, n, streaming)
     if write_float != 0:
         n = plane * wp.int64(12)
-        copy_bytes(pixels_float_bytes, wp.int64(f) * n, scratch_float_bytes, wp.int64(slot) * n, n, streaming)
+        copy_bytes(pixels_float_bytes, f, scratch_float_bytes, wp.int64(slot) * n, n, streaming)
     if write_mask != 0:
-        copy_bytes(ball_mask_bytes, wp.int64(f) * plane, scratch_mask_bytes, wp.int64(slot) * plane, plane, streaming)
+        copy_bytes(ball_mask_bytes, f, scratch_mask_bytes, wp.int64(slot) * plane, plane, streaming)

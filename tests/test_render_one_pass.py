@@ -90,3 +90,22 @@ def test_partial_reset_then_render_matches_parallel_form():
         sim.reset(1, split_stream("train"), torch.arange(32), episode=torch.ones(32, dtype=torch.int32), mask=mask)
         sim.render(0)
     assert_same(sims[0].buffers, sims[1].buffers)
+
+
+@pytest.mark.slow
+def test_buffers_past_2_gib():
+    """2048 x 100 SimB frames are 2.5 GB of pixels: past a 32-bit byte index, which the one-pass copy must not use."""
+    cfg = preset("simb")
+    B, T = 2048, 100
+    sim = BilliardSim(cfg, B, frames=T, outputs=("pixels",))
+    assert sim.buffers.pixels.numel() > 2**31
+    sim.reset(0, split_stream("train"), torch.arange(B))
+    start = (sim.state_position.clone(), sim.state_velocity.clone(), sim.borders.clone(), sim.bar_center.clone())
+    sim.run()
+    # The last scenes' frames, whose bytes lie past 2**31, against the parallel form from the same start.
+    tail = slice(B - 8, B)
+    check = BilliardSim(cfg, 8, frames=T, outputs=("pixels",), one_pass=False)
+    check.set_state(start[0][tail], start[1][tail], start[2][tail], start[3][tail])
+    check.run()
+    assert torch.equal(sim.buffers.pixels[tail], check.buffers.pixels)
+    assert torch.equal(sim.buffers.boxes[tail], check.buffers.boxes)
