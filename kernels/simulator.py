@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
+import os
+import sys
+import tempfile
 from dataclasses import dataclass
 
 import torch
@@ -12,12 +16,36 @@ from .config import GREY_U8, ConfigError, SceneConfig
 
 _wp_ready = False
 
+NO_DRIVER_WARNING = "Warp CUDA warning: Could not find or load the NVIDIA CUDA driver"
+"""What Warp's native start-up prints on every machine without a GPU; simb runs on the CPU there, as documented."""
+
+
+@contextlib.contextmanager
+def _native_stderr_without(line_start: str):
+    """Capture what native code writes to file descriptor 2 and pass on every line except those starting so."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile(mode="w+b") as captured:
+        os.dup2(captured.fileno(), 2)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            captured.seek(0)
+            kept = [ln for ln in captured.read().decode(errors="replace").splitlines(True)
+                    if not ln.startswith(line_start)]
+            if kept:
+                sys.stderr.write("".join(kept))
+                sys.stderr.flush()
+
 
 def init_warp() -> None:
-    """Initialise Warp once per process (quietly)."""
+    """Initialise Warp once per process, without its no-GPU warning (other start-up messages are passed on)."""
     global _wp_ready
     if not _wp_ready:
-        wp.init()
+        with _native_stderr_without(NO_DRIVER_WARNING):
+            wp.init()
         _wp_ready = True
 
 

@@ -212,3 +212,20 @@ def test_generate_and_show_end_to_end(tmp_path):
     assert Image.open(png).size[0] > 192 and Image.open(gif).n_frames == 12
     r = simb("show", out, "--video", "9", "--out", png, check=False)
     assert r.returncode == 2 and "--video 9: the dataset holds videos 0..2" in r.stderr
+
+
+def test_no_gpu_warning_at_start_up(tmp_path):
+    """Warp's native "no CUDA driver" line is kept off stderr (simb runs on the CPU there); the command still works."""
+    from kernels.simulator import NO_DRIVER_WARNING
+
+    r = simb("generate", "--preset", "simb", "--videos", 2, "--frames", 3, "--out", tmp_path / "d", "--workers", 1)
+    assert NO_DRIVER_WARNING not in r.stderr and NO_DRIVER_WARNING not in r.stdout
+
+
+def test_native_stderr_filter_passes_other_lines(capfd):
+    from kernels.simulator import _native_stderr_without
+
+    with _native_stderr_without("drop me"):
+        os.write(2, b"drop me: this line\nkeep me\n")
+    err = capfd.readouterr().err
+    assert "keep me" in err and "drop me" not in err
