@@ -95,6 +95,6 @@ def trajectory_picture(runs: Path, names: list[str], out: Path, window: int = 0)
         ax.set_yticks([])
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120)
+    fig.savefig(out, dpi=120, bbox_inches="tight")  # two-line titles: tight_layout alone clipped their top
     plt.close(fig)
     return out
