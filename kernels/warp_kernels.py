@@ -677,52 +677,18 @@ def copy_bytes(
 
 
 @wp.func
-def fill_background_u8(
-    b: wp.int32,
-    dst: wp.array(dtype=wp.uint8),
-    offset: wp.int64,
-    height: wp.int32,
-    width: wp.int32,
-    borders: wp.array2d(dtype=wp.int32),
-    bar_center: wp.array(dtype=wp.int32),
-    has_bar: wp.int32,
-    bar_half: wp.int32,
-    grey: wp.int32,
-    channels: wp.int32,
-):
-    """Scene b's background (grey wherever init_scenes' env_mask is not free, else 0), `channels` bytes a pixel.
-
-    By segments from the border widths and bar centre, each one memset: all 0, the top and bottom border rows as
-    one block each, then per interior row its left and right border and the bar's columns.
-    """
-    row_bytes = wp.int64(width * channels)
-    top = wp.min(borders[b, 0], height)
-    left = wp.min(borders[b, 1], width)
-    bottom_start = wp.max(height - borders[b, 2], top)
-    right_start = wp.max(width - borders[b, 3], left)
-    fill_bytes(dst, offset, 0, wp.int64(height) * row_bytes)
-    if top > 0:
-        fill_bytes(dst, offset, grey, wp.int64(top) * row_bytes)
-    if bottom_start < height:
-        fill_bytes(dst, offset + wp.int64(bottom_start) * row_bytes, grey, wp.int64(height - bottom_start) * row_bytes)
-    c0 = wp.int32(0)
-    c1 = wp.int32(-1)
-    if has_bar != 0:
-        c0 = wp.max(bar_center[b] - bar_half, 0)
-        c1 = wp.min(bar_center[b] + bar_half, width - 1)
-    if left > 0 or right_start < width or c1 >= c0:
-        for row in range(top, bottom_start):
-            o = offset + wp.int64(row) * row_bytes
-            if left > 0:
-                fill_bytes(dst, o, grey, wp.int64(left * channels))
-            if right_start < width:
-                fill_bytes(dst, o + wp.int64(right_start * channels), grey, wp.int64((width - right_start) * channels))
-            if c1 >= c0:
-                fill_bytes(dst, o + wp.int64(c0 * channels), grey, wp.int64((c1 - c0 + 1) * channels))
+def fill_run(dst: wp.array(dtype=wp.uint8), offset: wp.int64, n: wp.int64, value_u8: wp.int32, value_float: wp.float32,
+             as_float: wp.int32):
+    """Elements offset .. offset + n - 1 of dst = the value: bytes, or float32s of the float buffer dst views."""
+    if n > wp.int64(0):
+        if as_float != 0:
+            fill_floats(dst, offset, value_float, n)
+        else:
+            fill_bytes(dst, offset, value_u8, n)
 
 
 @wp.func
-def fill_background_float(
+def fill_background(
     b: wp.int32,
     dst: wp.array(dtype=wp.uint8),
     offset: wp.int64,
@@ -732,19 +698,26 @@ def fill_background_float(
     bar_center: wp.array(dtype=wp.int32),
     has_bar: wp.int32,
     bar_half: wp.int32,
-    grey: wp.float32,
+    grey_u8: wp.int32,
+    grey_float: wp.float32,
+    channels: wp.int32,
+    as_float: wp.int32,
 ):
-    """fill_background_u8's rule as one float32 [H, W] plane at float `offset` of the float32 buffer dst views."""
+    """Scene b's background at element `offset` of dst: grey wherever init_scenes' env_mask is not free, else 0.
+
+    `channels` elements a pixel, bytes (as_float = 0) or float32s (an image plane: channels = 1). By runs from the
+    border widths and bar centre: all 0, the top and bottom border rows as one run each, then per interior row its
+    left and right border and the bar's columns.
+    """
+    row_len = wp.int64(width * channels)
     top = wp.min(borders[b, 0], height)
     left = wp.min(borders[b, 1], width)
     bottom_start = wp.max(height - borders[b, 2], top)
     right_start = wp.max(width - borders[b, 3], left)
-    w = wp.int64(width)
-    fill_floats(dst, offset, wp.float32(0.0), wp.int64(height) * w)
-    if top > 0:
-        fill_floats(dst, offset, grey, wp.int64(top) * w)
-    if bottom_start < height:
-        fill_floats(dst, offset + wp.int64(bottom_start) * w, grey, wp.int64(height - bottom_start) * w)
+    fill_run(dst, offset, wp.int64(height) * row_len, 0, wp.float32(0.0), as_float)
+    fill_run(dst, offset, wp.int64(top) * row_len, grey_u8, grey_float, as_float)
+    fill_run(dst, offset + wp.int64(bottom_start) * row_len, wp.int64(height - bottom_start) * row_len, grey_u8,
+             grey_float, as_float)
     c0 = wp.int32(0)
     c1 = wp.int32(-1)
     if has_bar != 0:
@@ -752,13 +725,12 @@ def fill_background_float(
         c1 = wp.min(bar_center[b] + bar_half, width - 1)
     if left > 0 or right_start < width or c1 >= c0:
         for row in range(top, bottom_start):
-            o = offset + wp.int64(row) * w
-            if left > 0:
-                fill_floats(dst, o, grey, wp.int64(left))
-            if right_start < width:
-                fill_floats(dst, o + wp.int64(right_start), grey, wp.int64(width - right_start))
-            if c1 >= c0:
-                fill_floats(dst, o + wp.int64(c0), grey, wp.int64(c1 - c0 + 1))
+            o = offset + wp.int64(row) * row_len
+            fill_run(dst, o, wp.int64(left * channels), grey_u8, grey_float, as_float)
+            fill_run(dst, o + wp.int64(right_start * channels), wp.int64((width - right_start) * channels), grey_u8,
+                     grey_float, as_float)
+            fill_run(dst, o + wp.int64(c0 * channels), wp.int64((c1 - c0 + 1) * channels), grey_u8, grey_float,
+                     as_float)
 
 
 @wp.kernel
@@ -816,14 +788,14 @@ def render_frame_one_pass(
         return
     slot = b % scratch_u8.shape[0]
     plane = wp.int64(height * width)
+    grey_float = wp.float32(grey) / wp.float32(255.0)
     if write_u8 != 0:
-        fill_background_u8(b, scratch_u8_bytes, wp.int64(slot) * plane * wp.int64(3), height, width, borders,
-                           bar_center, has_bar, bar_half, grey, 3)
+        fill_background(b, scratch_u8_bytes, wp.int64(slot) * plane * wp.int64(3), height, width, borders, bar_center,
+                        has_bar, bar_half, grey, grey_float, 3, 0)
     if write_float != 0:
-        g = wp.float32(grey) / wp.float32(255.0)
         for ch in range(3):
-            fill_background_float(b, scratch_float_bytes, wp.int64(slot * 3 + ch) * plane, height, width, borders,
-                                  bar_center, has_bar, bar_half, g)
+            fill_background(b, scratch_float_bytes, wp.int64(slot * 3 + ch) * plane, height, width, borders,
+                            bar_center, has_bar, bar_half, grey, grey_float, 1, 1)
     if write_mask != 0:
         fill_bytes(scratch_mask_bytes, wp.int64(slot) * plane, 0, plane)
     for i in range(num_balls):
