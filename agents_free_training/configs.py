@@ -21,7 +21,8 @@ class TrainConfig:
     """One training run of RPCIN on passive billiard rollouts, and its evaluation."""
 
     protocol: str = "cpu"
-    """Named schedule whose values fill every field not given explicitly: paper (GPUs) or cpu (2 cores, ~15 min)."""
+    """Named schedule whose values fill every field not given explicitly: paper (GPUs), cpu (2 cores, ~15 min a run)
+    or cpu-sweep (2 cores, ~5 min a run, for whole experiments)."""
     preset: str = "simb"
     """Scene family (kernels.PRESETS): simb, simb-border, simb-split, simb-split-published."""
     source: str = "dataset"
@@ -93,6 +94,9 @@ PROTOCOLS: dict[str, dict[str, Any]] = {
     # Sized for a 2-core CPU: about 15 minutes a run (measured in benchmarks/bench_train.py and the study notes).
     "cpu": dict(batch_size=32, steps=1400, train_videos=1000, test_videos=100, t_pred=20,
                 warmup_steps=100, eval_window_stride=4, checkpoint_every=100, log_every=10),
+    # The study's sweep on a 2-core CPU: ~5 minutes a cell, so E1 + E2 (40 cells) take ~3.5 hours per seed.
+    "cpu-sweep": dict(batch_size=32, steps=400, train_videos=1000, test_videos=100, t_pred=20,
+                      warmup_steps=50, eval_window_stride=4, checkpoint_every=50, log_every=10),
     # Seconds: for tests and the quick demo's smoke runs.
     "tiny": dict(batch_size=8, steps=20, train_videos=8, test_videos=4, t_pred=4, frames=40,
                  warmup_steps=5, eval_window_stride=8, checkpoint_every=10, log_every=5, eval_t_pred=24),

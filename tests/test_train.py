@@ -195,7 +195,7 @@ def test_evaluation_is_deterministic_and_complete(tmp_path, data_root):
 
 
 @pytest.mark.parametrize("overrides,match", [
-    ({"protocol": "gpu"}, "protocol='gpu' is not one of paper, cpu, tiny"),
+    ({"protocol": "gpu"}, "protocol='gpu' is not one of paper, cpu, cpu-sweep, tiny"),
     ({"steps": 0}, "steps=0 must be an integer >= 1"),
     ({"source": "web"}, "source='web' is not one of dataset, env"),
     ({"model": {"padding_mode": "mirror"}}, "padding_mode='mirror' is not one of zeros, reflect"),
@@ -263,3 +263,10 @@ def test_non_finite_predictions_count_as_failing(data_root):
     r = evaluate_model(Broken(), tiny(data_root), progress=False)
     assert r["diverged"] and r["nonfinite_windows"] == 1 and r["fails_to_encode_position"]
     assert "DIVERGED" in one_line(r)
+
+
+@pytest.mark.parametrize("protocol", ["paper", "cpu", "cpu-sweep", "tiny"])
+def test_every_protocol_resolves_and_schedules(protocol):
+    cfg = resolve_config({"protocol": protocol})
+    assert cfg.protocol == protocol and 0 <= cfg.warmup_steps < cfg.steps
+    assert lr_at(cfg, 0) == 0 and tau_at(cfg, cfg.steps - 1) == pytest.approx(1.0)
