@@ -610,16 +610,13 @@ def render_frame(
 # the buffer once, with non-temporal (streaming) stores where the buffer is large: each output byte crosses the
 # memory bus once and no line is read for ownership first.
 
-_BYTES_NATIVE = """
+@wp.func_native("""
 #if defined(__CUDA_ARCH__)
 for (long long k = 0; k < n; ++k) ((unsigned char*)dst.data)[offset + k] = (unsigned char)value;
 #else
 memset((unsigned char*)dst.data + offset, value, (size_t)n);
 #endif
-"""
-
-
-@wp.func_native(_BYTES_NATIVE)
+""")
 def fill_bytes(dst: wp.array(dtype=wp.uint8), offset: wp.int64, value: wp.int32, n: wp.int64):
     """dst[offset : offset + n] = value (bytes)."""
     ...
@@ -776,8 +773,9 @@ def render_frame_one_pass(
 
     The thread builds the scene's images in scratch slot b % slots (background, then draw_ball for every ball in
     ascending order) and copies them to image b * frames_per_scene + frame of the buffers (`*_bytes`: the same
-    memory as bytes, a row an image), with streaming stores when `streaming` is set. Warp's CPU backend runs a launch's
-    threads one after another, so one slot serves them all there; with one slot per scene any device could run it.
+    memory as bytes, a row an image), with streaming stores when `streaming` is set. Warp's CPU backend runs a
+    launch's threads one after another, so one slot serves them all there; with one slot per scene any device could
+    run it.
     The output equals fill-then-render_frame's byte for byte (tested): the same draw_ball on the same background.
     """
     b = wp.tid()
