@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import statistics
 import time
 from dataclasses import dataclass, field
@@ -170,6 +171,10 @@ def _plot(experiment: str, rows: list[dict], out: Path) -> Path | None:
         ax.bar(range(len(done)), [r["P1"] for r in done], yerr=[r["P1_std"] for r in done], capsize=2,
                color=["#c44" if r["fails"] and all(r["fails"]) else "#48c" for r in done])
         ax.set_xticks(range(len(done)), labels, rotation=90, fontsize=6)
+        # Diverged cells have no finite P1 to draw: say so where their bar would be, not leave a gap.
+        for k, r in enumerate(done):
+            if not math.isfinite(r["P1"]):
+                ax.text(k, 2, "diverged ✗", rotation=90, ha="center", va="bottom", fontsize=7, color="#c44")
     consts = [r["P1_constant"] for r in done]
     ax.axhline(statistics.fmean(consts), color="k", ls="--", lw=1, label="constant predictor")
     ax.set_ylabel("P1")
