@@ -247,8 +247,6 @@ class BilliardSim:
             outputs=[self._w_pos, self._w_vel, self._w_borders, self._w_bar, self._w_env, self._w_tries],
             device=self.wp_device,
         )
-        if self._has_border:
-            self._refresh_background()
 
     def failed_scenes(self) -> torch.Tensor:
         """Indices of scenes whose initial state could not be placed within init_max_tries (host sync)."""
@@ -269,7 +267,6 @@ class BilliardSim:
         if bar_center is not None:
             self.bar_center.copy_(bar_center.to(self.device, torch.int32))
         self.env_mask.copy_(self._env_mask_from_params())
-        self._refresh_background()
 
     def _env_mask_from_params(self) -> torch.Tensor:
         """The environment mask implied by `borders` and `bar_center` (same rule as init_scenes)."""
@@ -284,13 +281,6 @@ class BilliardSim:
             bar = (cols >= c - self.config.bar_half) & (cols <= c + self.config.bar_half)
             mask = torch.where(bar.expand_as(mask), torch.full_like(mask, 2), mask)
         return mask
-
-    def _refresh_background(self) -> None:
-        """Cache the static background: grey wherever the environment mask is not free.
-
-        Recomputed whole after partial resets too: unmasked scenes keep their env_mask, hence their background.
-        """
-        self._background = (self.env_mask != 0).to(torch.uint8) * GREY_U8  # [B, H, W]
 
     # ----------------------------------------------------------------------------------------------
     def step(self, impulse: torch.Tensor | None = None) -> None:
@@ -325,14 +315,17 @@ class BilliardSim:
         """Reset image buffers to the static background: every frame (None) or one frame index."""
         fb = self.buffers
         sl = slice(None) if frame is None else slice(frame, frame + 1)
+        # Grey wherever the environment mask is not free; derived here, where it is used (the CPU's one-pass render
+        # draws its own background from the border widths and bar, so a cache would be kept up to date for nothing).
+        background = (self.env_mask != 0).to(torch.uint8) * GREY_U8 if self._has_border else None  # [B, H, W]
         if fb.pixels is not None:
             if self._has_border:
-                fb.pixels[:, sl].copy_(self._background[:, None, :, :, None].expand_as(fb.pixels[:, sl]))
+                fb.pixels[:, sl].copy_(background[:, None, :, :, None].expand_as(fb.pixels[:, sl]))
             else:
                 _zero(fb.pixels[:, sl])
         if fb.pixels_float is not None:
             if self._has_border:
-                grey = self._background.to(torch.float32).div_(255.0)  # [B, H, W]
+                grey = background.to(torch.float32).div_(255.0)  # [B, H, W]
                 fb.pixels_float[:, sl].copy_(grey[:, None, None].expand_as(fb.pixels_float[:, sl]))
             else:
                 _zero(fb.pixels_float[:, sl])
