@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from kernels.config import PRESETS, ConfigError, SPLIT_STREAMS, preset
+from kernels.scene_config import PRESETS, SimbError, SPLIT_STREAMS, preset
 
 
 class CliError(Exception):
@@ -29,7 +29,7 @@ def add_scene_arguments(p: argparse.ArgumentParser, default_preset: str = "simb"
 def scene_config_from_args(a: argparse.Namespace):
     over = dict(height=a.height, width=a.width, num_balls=a.balls, radius=a.radius)
     if a.preset not in PRESETS:
-        raise ConfigError(f"--preset {a.preset!r}: unknown; choose one of {', '.join(PRESETS)}")
+        raise SimbError(f"--preset {a.preset!r}: unknown; choose one of {', '.join(PRESETS)}")
     base = PRESETS[a.preset]
     if a.border_min is not None or a.border_max is not None:
         lo = a.border_min if a.border_min is not None else base.border_range[0]
@@ -37,7 +37,7 @@ def scene_config_from_args(a: argparse.Namespace):
         over["border_range"] = (lo, hi)
     if a.bar_min is not None or a.bar_max is not None:
         if base.bar_center_range is None and (a.bar_min is None or a.bar_max is None):
-            raise ConfigError("--bar-min/--bar-max: a preset without a bar needs both")
+            raise SimbError("--bar-min/--bar-max: a preset without a bar needs both")
         lo = a.bar_min if a.bar_min is not None else base.bar_center_range[0]
         hi = a.bar_max if a.bar_max is not None else base.bar_center_range[1]
         over["bar_center_range"] = (lo, hi)
@@ -46,9 +46,9 @@ def scene_config_from_args(a: argparse.Namespace):
 
 # --------------------------------------------------------------------------------------------------
 def cmd_train(a: argparse.Namespace) -> int:
-    from .configs import overrides_from_args, resolve_config
+    from .run_config import overrides_from_args, resolve_config
     from .evaluate import evaluate_run, one_line
-    from .train import Trainer, TrainingError
+    from .trainer import Trainer, TrainingError
 
     cfg = resolve_config(overrides_from_args(a))
     run_dir = Path(a.run_dir) if a.run_dir else Path("runs") / default_run_name(cfg)
@@ -83,7 +83,7 @@ def cmd_eval(a: argparse.Namespace) -> int:
 
 
 def cmd_study(a: argparse.Namespace) -> int:
-    from .configs import overrides_from_args
+    from .run_config import overrides_from_args
     from .study import EXPERIMENTS, feature_map_picture, run_study, write_report
 
     out = Path(a.out) if a.out else Path("studies") / a.experiment
@@ -118,14 +118,14 @@ def cmd_probe(a: argparse.Namespace) -> int:
     import json as _json
     import time
 
-    from .configs import resolve_config
+    from .run_config import resolve_config
     from .model_config import HOURGLASS_INPUTS, PADDING_MODES
     from .probe import format_probe_table, probe_grid, probe_position
 
     t0 = time.perf_counter()
     kw = dict(num_boxes=a.num_boxes, seed=a.seed, source=a.source)
     if a.run:
-        from .train import load_trained_model
+        from .trainer import load_trained_model
 
         model, cfg, step = load_trained_model(a.run)
         rows = [probe_position(cfg.model, model=model, frames_fn=_scene_frames(cfg.preset, a.frames), **kw)]
@@ -151,7 +151,7 @@ def _scene_frames(preset_name: str, kind: str):
         return None
     import torch
 
-    from kernels.config import PRESETS
+    from kernels.scene_config import PRESETS
     from kernels.generate import render_videos
 
     cfg = PRESETS[preset_name]
@@ -208,7 +208,7 @@ def cmd_show(a: argparse.Namespace) -> int:
 
 
 def register_training_commands(sub) -> None:
-    from .configs import add_config_arguments
+    from .run_config import add_config_arguments
 
     t = sub.add_parser("train", help="train RPCIN on passive rollouts (resumes a killed run with the same command)")
     t.add_argument("--run-dir", help="run directory (default runs/<preset>-<knobs>-<protocol>-s<seed>)")
@@ -302,7 +302,7 @@ def main(argv: list[str] | None = None) -> int:
     a = parser.parse_args(argv)
     try:
         return int(a.func(a) or 0)
-    except (ConfigError, CliError, ValueError, FileNotFoundError) as e:
+    except (SimbError, CliError, ValueError, FileNotFoundError) as e:
         print(f"simb {a.command}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -22,9 +22,9 @@ DEMO_PROTOCOL = dict(protocol="cpu", batch_size=16, steps=300, t_pred=10, train_
 
 
 def run_demo(out: str | Path = "demo", steps: int | None = None, progress: bool = True, extra: dict | None = None) -> dict:
-    from .configs import resolve_config
+    from .run_config import resolve_config
     from .evaluate import evaluate_run
-    from .train import Trainer
+    from .trainer import Trainer
 
     out = Path(out)
     t0 = time.time()
@@ -68,8 +68,8 @@ def trajectory_picture(runs: Path, names: list[str], out: Path, window: int = 0)
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .data import EvalWindows
-    from .train import load_trained_model, normalise_boxes, to_model_frames
+    from .batches import EvalWindows
+    from .trainer import load_trained_model, normalise_boxes, to_model_frames
 
     models = [load_trained_model(runs / n) for n in names]
     cfg = models[0][1]

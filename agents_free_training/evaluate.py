@@ -10,8 +10,8 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from .configs import TrainConfig
-from .train import RESULTS, atomic_write_text, load_trained_model, normalise_boxes, to_model_frames
+from .run_config import TrainConfig
+from .trainer import RESULTS, atomic_write_text, load_trained_model, normalise_boxes, to_model_frames
 
 P1_STEPS = 20
 """P1 averages steps 1..20, P2 steps 21..40 (rpcin-reference.md)."""
@@ -45,7 +45,7 @@ def evaluate_model(model, cfg: TrainConfig, progress: bool = True) -> dict:
     """Every test window with eval_t_pred steps: P1, P2, S1, S2, and the same for predicting the mean centre."""
     from tqdm import tqdm
 
-    from .data import EvalWindows
+    from .batches import EvalWindows
 
     torch.set_num_threads(cfg.threads)
     model.eval()

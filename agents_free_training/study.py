@@ -63,9 +63,9 @@ def run_study(experiment: str, out: str | Path, seeds: list[int], base_overrides
     """Train and evaluate every (cell, seed) that has no results yet, then write the report. Returns the report."""
     from tqdm import tqdm
 
-    from .configs import resolve_config
+    from .run_config import resolve_config
     from .evaluate import evaluate_run
-    from .train import RESULTS, Trainer
+    from .trainer import RESULTS, Trainer
 
     out = Path(out)
     todo = experiment_cells(experiment)
@@ -200,12 +200,12 @@ def feature_map_picture(out: str | Path, preset: str = "simb", runs_dir: str | P
     import matplotlib.pyplot as plt
     import torch
 
-    from kernels.config import PRESETS
+    from kernels.scene_config import PRESETS
     from kernels.generate import render_videos
 
-    from .configs import resolve_config
+    from .run_config import resolve_config
     from .model import RPCIN
-    from .train import load_trained_model, to_model_frames
+    from .trainer import load_trained_model, to_model_frames
 
     scene = PRESETS[preset]
     video = render_videos(scene, 12345, "test", 0, 1, 1)

@@ -24,10 +24,10 @@ PUBLISHED = {16: 23.0, 64: 30.0}
 def measure(batch: int, steps: int, warmup: int, data_root: str, threads: int) -> tuple[float, float]:
     import torch
 
-    from agents_free_training.configs import resolve_config
-    from agents_free_training.data import TrainBatches
-    from agents_free_training.train import build_model, lr_at, normalise_boxes, prediction_loss, tau_at, time_weights
-    from agents_free_training.train import to_model_frames
+    from agents_free_training.run_config import resolve_config
+    from agents_free_training.batches import TrainBatches
+    from agents_free_training.trainer import build_model, lr_at, normalise_boxes, prediction_loss, tau_at, time_weights
+    from agents_free_training.trainer import to_model_frames
 
     cfg = resolve_config({"protocol": "cpu", "batch_size": batch, "t_pred": 20, "steps": warmup + steps,
                           "train_videos": 64, "data_root": data_root, "threads": threads})

@@ -1,7 +1,7 @@
 """Batched TorchRL environments over the Warp billiard simulator, and the training-window data sources."""
 
 from .billiards_env import ACTION_KEY, BilliardsEnv, PassivePolicy, resolve_scene_config
-from .data import (
+from .window_sources import (
     FRAME_KEYS,
     WINDOW_KEYS,
     DatasetWindows,

@@ -11,7 +11,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from kernels import BilliardSim, ConfigError, SceneConfig, split_stream
+from kernels import BilliardSim, SimbError, SceneConfig, split_stream
 from kernels import preset as preset_config
 
 ACTION_KEY = "impulse"
@@ -32,7 +32,7 @@ def _is_int(value) -> bool:
 
 def resolve_scene_config(preset: str, scene_config: SceneConfig | Mapping | None) -> SceneConfig:
     """The preset's SceneConfig; a mapping in scene_config replaces some of its fields, a SceneConfig replaces it all."""
-    base = preset_config(preset)  # raises ConfigError (a ValueError) naming the preset and the known ones
+    base = preset_config(preset)  # raises SimbError (a ValueError) naming the preset and the known ones
     if isinstance(scene_config, SceneConfig):
         return scene_config
     if scene_config is None:
@@ -106,7 +106,7 @@ class BilliardsEnv(EnvBase):
         _need(_is_int(max_steps) and max_steps >= 1, f"max_steps={max_steps!r}: must be an integer >= 1")
         _need(_is_int(scene_offset) and scene_offset >= 0, f"scene_offset={scene_offset!r}: must be an integer >= 0")
         self._check_seed(seed)
-        stream = split_stream(split)  # raises ConfigError naming the split and the known ones
+        stream = split_stream(split)  # raises SimbError naming the split and the known ones
         _need(reward_fn is None or callable(reward_fn), f"reward_fn={reward_fn!r}: must be a callable td -> [B, 1] or None")
         for name, flag in (("pixels", pixels), ("pixels_float", pixels_float), ("masks", masks)):
             _need(isinstance(flag, bool), f"{name}={flag!r}: must be True or False")
@@ -248,7 +248,7 @@ class BilliardsEnv(EnvBase):
         failed = self.sim.failed_scenes()
         if len(failed):
             cfg = self.scene_config
-            raise ConfigError(
+            raise SimbError(
                 f"scene {self.scene_offset + int(failed[0])}: could not place {cfg.num_balls} balls of radius "
                 f"{cfg.radius:g} after {cfg.init_max_tries} tries; use fewer or smaller balls"
             )

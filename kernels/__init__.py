@@ -1,12 +1,12 @@
 """Warp kernels that simulate and render batches of SimB, SimB-Border and SimB-Split billiard scenes."""
 
-from .config import (
+from .errors import SimbError
+from .scene_config import (
     ENV_BAR,
     ENV_BORDER,
     ENV_FREE,
     PRESETS,
     SPLIT_STREAMS,
-    ConfigError,
     SceneConfig,
     preset,
     split_stream,
@@ -15,7 +15,7 @@ from .simulator import OUTPUTS, BilliardSim, FrameBuffers, init_warp
 
 __all__ = [
     "SceneConfig",
-    "ConfigError",
+    "SimbError",
     "PRESETS",
     "preset",
     "split_stream",

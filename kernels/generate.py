@@ -14,7 +14,8 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict
 
-from .config import ConfigError, SceneConfig, split_stream
+from .errors import SimbError
+from .scene_config import SceneConfig, split_stream
 
 FORMAT = "simb-dataset/1"
 META_KEY = "simb"
@@ -125,7 +126,7 @@ def _check_writable(out: Path) -> None:
     while not probe.exists():
         probe = probe.parent
     if not probe.is_dir() or not os.access(probe, os.W_OK | os.X_OK):
-        raise ConfigError(f"--out {str(out)!r}: not writable ({str(probe)!r} is not a writable directory)")
+        raise SimbError(f"--out {str(out)!r}: not writable ({str(probe)!r} is not a writable directory)")
 
 
 def chunk_checksum(data: TensorDict, keys) -> str:
@@ -146,7 +147,7 @@ def render_videos(cfg: SceneConfig, seed: int, split: str, start: int, stop: int
     sim.reset(seed, split_stream(split), torch.arange(start, stop, dtype=torch.int64))
     failed = sim.failed_scenes()
     if len(failed):
-        raise ConfigError(
+        raise SimbError(
             f"could not place {cfg.num_balls} balls of radius {cfg.radius:g} in scene {start + int(failed[0])} "
             f"after {cfg.init_max_tries} tries: use fewer or smaller balls"
         )
@@ -198,21 +199,21 @@ def generate_dataset(
     chunk_size: int | None = None,
     progress: bool = True,
 ) -> Path:
-    """Write (or resume) a dataset; returns its directory. Raises ConfigError on bad input before writing anything."""
+    """Write (or resume) a dataset; returns its directory. Raises SimbError on bad input before writing anything."""
     if not isinstance(videos, int) or videos < 1:
-        raise ConfigError(f"--videos {videos!r}: must be an integer >= 1")
+        raise SimbError(f"--videos {videos!r}: must be an integer >= 1")
     if not isinstance(frames, int) or frames < 1:
-        raise ConfigError(f"--frames {frames!r}: must be an integer >= 1")
+        raise SimbError(f"--frames {frames!r}: must be an integer >= 1")
     if not isinstance(workers, int) or workers < 1:
-        raise ConfigError(f"--workers {workers!r}: must be an integer >= 1")
+        raise SimbError(f"--workers {workers!r}: must be an integer >= 1")
     if not 0 <= seed < 2**32:
-        raise ConfigError(f"--seed {seed!r}: must be in [0, 2**32)")
+        raise SimbError(f"--seed {seed!r}: must be in [0, 2**32)")
     split_stream(split)
     chunk_size_given = chunk_size
     if chunk_size is None:
         chunk_size = default_chunk_size(scene_config, frames)
     if chunk_size < 1:
-        raise ConfigError(f"--chunk-size {chunk_size!r}: must be >= 1")
+        raise SimbError(f"--chunk-size {chunk_size!r}: must be >= 1")
     req = GenerateRequest(scene_config, preset_name, split, videos, frames, seed, chunk_size)
     root = Path(out_dir)
     _check_writable(root)
@@ -221,7 +222,7 @@ def generate_dataset(
     existing = read_meta(root) if root.exists() else None
     if root.exists() and any(root.iterdir()):
         if existing is None and not force:
-            raise ConfigError(f"--out {str(root)!r}: exists and is not a simb dataset; pass --force to overwrite it")
+            raise SimbError(f"--out {str(root)!r}: exists and is not a simb dataset; pass --force to overwrite it")
         if existing is not None and not force:
             # The chunk layout does not change a byte of the data: a resume keeps the layout it started with.
             if chunk_size_given is None and "chunk_size" in existing:
@@ -229,7 +230,7 @@ def generate_dataset(
                 identity = _normalise(req.identity())
             same = {k: existing.get(k) for k in identity} == identity
             if not same:
-                raise ConfigError(
+                raise SimbError(
                     f"--out {str(root)!r}: holds a dataset made with other parameters; pass --force to overwrite it"
                 )
             if existing.get("complete"):

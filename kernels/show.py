@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 from tensordict import TensorDict
 
-from .config import ConfigError
+from .errors import SimbError
 
 BOX_COLORS = [(255, 80, 80), (80, 255, 80), (90, 140, 255), (255, 255, 0), (0, 255, 255), (255, 0, 255)]
 
@@ -16,7 +16,7 @@ def _video(root: str | Path, video: int) -> tuple[np.ndarray, np.ndarray]:
     td = TensorDict.load_memmap(root)
     V = td.batch_size[0]
     if not 0 <= video < V:
-        raise ConfigError(f"--video {video}: the dataset holds videos 0..{V - 1}")
+        raise SimbError(f"--video {video}: the dataset holds videos 0..{V - 1}")
     return td["pixels"][video].numpy(), td["boxes"][video].numpy()  # [T, H, W, 3] uint8, [T, N, 4]
 
 
@@ -26,7 +26,7 @@ def show_video(root: str | Path, video: int, out: str | Path, frames: int = 16, 
 
     out = Path(out)
     if out.suffix.lower() not in (".png", ".gif"):
-        raise ConfigError(f"--out {str(out)!r}: must end in .png (contact sheet) or .gif (animation)")
+        raise SimbError(f"--out {str(out)!r}: must end in .png (contact sheet) or .gif (animation)")
     pixels, boxes = _video(root, video)
     T, H, W, _ = pixels.shape
     if scale is None:

@@ -12,7 +12,8 @@ import torch
 import warp as wp
 
 from . import warp_kernels as K
-from .config import GREY_U8, ConfigError, SceneConfig
+from .errors import SimbError
+from .scene_config import GREY_U8, SceneConfig
 
 _wp_ready = False
 
@@ -94,12 +95,12 @@ class BilliardSim:
         one_pass: bool | None = None,
     ) -> None:
         if not isinstance(num_scenes, int) or num_scenes < 1:
-            raise ConfigError(f"num_scenes={num_scenes!r}: must be an integer >= 1")
+            raise SimbError(f"num_scenes={num_scenes!r}: must be an integer >= 1")
         if frames < 1:
-            raise ConfigError(f"frames={frames!r}: must be >= 1")
+            raise SimbError(f"frames={frames!r}: must be >= 1")
         unknown = set(outputs) - set(OUTPUTS)
         if unknown:
-            raise ConfigError(f"outputs {sorted(unknown)}: unknown; choose from {', '.join(OUTPUTS)}")
+            raise SimbError(f"outputs {sorted(unknown)}: unknown; choose from {', '.join(OUTPUTS)}")
         init_warp()
         self.config = config
         self.num_scenes = B = num_scenes
@@ -339,7 +340,7 @@ class BilliardSim:
         the CPU's one-pass render writes whole frames and needs no fill either way.
         """
         if not 0 <= frame < self.frames:
-            raise ConfigError(f"frame={frame}: buffers hold frames 0..{self.frames - 1}")
+            raise SimbError(f"frame={frame}: buffers hold frames 0..{self.frames - 1}")
         cfg = self.config
         fb = self.buffers
         if not hasattr(self, "_w_lut"):

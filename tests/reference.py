@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from kernels.config import SceneConfig
+from kernels.scene_config import SceneConfig
 
 U32 = np.uint32
 

@@ -13,7 +13,7 @@ import torch
 from tensordict import TensorDict
 
 import kernels.generate as gen
-from kernels import ConfigError, preset
+from kernels import SimbError, preset
 
 KEYS = ["pixels", "boxes", "position", "velocity", "ball_mask", "env_mask", "borders", "bar_center", "seed", "scene_index"]
 
@@ -133,14 +133,14 @@ def test_complete_dataset_is_not_overwritten_without_force(tmp_path):
     kw = dict(scene_config=cfg, preset_name="simb", split="train", frames=3, seed=0, progress=False)
     root = gen.generate_dataset(tmp_path / "d", videos=4, **kw)
     before = TensorDict.load_memmap(root)["pixels"].clone()
-    with pytest.raises(ConfigError, match="other parameters; pass --force"):
+    with pytest.raises(SimbError, match="other parameters; pass --force"):
         gen.generate_dataset(root, videos=5, **kw)
     assert torch.equal(TensorDict.load_memmap(root)["pixels"], before)
     gen.generate_dataset(root, videos=5, force=True, **kw)
     assert TensorDict.load_memmap(root).batch_size[0] == 5
     (tmp_path / "other").mkdir()
     (tmp_path / "other" / "notes.txt").write_text("mine")
-    with pytest.raises(ConfigError, match="not a simb dataset; pass --force"):
+    with pytest.raises(SimbError, match="not a simb dataset; pass --force"):
         gen.generate_dataset(tmp_path / "other", videos=2, **kw)
 
 

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 import reference as ref
-from kernels import BilliardSim, ConfigError, SceneConfig, preset, split_stream
+from kernels import BilliardSim, SimbError, SceneConfig, preset, split_stream
 
 PRESET_NAMES = ["simb", "simb-border", "simb-split"]
 VISIBLE_REACH = np.log(510.0) ** (1 / 8)
@@ -325,16 +325,16 @@ def test_partial_reset_touches_only_masked_scenes():
     ],
 )
 def test_bad_configs_name_the_value(kwargs, match):
-    with pytest.raises(ConfigError, match=match):
+    with pytest.raises(SimbError, match=match):
         SceneConfig(**kwargs)
 
 
 def test_bad_preset_and_split():
-    with pytest.raises(ConfigError, match="preset='nope': unknown; choose one of simb"):
+    with pytest.raises(SimbError, match="preset='nope': unknown; choose one of simb"):
         preset("nope")
-    with pytest.raises(ConfigError, match="split='dev'"):
+    with pytest.raises(SimbError, match="split='dev'"):
         split_stream("dev")
-    with pytest.raises(ConfigError, match="num_scenes=0"):
+    with pytest.raises(SimbError, match="num_scenes=0"):
         BilliardSim(preset("simb"), 0)
 
 
@@ -346,5 +346,5 @@ def test_unplaceable_scene_is_reported():
     sim = BilliardSim(cfg, 4)
     sim.reset(0, 0, torch.arange(4))
     assert len(sim.failed_scenes()) == 4
-    with pytest.raises(ConfigError, match="could not place 30 balls of radius 4"):
+    with pytest.raises(SimbError, match="could not place 30 balls of radius 4"):
         render_videos(cfg, 0, "train", 0, 4, 2)

@@ -8,9 +8,9 @@ import sys
 
 import pytest
 
-from agents_free_training.configs import resolve_config
+from agents_free_training.run_config import resolve_config
 from agents_free_training.study import EXPERIMENTS, experiment_cells, run_study, write_report
-from agents_free_training.train import Trainer
+from agents_free_training.trainer import Trainer
 
 
 def simb(*args, timeout=600):

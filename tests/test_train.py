@@ -12,10 +12,10 @@ import time
 import pytest
 import torch
 
-import agents_free_training.train as train_mod
-from agents_free_training.configs import ConfigValueError, resolve_config
+import agents_free_training.trainer as train_mod
+from agents_free_training.run_config import ConfigValueError, resolve_config
 from agents_free_training.evaluate import box_errors, evaluate_run, summarise
-from agents_free_training.train import (
+from agents_free_training.trainer import (
     Trainer,
     TrainingError,
     flip_windows,
@@ -109,7 +109,7 @@ def test_flips_move_frames_and_boxes_together(name):
 # --------------------------------------------------------------------------------------------------
 def test_tiny_training_run_lowers_the_loss(tmp_path, data_root):
     cfg = tiny(data_root, steps=40, tau_start=1.0, batch_size=8)
-    from agents_free_training.data import EvalWindows
+    from agents_free_training.batches import EvalWindows
 
     pixels, boxes = next(EvalWindows(cfg, progress=False).batches(16))
     frames = train_mod.to_model_frames(pixels[:, : cfg.t_ref])

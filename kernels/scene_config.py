@@ -6,6 +6,8 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
+from .errors import SimbError
+
 # Ball colours in ball order: the published scenes use red, green, blue; more balls cycle through the rest.
 DEFAULT_COLORS: tuple[tuple[float, float, float], ...] = (
     (1.0, 0.0, 0.0),
@@ -23,10 +25,6 @@ ENV_FREE, ENV_BORDER, ENV_BAR = 0, 1, 2
 
 GREY_U8 = 128
 """round(255 * 0.5): the stored value of border and bar pixels."""
-
-
-class ConfigError(ValueError):
-    """A configuration value is out of range; the message names the value and what is allowed."""
 
 
 @dataclass(frozen=True)
@@ -91,7 +89,7 @@ class SceneConfig:
     def validate(self) -> None:
         def need(ok: bool, msg: str) -> None:
             if not ok:
-                raise ConfigError(msg)
+                raise SimbError(msg)
 
         need(isinstance(self.height, int) and self.height >= 4, f"height={self.height!r}: must be an integer >= 4")
         need(isinstance(self.width, int) and self.width >= 4, f"width={self.width!r}: must be an integer >= 4")
@@ -152,11 +150,11 @@ PRESETS: dict[str, SceneConfig] = {
 def preset(name: str, **overrides) -> SceneConfig:
     """The named preset with some fields replaced (None values are ignored)."""
     if name not in PRESETS:
-        raise ConfigError(f"preset={name!r}: unknown; choose one of {', '.join(PRESETS)}")
+        raise SimbError(f"preset={name!r}: unknown; choose one of {', '.join(PRESETS)}")
     changes = {k: v for k, v in overrides.items() if v is not None}
     unknown = set(changes) - {f.name for f in dataclasses.fields(SceneConfig)}
     if unknown:
-        raise ConfigError(f"unknown scene field(s) {sorted(unknown)}")
+        raise SimbError(f"unknown scene field(s) {sorted(unknown)}")
     return dataclasses.replace(PRESETS[name], **changes)
 
 
@@ -166,13 +164,12 @@ SPLIT_STREAMS: dict[str, int] = {"train": 0, "test": 1, "val": 2}
 
 def split_stream(split: str) -> int:
     if split not in SPLIT_STREAMS:
-        raise ConfigError(f"split={split!r}: unknown; choose one of {', '.join(SPLIT_STREAMS)}")
+        raise SimbError(f"split={split!r}: unknown; choose one of {', '.join(SPLIT_STREAMS)}")
     return SPLIT_STREAMS[split]
 
 
 __all__ = [
     "SceneConfig",
-    "ConfigError",
     "PRESETS",
     "preset",
     "split_stream",

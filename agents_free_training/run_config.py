@@ -114,7 +114,7 @@ class ConfigValueError(ValueError):
 
 
 def validate_train_config(cfg: TrainConfig) -> None:
-    from kernels.config import PRESETS
+    from kernels.scene_config import PRESETS
 
     for name, allowed in CHOICES.items():
         if getattr(cfg, name) not in allowed:
@@ -224,7 +224,7 @@ def overrides_from_args(a: argparse.Namespace) -> dict:
 
 def resolve_config(overrides: dict) -> TrainConfig:
     """Protocol defaults, then explicit overrides; model image size and seed follow the scenes and the run."""
-    from kernels.config import PRESETS
+    from kernels.scene_config import PRESETS
 
     protocol = overrides.get("protocol", TrainConfig.protocol)
     if protocol not in PROTOCOLS:

@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from .configs import TrainConfig, config_json, from_dict, to_dict
+from .run_config import TrainConfig, config_json, from_dict, to_dict
 from .model import RPCIN, count_parameters
 
 CHECKPOINT = "checkpoint.pt"
@@ -176,7 +176,7 @@ class Trainer:
     def run(self) -> TrainResult:
         from tqdm import tqdm
 
-        from .data import TrainBatches
+        from .batches import TrainBatches
 
         cfg = self.cfg
         torch.set_num_threads(cfg.threads)

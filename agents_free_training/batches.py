@@ -8,7 +8,7 @@ from pathlib import Path
 import torch
 from torch.utils.data import DataLoader, IterableDataset
 
-from .configs import TrainConfig
+from .run_config import TrainConfig
 
 
 def dataset_dir(cfg: TrainConfig, split: str) -> Path:
@@ -22,7 +22,7 @@ def dataset_dir(cfg: TrainConfig, split: str) -> Path:
 
 def ensure_dataset(cfg: TrainConfig, split: str, progress: bool = True, workers: int = 2) -> Path:
     """Generate the split's dataset unless it is complete already (generation itself resumes)."""
-    from kernels.config import PRESETS
+    from kernels.scene_config import PRESETS
     from kernels.generate import generate_dataset, read_meta
 
     root = dataset_dir(cfg, split)
@@ -72,16 +72,16 @@ class _StepBatches(IterableDataset):
         self.cfg, self.root, self.start = cfg, root, start
 
     def __iter__(self):
-        from .train import flip_windows
+        from .trainer import flip_windows
 
         cfg = self.cfg
         if cfg.source == "dataset":
-            from envs.data import DatasetWindows
+            from envs.window_sources import DatasetWindows
 
             windows = DatasetWindows(self.root, cfg.t_ref, cfg.t_pred)
             make = lambda step: windows.get_batch(window_indices(cfg.seed, step, cfg.batch_size, len(windows)))  # noqa: E731
         else:
-            from envs.data import EnvWindows
+            from envs.window_sources import EnvWindows
 
             # Live scenes: batch k is episode k of the run's scenes, so step k is the same batch on every resume.
             env_windows = EnvWindows(cfg.preset, cfg.batch_size, cfg.t_ref, cfg.t_pred, seed=cfg.data_seed,
@@ -139,7 +139,7 @@ class EvalWindows:
     """Test windows of t_ref + eval_t_pred frames (every `eval_window_stride`-th start of every test video)."""
 
     def __init__(self, cfg: TrainConfig, progress: bool = True) -> None:
-        from envs.data import DatasetWindows
+        from envs.window_sources import DatasetWindows
 
         self.cfg = cfg
         self.root = ensure_dataset(cfg, "test", progress=progress)

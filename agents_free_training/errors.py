@@ -1,0 +1,12 @@
+"""The error type of the study layer (configs, trainer, evaluator, probe, study, demo)."""
+
+from __future__ import annotations
+
+from kernels.errors import SimbError
+
+
+class StudyError(SimbError):
+    """A config value out of range, a run directory or dataset that does not fit, or a run that cannot go on.
+
+    One line naming the field (or file), the bad value and what is allowed or what was kept.
+    """
