@@ -120,11 +120,11 @@ def bench_phases(cfg, scenes: int, frames: int, repeats: int) -> dict[str, float
 
 
 def bench_streaming_write(cfg, scenes: int, frames: int, repeats: int) -> float:
-    """(g): frames/s of writing the same bytes with the render kernel's streaming stores (warp_kernels.copy_bytes
+    """(g): frames/s of writing the same bytes with the render kernel's streaming stores (native_copies.copy_bytes
     from a one-frame source), for comparison: numpy's fill in (d) is not the fastest way to write memory here."""
     import warp as wp
 
-    from kernels import warp_kernels as K
+    from kernels.warp_kernels import native_copies as K
 
     @wp.kernel
     def stream_frames(dst: wp.array2d(dtype=wp.uint8), src: wp.array(dtype=wp.uint8), n: wp.int64):

@@ -11,9 +11,12 @@ from dataclasses import dataclass
 import torch
 import warp as wp
 
-from . import warp_kernels as K
 from .errors import SimbError
 from .scene_config import GREY_U8, SceneConfig
+from .warp_kernels import scene_structs as S
+from .warp_kernels.physics_kernels import init_scenes, step_frame, write_env_masks
+from .warp_kernels.profile_table import profile_tables
+from .warp_kernels.render_kernels import render_frame, render_frame_one_pass
 
 _wp_ready = False
 
@@ -96,11 +99,12 @@ class BilliardSim:
     ) -> None:
         if not isinstance(num_scenes, int) or num_scenes < 1:
             raise SimbError(f"num_scenes={num_scenes!r}: must be an integer >= 1")
-        if frames < 1:
-            raise SimbError(f"frames={frames!r}: must be >= 1")
+        if not isinstance(frames, int) or frames < 1:
+            raise SimbError(f"frames={frames!r}: must be an integer >= 1")
         unknown = set(outputs) - set(OUTPUTS)
         if unknown:
-            raise SimbError(f"outputs {sorted(unknown)}: unknown; choose from {', '.join(OUTPUTS)}")
+            raise SimbError(f"outputs={tuple(outputs)!r}: unknown {', '.join(sorted(unknown))}; "
+                            f"allowed: {', '.join(OUTPUTS)}")
         init_warp()
         self.config = config
         self.num_scenes = B = num_scenes
@@ -111,23 +115,24 @@ class BilliardSim:
         H, W, N = config.height, config.width, config.num_balls
         dev = self.device
 
-        self.state_position = torch.zeros(B, N, 2, dtype=torch.float64, device=dev)
-        self.state_velocity = torch.zeros(B, N, 2, dtype=torch.float64, device=dev)
-        self.borders = torch.zeros(B, 4, dtype=torch.int32, device=dev)
-        self.bar_center = torch.full((B,), -1, dtype=torch.int32, device=dev)
-        self.env_mask = torch.zeros(B, H, W, dtype=torch.uint8, device=dev)
-        self.scene_index = torch.zeros(B, dtype=torch.int64, device=dev)
-        self.episode = torch.zeros(B, dtype=torch.int32, device=dev)
-        self.tries_used = torch.zeros(B, dtype=torch.int32, device=dev)
-        self._collided = torch.zeros(B, N, N, dtype=torch.uint8, device=dev)
-        self._impulse64 = torch.zeros(B, N, 2, dtype=torch.float64, device=dev)
-        self._speeds = torch.tensor(config.speeds, dtype=torch.float64, device=dev)
-        self._masses = torch.tensor(config.mass_array(), dtype=torch.float64, device=dev)
-        self._colors = torch.tensor(config.color_array(), dtype=torch.float64, device=dev)
-        self._all = torch.ones(B, dtype=torch.uint8, device=dev)
-        self._dummy_u8 = torch.zeros(1, 1, 1, 3, dtype=torch.uint8, device=dev)
-        self._dummy_f = torch.zeros(1, 1, 1, 1, dtype=torch.float32, device=dev)
-        self._dummy_mask = torch.zeros(1, 1, 1, dtype=torch.uint8, device=dev)
+        self.state_position = torch.zeros(B, N, 2, dtype=torch.float64, device=dev)  # [B, N, 2] px
+        self.state_velocity = torch.zeros(B, N, 2, dtype=torch.float64, device=dev)  # [B, N, 2] px/frame
+        self.borders = torch.zeros(B, 4, dtype=torch.int32, device=dev)  # [B, 4] top, left, bottom, right
+        self.bar_center = torch.full((B,), -1, dtype=torch.int32, device=dev)  # [B]
+        self.env_mask = torch.zeros(B, H, W, dtype=torch.uint8, device=dev)  # [B, H, W]
+        self.scene_index = torch.zeros(B, dtype=torch.int64, device=dev)  # [B]
+        self.episode = torch.zeros(B, dtype=torch.int32, device=dev)  # [B]
+        self.tries_used = torch.zeros(B, dtype=torch.int32, device=dev)  # [B]
+        self._collided = torch.zeros(B, N, N, dtype=torch.uint8, device=dev)  # [B, N, N]
+        self._impulse64 = torch.zeros(B, N, 2, dtype=torch.float64, device=dev)  # [B, N, 2]
+        self._speeds = torch.tensor(config.speeds, dtype=torch.float64, device=dev)  # [S]
+        self._masses = torch.tensor(config.mass_array(), dtype=torch.float64, device=dev)  # [N]
+        self._colors = torch.tensor(config.color_array(), dtype=torch.float64, device=dev)  # [N, 3]
+        self._all = torch.ones(B, dtype=torch.uint8, device=dev)  # [B] reset mask of every scene
+        # One-element stand-ins for outputs that are off: a kernel argument must be an array of the right type.
+        self._dummy_u8 = torch.zeros(1, 1, 1, 3, dtype=torch.uint8, device=dev)  # [1, 1, 1, 3]
+        self._dummy_f = torch.zeros(1, 1, 1, 1, dtype=torch.float32, device=dev)  # [1, 1, 1, 1]
+        self._dummy_mask = torch.zeros(1, 1, 1, dtype=torch.uint8, device=dev)  # [1, 1, 1]
 
         self.buffers = FrameBuffers(
             boxes=torch.zeros(B, T, N, 4, dtype=torch.float32, device=dev),
@@ -138,7 +143,7 @@ class BilliardSim:
             ball_mask=torch.zeros(B, T, H, W, dtype=torch.uint8, device=dev) if "ball_mask" in outputs else None,
         )
         self._has_border = config.border_range[1] > 0 or config.has_bar
-        # The CPU renders each frame in one pass through a cache-sized scratch image (warp_kernels.render_frame_one_pass);
+        # The CPU renders each frame in one pass through a cache-sized scratch image (render_kernels.render_frame_one_pass);
         # other devices fill the background and then run the (scene, ball)-parallel render_frame.
         # (one_pass=False forces the parallel form anywhere, e.g. to compare the two; True on CUDA is correct but slow.)
         self.one_pass = self.device.type == "cpu" if one_pass is None else bool(one_pass)
@@ -158,46 +163,69 @@ class BilliardSim:
 
     # ----------------------------------------------------------------------------------------------
     def _make_views(self) -> None:
-        """Warp views of the torch tensors, made once: kernels then write straight into torch memory."""
-        B, T, N = self.num_scenes, self.frames, self.config.num_balls
-        H, W = self.config.height, self.config.width
+        """The kernels' argument bundles, made once: Warp views of the torch tensors, so kernels write torch memory."""
+        cfg = self.config
+        B, T, N = self.num_scenes, self.frames, cfg.num_balls
+        H, W = cfg.height, cfg.width
         fb = self.buffers
         v = wp.from_torch
-        self._w_pos = v(self.state_position, dtype=wp.vec2d)
-        self._w_vel = v(self.state_velocity, dtype=wp.vec2d)
-        self._w_borders = v(self.borders)
-        self._w_bar = v(self.bar_center)
-        self._w_env = v(self.env_mask)
-        self._w_index = v(self.scene_index)
-        self._w_episode = v(self.episode)
+        bar = cfg.bar_center_range or (-1, -1)
+
+        scene = S.SceneParams()
+        scene.height, scene.width, scene.num_balls, scene.radius = H, W, N, float(cfg.radius)
+        scene.border_lo, scene.border_hi = cfg.border_range
+        scene.has_bar, scene.bar_lo, scene.bar_hi, scene.bar_half = int(cfg.has_bar), bar[0], bar[1], cfg.bar_half
+        scene.has_env = int(self._has_border)
+        scene.speeds = v(self._speeds)
+        scene.num_angles, scene.speed_eps, scene.max_tries = cfg.num_angles, float(cfg.speed_eps), cfg.init_max_tries
+        scene.substeps, scene.dt = cfg.substeps, float(cfg.dt)
+        scene.masses = v(self._masses)
+        scene.colors = v(self._colors, dtype=wp.vec3d)
+        scene.grey = GREY_U8
+        self._w_scene = scene
+
+        state = S.SceneState()
+        state.position = v(self.state_position, dtype=wp.vec2d)
+        state.velocity = v(self.state_velocity, dtype=wp.vec2d)
+        state.borders = v(self.borders)
+        state.bar_center = v(self.bar_center)
+        state.env_mask = v(self.env_mask)
+        self._w_state = state
+
+        keys = S.SceneKeys()
+        keys.scene_index = v(self.scene_index)
+        keys.episode = v(self.episode)
+        self._w_keys = keys
         self._w_tries = v(self.tries_used)
         self._w_collided = v(self._collided)
         self._w_impulse = v(self._impulse64, dtype=wp.vec2d)
-        self._w_speeds = v(self._speeds)
-        self._w_masses = v(self._masses)
-        self._w_colors = v(self._colors, dtype=wp.vec3d)
         self._w_all = v(self._all)
-        self._w_boxes = v(fb.boxes.view(B * T, N, 4), dtype=wp.vec4f)
-        self._w_pos_out = v(fb.position.view(B * T, N, 2), dtype=wp.vec2f)
-        self._w_vel_out = v(fb.velocity.view(B * T, N, 2), dtype=wp.vec2f)
-        u8 = fb.pixels.view(B * T, H, W, 3) if fb.pixels is not None else self._dummy_u8
-        self._w_u8 = v(u8, dtype=wp.vec3ub)
-        fl = fb.pixels_float.view(B * T, 3, H, W) if fb.pixels_float is not None else self._dummy_f
-        self._w_float = v(fl)
-        bm = fb.ball_mask.view(B * T, H, W) if fb.ball_mask is not None else self._dummy_mask
-        self._w_mask = v(bm)
 
-        def as_bytes(t: torch.Tensor | None) -> wp.array:
-            return v((t if t is not None else self._dummy_mask).reshape(-1).view(torch.uint8))
+        out = S.FrameState()
+        out.frames_per_scene = T
+        out.boxes = v(fb.boxes.view(B * T, N, 4), dtype=wp.vec4f)
+        out.position = v(fb.position.view(B * T, N, 2), dtype=wp.vec2f)
+        out.velocity = v(fb.velocity.view(B * T, N, 2), dtype=wp.vec2f)
+        self._w_out = out
+
+        u8 = fb.pixels.view(B * T, H, W, 3) if fb.pixels is not None else self._dummy_u8  # [B*T, H, W, 3]
+        fl = fb.pixels_float.view(B * T, 3, H, W) if fb.pixels_float is not None else self._dummy_f  # [B*T, 3, H, W]
+        bm = fb.ball_mask.view(B * T, H, W) if fb.ball_mask is not None else self._dummy_mask  # [B*T, H, W]
+        writes = (int(fb.pixels is not None), int(fb.pixels_float is not None), int(fb.ball_mask is not None))
+        self._w_images = _images(u8, fl, bm, writes)
 
         def rows_of_bytes(t: torch.Tensor) -> wp.array:
             return v(t.reshape(t.shape[0], -1).view(torch.uint8))  # [images, bytes of one image]
 
-        # The same memory as bytes, an image a row, for the one-pass kernel's copies.
-        self._w_u8_bytes, self._w_float_bytes, self._w_mask_bytes = map(rows_of_bytes, (u8, fl, bm))
+        rows = S.BufferRows()
+        rows.pixels_u8, rows.pixels_float, rows.ball_mask = map(rows_of_bytes, (u8, fl, bm))
+        self._w_rows = rows
         if self.one_pass:
             sp, sf, sm = self._scratch_pixels, self._scratch_float, self._scratch_mask
-            self._w_scratch = (v(sp, dtype=wp.vec3ub), as_bytes(sp), v(sf), as_bytes(sf), v(sm), as_bytes(sm))
+            self._w_scratch = _images(sp, sf, sm, writes)
+            flat = S.ScratchBytes()
+            flat.pixels_u8, flat.pixels_float, flat.ball_mask = (v(t.reshape(-1).view(torch.uint8)) for t in (sp, sf, sm))
+            self._w_scratch_bytes = flat
 
     # ----------------------------------------------------------------------------------------------
     def reset(
@@ -213,41 +241,16 @@ class BilliardSim:
         With `mask` ([B] bool), only the masked scenes are reset (no host sync). Check `failed_scenes()` afterwards
         where an impossible configuration is possible.
         """
-        cfg = self.config
         self.scene_index.copy_(scene_index.to(self.device, torch.int64))
         if isinstance(episode, int):
             self.episode.fill_(episode)
         else:
             self.episode.copy_(episode.to(self.device, torch.int32))
         w_mask = self._w_all if mask is None else wp.from_torch(mask.to(self.device, torch.uint8).contiguous())
-        bar = cfg.bar_center_range or (-1, -1)
-        wp.launch(
-            K.init_scenes,
-            dim=self.num_scenes,
-            inputs=[
-                wp.uint32(seed & 0xFFFFFFFF),
-                wp.uint32(stream & 0xFFFFFFFF),
-                self._w_index,
-                self._w_episode,
-                w_mask,
-                cfg.height,
-                cfg.width,
-                cfg.num_balls,
-                float(cfg.radius),
-                cfg.border_range[0],
-                cfg.border_range[1],
-                int(cfg.has_bar),
-                bar[0],
-                bar[1],
-                cfg.bar_half,
-                self._w_speeds,
-                cfg.num_angles,
-                float(cfg.speed_eps),
-                cfg.init_max_tries,
-            ],
-            outputs=[self._w_pos, self._w_vel, self._w_borders, self._w_bar, self._w_env, self._w_tries],
-            device=self.wp_device,
-        )
+        self._w_keys.seed = seed & 0xFFFFFFFF
+        self._w_keys.stream = stream & 0xFFFFFFFF
+        wp.launch(init_scenes, dim=self.num_scenes, inputs=[self._w_keys, w_mask, self._w_scene, self._w_state],
+                  outputs=[self._w_tries], device=self.wp_device)
 
     def failed_scenes(self) -> torch.Tensor:
         """Indices of scenes whose initial state could not be placed within init_max_tries (host sync)."""
@@ -267,57 +270,23 @@ class BilliardSim:
             self.borders.copy_(borders.to(self.device, torch.int32))
         if bar_center is not None:
             self.bar_center.copy_(bar_center.to(self.device, torch.int32))
-        self.env_mask.copy_(self._env_mask_from_params())
-
-    def _env_mask_from_params(self) -> torch.Tensor:
-        """The environment mask implied by `borders` and `bar_center` (same rule as init_scenes)."""
-        H, W = self.config.height, self.config.width
-        rows = torch.arange(H, device=self.device)[None, :, None]
-        cols = torch.arange(W, device=self.device)[None, None, :]
-        t, l, btm, r = (self.borders[:, k, None, None] for k in range(4))
-        border = (rows < t) | (rows >= H - btm) | (cols < l) | (cols >= W - r)  # [B, H, W]
-        mask = border.to(torch.uint8)
-        if self.config.has_bar:
-            c = self.bar_center[:, None, None]
-            bar = (cols >= c - self.config.bar_half) & (cols <= c + self.config.bar_half)
-            mask = torch.where(bar.expand_as(mask), torch.full_like(mask, 2), mask)
-        return mask
+        wp.launch(write_env_masks, dim=self.num_scenes, inputs=[self._w_scene, self._w_state], device=self.wp_device)
 
     # ----------------------------------------------------------------------------------------------
     def step(self, impulse: torch.Tensor | None = None) -> None:
         """Advance every scene by one frame; `impulse` [B, N, 2] px/frame is added to the velocities first."""
-        cfg = self.config
         if impulse is not None:
             self._impulse64.copy_(impulse)
-        wp.launch(
-            K.step_frame,
-            dim=self.num_scenes,
-            inputs=[
-                cfg.height,
-                cfg.width,
-                cfg.num_balls,
-                float(cfg.radius),
-                cfg.substeps,
-                float(cfg.dt),
-                self._w_masses,
-                self._w_borders,
-                self._w_bar,
-                int(cfg.has_bar),
-                cfg.bar_half,
-                int(impulse is not None),
-                self._w_impulse,
-                self._w_collided,
-            ],
-            outputs=[self._w_pos, self._w_vel],
-            device=self.wp_device,
-        )
+        wp.launch(step_frame, dim=self.num_scenes,
+                  inputs=[self._w_scene, self._w_state, int(impulse is not None), self._w_impulse, self._w_collided],
+                  device=self.wp_device)
 
     def fill_background(self, frame: int | None = None) -> None:
         """Reset image buffers to the static background: every frame (None) or one frame index."""
         fb = self.buffers
         sl = slice(None) if frame is None else slice(frame, frame + 1)
-        # Grey wherever the environment mask is not free; derived here, where it is used (the CPU's one-pass render
-        # draws its own background from the border widths and bar, so a cache would be kept up to date for nothing).
+        # Grey wherever the environment mask is not free. Only this parallel form reads the map: the CPU's one-pass
+        # render draws its background from the border widths and bar centre (render_kernels.fill_background).
         background = (self.env_mask != 0).to(torch.uint8) * GREY_U8 if self._has_border else None  # [B, H, W]
         if fb.pixels is not None:
             if self._has_border:
@@ -341,38 +310,24 @@ class BilliardSim:
         """
         if not 0 <= frame < self.frames:
             raise SimbError(f"frame={frame}: buffers hold frames 0..{self.frames - 1}")
-        cfg = self.config
-        fb = self.buffers
         if not hasattr(self, "_w_lut"):
             # The exact 8-bit table of the ball profile (the same for every radius and preset), on this device.
-            lut = K.profile_tables()
-            self._lut = lut
-            self._w_lut = wp.array(lut["cells"], dtype=wp.vec2d, device=self.wp_device)
-        lut_args = [self._lut["scale"], self._w_lut, self._lut["q_visible"], self._lut["q_zero"]]
-        writes = [int(fb.pixels is not None), int(fb.pixels_float is not None), int(fb.ball_mask is not None)]
-        scene = [frame, self.frames, cfg.height, cfg.width, cfg.num_balls, float(cfg.radius), self._w_colors,
-                 self._w_pos, self._w_vel, self._w_env]
-        state_out = [self._w_boxes, self._w_pos_out, self._w_vel_out]
+            table = profile_tables()
+            lut = S.ProfileLut()
+            lut.scale, lut.q_visible, lut.q_zero = table["scale"], table["q_visible"], table["q_zero"]
+            lut.cells = wp.array(table["cells"], dtype=wp.vec2d, device=self.wp_device)
+            self._w_lut = lut
+        common = [frame, self._w_scene, self._w_state, self._w_lut]
         if self.one_pass:
             # Background and balls in one pass: the frame is written whole, whatever `fill` says.
-            wp.launch(
-                K.render_frame_one_pass,
-                dim=self.num_scenes,
-                inputs=[*scene, self._w_borders, self._w_bar, int(self._has_border), int(cfg.has_bar), cfg.bar_half,
-                        GREY_U8, *writes, int(self.streaming_stores), *lut_args, *self._w_scratch],
-                outputs=[self._w_u8_bytes, self._w_float_bytes, self._w_mask_bytes, *state_out],
-                device=self.wp_device,
-            )
+            wp.launch(render_frame_one_pass, dim=self.num_scenes,
+                      inputs=[*common, self._w_scratch, self._w_scratch_bytes, self._w_rows, int(self.streaming_stores)],
+                      outputs=[self._w_out], device=self.wp_device)
             return
         if fill:
             self.fill_background(frame)
-        wp.launch(
-            K.render_frame,
-            dim=(self.num_scenes, cfg.num_balls),
-            inputs=[*scene, int(self._has_border), *writes, *lut_args],
-            outputs=[self._w_u8, self._w_float, self._w_mask, *state_out],
-            device=self.wp_device,
-        )
+        wp.launch(render_frame, dim=(self.num_scenes, self.config.num_balls), inputs=[*common, self._w_images],
+                  outputs=[self._w_out], device=self.wp_device)
 
     def run(self, frames: int | None = None) -> FrameBuffers:
         """Record `frames` consecutive frames (default: the buffer length) from the current state: render, step, ..."""
@@ -384,6 +339,17 @@ class BilliardSim:
             if t + 1 < T:
                 self.step()
         return self.buffers
+
+
+def _images(pixels_u8: torch.Tensor, pixels_float: torch.Tensor, ball_mask: torch.Tensor,
+            writes: tuple[int, int, int]) -> S.Images:
+    """Render targets over [images, H, W, 3] uint8, [images, 3, H, W] float32, [images, H, W] uint8 tensors."""
+    img = S.Images()
+    img.write_u8, img.write_float, img.write_mask = writes
+    img.pixels_u8 = wp.from_torch(pixels_u8, dtype=wp.vec3ub)
+    img.pixels_float = wp.from_torch(pixels_float)
+    img.ball_mask = wp.from_torch(ball_mask)
+    return img
 
 
 __all__ = ["BilliardSim", "FrameBuffers", "init_warp", "OUTPUTS"]

@@ -12,7 +12,7 @@ import warp as wp
 
 import reference as ref
 from kernels import BilliardSim, SceneConfig, preset, split_stream
-from kernels import warp_kernels as K
+from kernels.warp_kernels import profile_table as K
 from kernels.simulator import init_warp
 
 
