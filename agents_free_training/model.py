@@ -10,7 +10,9 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from torchvision.ops import roi_align
 
+from .errors import StudyError
 from .model_config import GROUP_NORM_GROUPS, ModelConfig
+from .seeds import random_input_seed
 
 NormFactory = Callable[[int], nn.Module]
 
@@ -18,13 +20,92 @@ NormFactory = Callable[[int], nn.Module]
 _F_PAD_MODE = {"zeros": "constant", "reflect": "reflect", "replicate": "replicate", "circular": "circular"}
 
 
-def make_norm_factory(norm: str) -> NormFactory:
-    """Return a constructor channels -> norm layer for the backbone ("batch" or "group")."""
+def shifted_moments(x: Tensor, dims: tuple[int, ...]) -> tuple[Tensor, Tensor, Tensor]:
+    """(x - mean, mean, biased variance) over `dims` (keepdim), computed so a constant slice gives exactly 0 and 0.
+
+    The first element of each slice is subtracted before any sum (shifted-data statistics): a constant slice then
+    becomes exact zeros, whose mean, variance and centred values are exactly 0 however ATen sums them, whereas a
+    plain float sum of a constant leaves rounding residue that the norms' 1/sqrt(eps) amplifies. The shift is
+    detached: it cancels algebraically, so the gradient is the plain one.
+    """
+    first = tuple(slice(0, 1) if d in dims else slice(None) for d in range(x.dim()))
+    shift = x[first].detach()  # one element per slice, keepdim shape
+    shifted = x - shift
+    var, shifted_mean = torch.var_mean(shifted, dims, correction=0, keepdim=True)
+    return shifted - shifted_mean, shift + shifted_mean.detach(), var
+
+
+class ExactBatchNorm2d(nn.BatchNorm2d):
+    """BatchNorm2d computing (x - mean) * (gamma / sqrt(var + eps)) + beta with `shifted_moments` statistics.
+
+    Same parameters, buffers and running-statistics rule as nn.BatchNorm2d (momentum, or a cumulative average when
+    momentum is None; unbiased running variance), so state dicts load either way. A constant map gives exactly beta
+    in training mode; in eval mode the map minus running_mean is what gets scaled.
+    """
+
+    def forward(self, x: Tensor) -> Tensor:  # [B, C, h, w] -> [B, C, h, w]
+        batch, channels, height, width = x.shape
+        if self.training or self.running_mean is None:
+            # Statistics over the rows of an [B*h*w, C] view (free for channels_last maps): reducing a contiguous
+            # dim 0 is faster on CPU than reducing dims (0, 2, 3) of the 4-D tensor.
+            rows = x.permute(0, 2, 3, 1).reshape(-1, channels)  # [B*h*w, C]
+            centred, mean, var = shifted_moments(rows, (0,))  # [B*h*w, C], [1, C], [1, C]
+            if self.training and self.track_running_stats:
+                self._update_running_stats(mean.view(channels), var.detach().view(channels), rows.shape[0])
+            centred = centred.view(batch, height, width, channels).permute(0, 3, 1, 2)  # [B, C, h, w]
+            var = var.view(1, channels, 1, 1)
+        else:
+            centred = x - self.running_mean.view(1, channels, 1, 1)  # [B, C, h, w]
+            var = self.running_var.view(1, channels, 1, 1)
+        scale = torch.rsqrt(var + self.eps)  # [1, C, 1, 1]
+        if self.weight is not None:
+            scale = scale * self.weight.view(1, channels, 1, 1)
+        if self.bias is None:
+            return centred * scale
+        return torch.addcmul(self.bias.view(1, channels, 1, 1), centred, scale)  # beta + (x - mean) * scale
+
+    @torch.no_grad()
+    def _update_running_stats(self, mean: Tensor, var: Tensor, count: int) -> None:
+        if count < 2:
+            raise ValueError(f"Expected more than 1 value per channel when training, got {count}")
+        self.num_batches_tracked.add_(1)
+        factor = 1.0 / float(self.num_batches_tracked) if self.momentum is None else self.momentum
+        # The same update as PyTorch's kernels: r = (1 - f) r + f s, with the unbiased batch variance.
+        self.running_mean.mul_(1 - factor).add_(mean, alpha=factor)
+        self.running_var.mul_(1 - factor).add_(var * (count / (count - 1)), alpha=factor)
+
+
+class ExactGroupNorm(nn.GroupNorm):
+    """GroupNorm computing (x - mean) * (gamma / sqrt(var + eps)) + beta with `shifted_moments` statistics per
+    sample and group, so a constant group gives exactly beta. Same parameters as nn.GroupNorm."""
+
+    def forward(self, x: Tensor) -> Tensor:  # [B, C, h, w] -> [B, C, h, w]
+        batch, channels = x.shape[:2]
+        groups = self.num_groups
+        # Splitting C is a view (no copy) for both contiguous and channels_last layouts.
+        grouped = x.reshape(batch, groups, channels // groups, *x.shape[2:])  # [B, G, C/G, h, w]
+        centred, _, var = shifted_moments(grouped, (2, 3, 4))  # [B, G, C/G, h, w], _, [B, G, 1, 1, 1]
+        scale = torch.rsqrt(var + self.eps)  # [B, G, 1, 1, 1]
+        affine_shape = (1, groups, channels // groups, 1, 1)
+        if self.weight is not None:
+            scale = scale * self.weight.view(affine_shape)  # [B, G, C/G, 1, 1]
+        if self.bias is None:
+            return (centred * scale).view(x.shape)
+        return torch.addcmul(self.bias.view(affine_shape), centred, scale).view(x.shape)  # beta + (x - mean) * scale
+
+
+def make_norm_factory(norm: str, numerics: str = "native") -> NormFactory:
+    """Return a constructor channels -> norm layer for the backbone: norm "batch" or "group", numerics "native"
+    (PyTorch's kernels) or "exact" (`ExactBatchNorm2d`, `ExactGroupNorm`)."""
+    if numerics not in ("native", "exact"):
+        raise StudyError(f"norm_numerics={numerics!r}: must be one of native, exact")
+    exact = numerics == "exact"
     if norm == "batch":
-        return nn.BatchNorm2d
+        return ExactBatchNorm2d if exact else nn.BatchNorm2d
     if norm == "group":
-        return lambda channels: nn.GroupNorm(GROUP_NORM_GROUPS, channels)
-    raise ValueError(f"norm={norm!r} is not one of batch, group")
+        group_norm = ExactGroupNorm if exact else nn.GroupNorm
+        return lambda channels: group_norm(GROUP_NORM_GROUPS, channels)
+    raise StudyError(f"norm={norm!r}: must be one of batch, group")
 
 
 def count_parameters(model: nn.Module) -> int:
@@ -121,23 +202,96 @@ class HourglassModule(nn.Module):
         return upper + lower
 
 
+def draw_maps(shape: tuple[int, ...], dist: str, generator: torch.Generator, device: torch.device | None = None,
+              dtype: torch.dtype | None = None) -> Tensor:
+    """Values of a synthetic hourglass map: standard normal ("normal") or uniform on [0, 1) ("uniform")."""
+    sampler = torch.randn if dist == "normal" else torch.rand
+    return sampler(shape, generator=generator, device=device, dtype=dtype)
+
+
+class RandomMaps(nn.Module):
+    """Draws the `random` hourglass input from a generator of its own, so no caller needs torch's global one.
+
+    The generator's state is the module's extra state: checkpoints carry it and a resumed run continues the same
+    stream. A generator that has not drawn yet follows the frames to their device (seeded there); one that has
+    drawn refuses to switch devices, since a CPU stream cannot continue on CUDA.
+    """
+
+    def __init__(self, seed: int, dist: str, share: str) -> None:
+        super().__init__()
+        self.dist = dist
+        self.share = share
+        self.reseed(seed)
+
+    def reseed(self, seed: int, device: torch.device | str = "cpu") -> None:
+        """Restart the stream at `seed`."""
+        self.seed = seed
+        self.generator = torch.Generator(device=device).manual_seed(seed)
+        self.fresh = True
+
+    def _generator_on(self, device: torch.device) -> torch.Generator:
+        if self.generator.device != device:
+            if not self.fresh:
+                raise StudyError(
+                    f"random_input_device={device}: the random-input stream has drawn on {self.generator.device}; "
+                    f"call reseed_random_input after moving the model"
+                )
+            self.generator = torch.Generator(device=device).manual_seed(self.seed)
+        return self.generator
+
+    def forward(self, count: int, map_shape: tuple[int, int, int], frames_per_sample: int,
+                device: torch.device, dtype: torch.dtype) -> Tensor:  # -> [count, C, h, w] channels_last
+        if self.share == "frame":
+            draws = count
+        elif self.share == "batch":
+            draws = 1
+        else:
+            if count % frames_per_sample:
+                raise StudyError(
+                    f"frames_per_sample={frames_per_sample}: must divide the {count} frames of a forward pass "
+                    f"for random_share='sample'"
+                )
+            draws = count // frames_per_sample
+        maps = draw_maps((draws, *map_shape), self.dist, self._generator_on(device), device, dtype)  # [D, C, h, w]
+        self.fresh = False
+        out = torch.empty((count, *map_shape), device=device, dtype=dtype, memory_format=torch.channels_last)
+        # Consecutive frames share a draw: frame k uses map k // (count // draws).
+        out.view(draws, count // draws, *map_shape).copy_(maps.unsqueeze(1))  # [D, count/D, C, h, w]
+        return out
+
+    def get_extra_state(self) -> dict:
+        return {"seed": self.seed, "device": str(self.generator.device), "state": self.generator.get_state(),
+                "fresh": self.fresh}
+
+    def set_extra_state(self, state: dict) -> None:
+        self.seed = state["seed"]
+        self.generator = torch.Generator(device=state["device"])
+        self.generator.set_state(state["state"])
+        self.fresh = state["fresh"]
+
+
 class HourglassBackbone(nn.Module):
     """Stride-4 image encoder: stem -> hourglass module -> head; the hourglass input is selectable."""
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
-        norm = make_norm_factory(config.norm)
+        norm = make_norm_factory(config.norm, config.norm_numerics)
         stem = config.stem_channels
         expansion = PreActBottleneck.expansion
         self.hourglass_input_kind = config.hourglass_input
         self.hourglass_channels = config.hourglass_channels
         self.map_size = (config.feature_height, config.feature_width)
+        # Padding of the padded convs outside the hourglass module (stem and head).
+        outer_mode = config.padding_mode if config.padding_scope == "backbone" else "zeros"
 
-        self.stem_conv = nn.Conv2d(3, stem, kernel_size=7, stride=2, padding=3)
+        self.stem_conv = nn.Conv2d(3, stem, kernel_size=7, stride=2, padding=3, padding_mode=outer_mode)
         self.stem_norm = norm(stem)
-        self.stem_block1 = PreActBottleneck(stem, stem, norm)
-        self.stem_block2 = PreActBottleneck(stem * expansion, stem, norm)
-        self.stem_block3 = PreActBottleneck(stem * expansion, config.hourglass_planes, norm)
+        self.stem_block1 = PreActBottleneck(stem, stem, norm, padding_mode=outer_mode)
+        # The published code builds each stem block from the channel count the previous one left.
+        self.stem_block2 = PreActBottleneck(stem * expansion, stem * expansion, norm, padding_mode=outer_mode)
+        self.stem_block3 = PreActBottleneck(
+            stem * expansion**2, config.hourglass_planes, norm, padding_mode=outer_mode
+        )
 
         self.hourglass = HourglassModule(
             config.hourglass_planes,
@@ -149,30 +303,42 @@ class HourglassBackbone(nn.Module):
         )
 
         channels = config.hourglass_channels
-        self.head_block = PreActBottleneck(channels, config.hourglass_planes, norm)
+        self.head_block = PreActBottleneck(channels, config.hourglass_planes, norm, padding_mode=outer_mode)
         self.head_conv = nn.Conv2d(channels, channels, kernel_size=1)
         self.head_norm = norm(channels)
         self.head_out = nn.Conv2d(channels, config.feature_channels, kernel_size=1)
 
         if config.hourglass_input == "fixed_random":
             generator = torch.Generator().manual_seed(config.seed)
-            fixed = torch.randn((channels, *self.map_size), generator=generator)  # [C, H/4, W/4]
+            fixed = draw_maps((channels, *self.map_size), config.random_dist, generator)  # [C, H/4, W/4]
             # Persistent, so a checkpoint carries the exact input the model was trained with.
             self.register_buffer("fixed_input", fixed, persistent=True)
+        self.random_maps: RandomMaps | None = None
+        if config.hourglass_input == "random":
+            self.random_maps = RandomMaps(
+                random_input_seed(config.seed, "train"), config.random_dist, config.random_share
+            )
         # oneDNN convolutions, norms and pools run markedly faster on NHWC maps on CPU (measured
         # ~1.3x on this backbone's training step), so weights and activations are kept channels_last.
         self.to(memory_format=torch.channels_last)
+
+    def reseed_random_input(self, seed: int) -> None:
+        """Restart the `random` input's stream at `seed`, on the backbone's device; a no-op for other inputs."""
+        if self.random_maps is not None:
+            self.random_maps.reseed(seed, self.stem_conv.weight.device)
 
     def stem(self, frames: Tensor) -> Tensor:  # [B*, 3, H, W] -> [B*, C, H/4, W/4]
         frames = frames.contiguous(memory_format=torch.channels_last)
         x = F.relu(self.stem_norm(self.stem_conv(frames)), inplace=True)  # [B*, 16, H/2, W/2]
         x = self.stem_block1(x)  # [B*, 32, H/2, W/2]
         x = F.max_pool2d(x, kernel_size=2, stride=2)  # [B*, 32, H/4, W/4]
-        x = self.stem_block2(x)  # [B*, 32, H/4, W/4]
+        x = self.stem_block2(x)  # [B*, 64, H/4, W/4]
         return self.stem_block3(x)  # [B*, 64, H/4, W/4]
 
-    def hourglass_input(self, frames: Tensor) -> Tensor:  # [B*, 3, H, W] -> [B*, C, H/4, W/4]
-        """The map the hourglass module receives; synthetic kinds never run the stem."""
+    def hourglass_input(self, frames: Tensor, frames_per_sample: int | None = None) -> Tensor:
+        """The map the hourglass module receives, [B*, 3, H, W] -> [B*, C, H/4, W/4]; synthetic kinds never run
+        the stem. frames_per_sample: consecutive frames that form one sample, for random_share="sample"
+        (None: every frame is its own sample)."""
         kind = self.hourglass_input_kind
         if kind == "visual":
             return self.stem(frames)
@@ -182,26 +348,23 @@ class HourglassBackbone(nn.Module):
             return constant.fill_(0.0 if kind == "zeros" else 1.0)
         if kind == "fixed_random":
             return self.fixed_input.to(frames.dtype).expand(shape).contiguous(memory_format=torch.channels_last)
-        if kind == "random":
-            # Drawn from the global generator, so training seeds make it reproducible.
-            return torch.randn(shape, device=frames.device, dtype=frames.dtype).contiguous(
-                memory_format=torch.channels_last
-            )
-        raise ValueError(f"hourglass_input={kind!r} is not one of visual, zeros, ones, fixed_random, random")
+        assert self.random_maps is not None  # kind == "random"; ModelConfig allows nothing else
+        return self.random_maps(shape[0], shape[1:], frames_per_sample or 1, frames.device, frames.dtype)
 
     def head(self, hourglass_out: Tensor) -> Tensor:  # [B*, C, H/4, W/4] -> [B*, F, H/4, W/4]
         x = self.head_block(hourglass_out)  # [B*, C, H/4, W/4]
         x = F.relu(self.head_norm(self.head_conv(x)), inplace=True)  # [B*, C, H/4, W/4]
         return self.head_out(x)  # [B*, F, H/4, W/4]
 
-    def feature_maps(self, frames: Tensor) -> dict[str, Tensor]:
+    def feature_maps(self, frames: Tensor, frames_per_sample: int | None = None) -> dict[str, Tensor]:
         """All three stages, for pictures and probes: hourglass_input, hourglass_output, features."""
-        hg_in = self.hourglass_input(frames)  # [B*, C, H/4, W/4]
+        hg_in = self.hourglass_input(frames, frames_per_sample)  # [B*, C, H/4, W/4]
         hg_out = self.hourglass(hg_in)  # [B*, C, H/4, W/4]
         return {"hourglass_input": hg_in, "hourglass_output": hg_out, "features": self.head(hg_out)}
 
-    def forward(self, frames: Tensor) -> Tensor:  # [B*, 3, H, W] -> [B*, F, H/4, W/4]
-        return self.head(self.hourglass(self.hourglass_input(frames)))
+    def forward(self, frames: Tensor, frames_per_sample: int | None = None) -> Tensor:
+        # [B*, 3, H, W] -> [B*, F, H/4, W/4]
+        return self.head(self.hourglass(self.hourglass_input(frames, frames_per_sample)))
 
 
 def ordered_pairs(num_objects: int, device: torch.device | None = None) -> tuple[Tensor, Tensor]:
@@ -439,17 +602,29 @@ class RPCIN(nn.Module):
         self.predictor = nn.Conv2d(config.t_ref * channels, channels, kernel_size=1)  # f_P, then ReLU
         self.decoder = nn.Linear(channels * config.roi_size**2, 4)
 
-    def features(self, frames_flat: Tensor) -> Tensor:  # [B*, 3, H, W] -> [B*, F, H/4, W/4]
-        """The map that boxes are RoI-pooled from."""
-        return self.backbone(frames_flat)
+    def features(self, frames_flat: Tensor, frames_per_sample: int | None = None) -> Tensor:
+        """The map that boxes are RoI-pooled from: [B*, 3, H, W] -> [B*, F, H/4, W/4].
 
-    def feature_maps(self, frames_flat: Tensor) -> dict[str, Tensor]:
+        frames_per_sample: how many consecutive frames form one sample (random_share="sample");
+        None treats every frame as its own sample, as for independent frames in probes and pictures.
+        """
+        return self.backbone(frames_flat, frames_per_sample)
+
+    def feature_maps(self, frames_flat: Tensor, frames_per_sample: int | None = None) -> dict[str, Tensor]:
         """hourglass_input, hourglass_output and features maps [B*, C, H/4, W/4], for pictures/probes."""
-        return self.backbone.feature_maps(frames_flat)
+        return self.backbone.feature_maps(frames_flat, frames_per_sample)
 
-    def hourglass_output(self, frames_flat: Tensor) -> Tensor:  # [B*, 3, H, W] -> [B*, C, H/4, W/4]
-        """The hourglass module's output (after the padding_size crop)."""
-        return self.backbone.hourglass(self.backbone.hourglass_input(frames_flat))
+    def hourglass_output(self, frames_flat: Tensor, frames_per_sample: int | None = None) -> Tensor:
+        """The hourglass module's output (after the padding_size crop): [B*, 3, H, W] -> [B*, C, H/4, W/4]."""
+        return self.backbone.hourglass(self.backbone.hourglass_input(frames_flat, frames_per_sample))
+
+    def reseed_random_input(self, seed: int) -> None:
+        """Restart the `random` hourglass input's stream at `seed` (a no-op for other inputs).
+
+        The model seeds it at construction with seeds.random_input_seed(config.seed, "train"); the evaluator
+        calls this with random_input_seed(seed, "eval") so every evaluation draws the same maps.
+        """
+        self.backbone.reseed_random_input(seed)
 
     def pool(self, feature_map: Tensor, boxes: Tensor) -> Tensor:
         """RoIAlign: feature_map [M, F, h, w], boxes [M, N, 4] pixels -> [M, N, F, S, S]."""
@@ -471,7 +646,7 @@ class RPCIN(nn.Module):
         """Object states of the reference frames: [B, T, 3, H, W], [B, T, N, 4] -> [B, T, N, C, S, S]."""
         batch, t_ref = frames.shape[:2]
         num_objects = ref_boxes.shape[2]
-        feature_map = self.features(frames.flatten(0, 1))  # [B*T, F, H/4, W/4]
+        feature_map = self.features(frames.flatten(0, 1), frames_per_sample=t_ref)  # [B*T, F, H/4, W/4]
         pooled = self.pool(feature_map, ref_boxes.flatten(0, 1))  # [B*T, N, F, S, S]
         states = self.object_state(pooled.flatten(0, 1))  # [B*T*N, C, S, S]
         return states.view(batch, t_ref, num_objects, *states.shape[1:])
@@ -502,9 +677,9 @@ class RPCIN(nn.Module):
         """frames [B, T, 3, H, W] in [0, 1], ref_boxes [B, T, N, 4] pixel (x1, y1, x2, y2) ->
         predicted normalised (cx, cy, w, h) boxes [B, num_steps, N, 4]."""
         if frames.shape[1] != self.config.t_ref or ref_boxes.shape[1] != self.config.t_ref:
-            raise ValueError(
-                f"expected {self.config.t_ref} reference frames, got frames {tuple(frames.shape)} "
-                f"and boxes {tuple(ref_boxes.shape)}"
+            raise StudyError(
+                f"frames={tuple(frames.shape)}: expected {self.config.t_ref} reference frames in dim 1 of frames "
+                f"and of ref_boxes (got ref_boxes {tuple(ref_boxes.shape)})"
             )
         states = self.encode(frames, ref_boxes)  # [B, T, N, C, S, S]
         return self.decode(self.rollout(states, num_steps))  # [B, steps, N, 4]

@@ -19,10 +19,20 @@ from agents_free_training.model import (
     same_conv3_rank4,
     winograd_matrices,
 )
+from agents_free_training.errors import StudyError
 from agents_free_training.model_config import HOURGLASS_INPUTS, PADDING_MODES, ModelConfig
+from agents_free_training.seeds import random_input_seed
 
 SIZES = [(64, 64), (96, 192)]
-PUBLISHED_PARAMETERS = 1_198_820  # the default config; the reference says "about 1.2 M"
+PUBLISHED_PARAMETERS = 1_208_996  # the default config at 64 x 64 (rpcin-reference.md)
+PUBLISHED_PARTS = {
+    "stem": 34_592,
+    "hourglass module": 136_960,
+    "head": 22_144,
+    "object-state convs": 110_784,
+    "interaction network": 885_760,
+    "predictor and decoder": 18_756,
+}
 
 
 def make_inputs(batch: int, num_balls: int, height: int, width: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -53,10 +63,36 @@ def convs_outside_hourglass(model: RPCIN) -> list[nn.Conv2d]:
 
 
 def test_parameter_count_matches_reference() -> None:
-    count = count_parameters(build())
-    print(f"RPCIN default parameters: {count}")
-    assert 1_100_000 <= count <= 1_300_000
-    assert count == PUBLISHED_PARAMETERS
+    model = build()
+    backbone = model.backbone
+    parts = {
+        "stem": [backbone.stem_conv, backbone.stem_norm, backbone.stem_block1, backbone.stem_block2,
+                 backbone.stem_block3],
+        "hourglass module": [backbone.hourglass],
+        "head": [backbone.head_block, backbone.head_conv, backbone.head_norm, backbone.head_out],
+        "object-state convs": [model.object_state],
+        "interaction network": [model.interactions],
+        "predictor and decoder": [model.predictor, model.decoder],
+    }
+    counts = {name: sum(count_parameters(m) for m in modules) for name, modules in parts.items()}
+    print(f"RPCIN default parameters: {count_parameters(model)} {counts}")
+    assert counts == PUBLISHED_PARTS
+    assert count_parameters(model) == sum(PUBLISHED_PARTS.values()) == PUBLISHED_PARAMETERS
+
+
+def test_stem_is_the_published_one() -> None:
+    backbone = build().backbone
+    conv = backbone.stem_conv
+    assert (conv.in_channels, conv.out_channels, conv.kernel_size, conv.stride, conv.padding) == (
+        3, 16, (7, 7), (2, 2), (3, 3)
+    )
+    shapes = []
+    for name in ("stem_block1", "stem_block2", "stem_block3"):
+        block = getattr(backbone, name)
+        shortcut = None if block.shortcut is None else (block.shortcut.in_channels, block.shortcut.out_channels)
+        shapes.append((block.conv1.in_channels, block.conv1.out_channels, block.conv3.out_channels, shortcut))
+    # (in, planes, out, 1x1 shortcut): the second block's planes are the 32 channels the first one left.
+    assert shapes == [(16, 16, 32, (16, 32)), (32, 32, 64, (32, 64)), (64, 32, 64, None)]
 
 
 KNOB_SETTINGS = (
@@ -93,7 +129,7 @@ def test_output_shape_for_ball_counts(num_balls: int, size: tuple[int, int]) -> 
 def test_forward_rejects_wrong_number_of_reference_frames() -> None:
     model = build()
     frames, boxes = make_inputs(1, 3, 64, 64)
-    with pytest.raises(ValueError, match="4 reference frames"):
+    with pytest.raises(StudyError, match="4 reference frames"):
         model(frames[:, :3], boxes[:, :3], 2)
 
 
@@ -103,17 +139,23 @@ def test_forward_rejects_wrong_number_of_reference_frames() -> None:
 @pytest.mark.parametrize(
     ("field", "value", "message"),
     [
-        ("hourglass_input", "foo", "hourglass_input='foo' is not one of visual, zeros, ones, fixed_random, random"),
-        ("padding_mode", "same", "padding_mode='same' is not one of zeros, reflect, replicate, circular"),
-        ("norm", "layer", "norm='layer' is not one of batch, group"),
-        ("padding_size", 0, "padding_size=0 must be an integer >= 1"),
-        ("image_height", 100, "image_height=100 must be a positive multiple of 32"),
-        ("image_width", 48, "image_width=48 must be a positive multiple of 32"),
-        ("t_ref", 0, "t_ref=0 must be an integer >= 1"),
+        ("hourglass_input", "foo", "hourglass_input='foo': must be one of visual, zeros, ones, fixed_random, random"),
+        ("padding_mode", "same", "padding_mode='same': must be one of zeros, reflect, replicate, circular"),
+        ("norm", "layer", "norm='layer': must be one of batch, group"),
+        ("norm_numerics", "fast", "norm_numerics='fast': must be one of native, exact"),
+        ("random_share", "video", "random_share='video': must be one of frame, sample, batch"),
+        ("random_dist", "gauss", "random_dist='gauss': must be one of normal, uniform"),
+        ("padding_scope", "all", "padding_scope='all': must be one of hourglass, backbone"),
+        ("padding_size", 0, "padding_size=0: must be an integer >= 1"),
+        ("image_height", 100, "image_height=100: must be a positive multiple of 32"),
+        ("image_width", 48, "image_width=48: must be a positive multiple of 32"),
+        ("t_ref", 0, "t_ref=0: must be an integer >= 1"),
+        ("hourglass_bias", 1, "hourglass_bias=1: must be True or False"),
+        ("roi_size", 6, "roi_size=6: must be <= 5"),
     ],
 )
 def test_config_rejects_bad_values(field: str, value: object, message: str) -> None:
-    with pytest.raises(ValueError) as raised:
+    with pytest.raises(StudyError) as raised:
         ModelConfig(**{field: value})  # type: ignore[arg-type]
     text = str(raised.value)
     assert message in text
