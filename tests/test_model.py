@@ -258,6 +258,110 @@ def test_random_input_is_fresh_every_forward() -> None:
     assert abs(first.mean().item()) < 0.05 and abs(first.std().item() - 1) < 0.05  # standard normal
 
 
+def old_global_random_input(shape: tuple[int, ...]) -> torch.Tensor:
+    """What the `random` input drew before the model owned a generator: torch's global RNG."""
+    return torch.randn(shape).contiguous(memory_format=torch.channels_last)
+
+
+def test_owned_generator_reproduces_the_global_rng_draws() -> None:
+    model = build(hourglass_input="random").train()
+    frames, boxes = make_inputs(2, 3, 64, 64)
+    seed = 41
+    model.reseed_random_input(seed)
+    state_before = torch.get_rng_state()
+    with torch.no_grad():
+        owned = [model.features(frames.flatten(0, 1), frames_per_sample=4) for _ in range(2)]
+    assert torch.equal(torch.get_rng_state(), state_before)  # the model leaves the global RNG alone
+
+    torch.manual_seed(seed)
+    with torch.no_grad():
+        backbone = model.backbone
+        old = [backbone.head(backbone.hourglass(old_global_random_input((8, 64, 16, 16)))) for _ in range(2)]
+    assert torch.equal(owned[0], old[0]) and torch.equal(owned[1], old[1])
+
+
+def test_random_input_is_seeded_from_the_run_seed() -> None:
+    frames, _ = make_inputs(2, 1, 64, 64)
+    torch.manual_seed(0)
+    model = RPCIN(ModelConfig(hourglass_input="random", seed=5))
+    drawn = model.feature_maps(frames[:, 0])["hourglass_input"]
+    generator = torch.Generator().manual_seed(random_input_seed(5, "train"))
+    assert torch.equal(drawn, torch.randn((2, 64, 16, 16), generator=generator))
+    # The global seed (weights) does not decide the maps: only ModelConfig.seed does.
+    torch.manual_seed(1234)
+    again = RPCIN(ModelConfig(hourglass_input="random", seed=5)).feature_maps(frames[:, 0])["hourglass_input"]
+    assert torch.equal(drawn, again)
+
+
+def test_random_input_stream_is_saved_and_resumes_exactly() -> None:
+    frames, _ = make_inputs(2, 1, 64, 64)
+    model = build(hourglass_input="random")
+    model.feature_maps(frames[:, 0])  # advance the stream past its seed
+    buffer = io.BytesIO()
+    torch.save(model.state_dict(), buffer)
+    expected = model.feature_maps(frames[:, 0])["hourglass_input"]
+
+    resumed = RPCIN(ModelConfig(hourglass_input="random", seed=7))
+    buffer.seek(0)
+    resumed.load_state_dict(torch.load(buffer, weights_only=True))
+    assert torch.equal(resumed.feature_maps(frames[:, 0])["hourglass_input"], expected)
+    assert "backbone.random_maps._extra_state" in model.state_dict()
+    assert all("random_maps" not in key for key in build().state_dict())  # only `random` input carries it
+
+
+def test_reseed_restarts_the_stream_and_is_a_no_op_for_other_inputs() -> None:
+    frames, _ = make_inputs(2, 1, 64, 64)
+    model = build(hourglass_input="random")
+    model.reseed_random_input(random_input_seed(0, "eval"))
+    first = model.feature_maps(frames[:, 0])["hourglass_input"]
+    model.reseed_random_input(random_input_seed(0, "eval"))
+    assert torch.equal(model.feature_maps(frames[:, 0])["hourglass_input"], first)
+    visual = build()
+    visual.reseed_random_input(3)
+    assert visual.backbone.random_maps is None
+
+
+@pytest.mark.parametrize("dist", ["normal", "uniform"])
+def test_random_share_decides_which_frames_share_a_map(dist: str) -> None:
+    frames, boxes = make_inputs(3, 3, 64, 64)  # 3 samples x 4 reference frames
+    maps = {}
+    for share in ("frame", "sample", "batch"):
+        model = build(hourglass_input="random", random_share=share, random_dist=dist)
+        seen: list[torch.Tensor] = []
+        model.backbone.hourglass.register_forward_hook(lambda m, a, o: seen.append(a[0]))
+        model(frames, boxes, 2)
+        maps[share] = seen[0].view(3, 4, 64, 16, 16)  # [B, T, C, h, w]
+        assert seen[0].is_contiguous(memory_format=torch.channels_last)
+    frame, sample, batch = maps["frame"], maps["sample"], maps["batch"]
+    assert len({tuple(frame[b, t].flatten()[:4].tolist()) for b in range(3) for t in range(4)}) == 12
+    assert all(torch.equal(sample[b, t], sample[b, 0]) for b in range(3) for t in range(4))
+    assert not torch.equal(sample[0, 0], sample[1, 0])
+    assert all(torch.equal(batch[b, t], batch[0, 0]) for b in range(3) for t in range(4))
+    # Every share draws from the same stream, so the first map is the same draw.
+    assert torch.equal(frame[0, 0], sample[0, 0]) and torch.equal(frame[0, 0], batch[0, 0])
+    values = frame.flatten()
+    if dist == "uniform":
+        assert values.min() >= 0 and values.max() < 1 and abs(values.mean().item() - 0.5) < 0.02
+    else:
+        assert values.min() < 0 and abs(values.std().item() - 1) < 0.02
+
+
+def test_sample_share_needs_whole_samples() -> None:
+    model = build(hourglass_input="random", random_share="sample")
+    frames, _ = make_inputs(2, 1, 64, 64)
+    with pytest.raises(StudyError, match="frames_per_sample=4: must divide the 6 frames"):
+        model.features(frames.flatten(0, 1)[:6], frames_per_sample=4)
+    # Without frames_per_sample every frame is its own sample.
+    maps = model.feature_maps(frames[:, 0])["hourglass_input"]
+    assert not torch.equal(maps[0], maps[1])
+
+
+def test_fixed_random_follows_random_dist() -> None:
+    model = RPCIN(ModelConfig(hourglass_input="fixed_random", random_dist="uniform", seed=3))
+    expected = torch.rand((64, 16, 16), generator=torch.Generator().manual_seed(3))
+    assert torch.equal(model.backbone.fixed_input, expected)
+
+
 # ---------------------------------------------------------------- padding knobs
 
 
@@ -269,6 +373,23 @@ def test_padding_mode_sets_exactly_the_hourglass_3x3_convs(mode: str) -> None:
     assert all(m.padding_mode == mode and m.padding == (1, 1) for m in hourglass_3x3)
     assert all(m.padding_mode == "zeros" for m in convs_outside_hourglass(model))
     assert all(m.padding_mode == "zeros" for m in hourglass_convs(model) if m.kernel_size == (1, 1))
+
+
+@pytest.mark.parametrize("mode", PADDING_MODES)
+def test_backbone_padding_scope_sets_every_padded_backbone_conv(mode: str) -> None:
+    model = build(padding_mode=mode, padding_scope="backbone")
+    backbone_convs = [m for m in model.backbone.modules() if isinstance(m, nn.Conv2d)]
+    padded = [m for m in backbone_convs if m.kernel_size != (1, 1)]
+    # 10 hourglass blocks + 3 stem blocks + the head block, each with one 3x3 conv, and the 7x7 stem conv.
+    assert len(padded) == 15 and model.backbone.stem_conv in padded
+    assert all(m.padding_mode == mode for m in padded)
+    assert all(m.padding == (0, 0) for m in backbone_convs if m.kernel_size == (1, 1))
+    outside = [m for m in model.modules() if isinstance(m, nn.Conv2d) and m not in backbone_convs]
+    assert outside and all(m.padding_mode == "zeros" for m in outside)  # object states and interactions
+    frames, boxes = make_inputs(2, 3, 64, 64)
+    assert model(frames, boxes, 2).shape == (2, 2, 3, 4)
+    # Same weights as the hourglass-scope model: the scope changes padding only.
+    assert build(padding_mode=mode).state_dict().keys() == model.state_dict().keys()
 
 
 def published_hourglass(hourglass: HourglassModule, x: torch.Tensor) -> torch.Tensor:
