@@ -1,19 +1,37 @@
-"""Deterministic, resumable, multi-process dataset generation into a tensordict memmap directory (`simb generate`)."""
+"""Deterministic, resumable, multi-process dataset generation into a tensordict memmap directory (`simb generate`).
+
+Safety rules: a request is validated completely (scene placement and free space included) before anything is
+written; nothing simb did not write is ever deleted; a dataset is replaced (force=True) only once its successor is
+complete, by building the new one beside it (`.<name>.simb-new`) and swapping the two; a directory being generated
+is locked (kernels.dir_lock). Chunks are written with pwrite, so a full disk is an OSError (turned into one
+SimbError line), not a SIGBUS. verify and the readers here only read.
+"""
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import errno
 import hashlib
 import json
+import math
 import multiprocessing as mp
 import os
+import re
 import shutil
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
+from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
+import numpy as np
 import torch
 from tensordict import TensorDict
 
+from .dir_lock import LOCK_FILE, DirLock
 from .errors import SimbError
 from .scene_config import SceneConfig, split_stream
 
@@ -27,6 +45,18 @@ CHUNK_DIR = "chunks"
 CHUNK_BYTES_TARGET = 128 * 2**20
 """Default chunk size aims at this many output bytes, so a chunk fits comfortably in each worker's memory."""
 
+KEYS = ("pixels", "boxes", "position", "velocity", "ball_mask", "env_mask", "borders", "bar_center", "seed", "scene_index")
+"""Every key of a dataset, in checksum order."""
+
+STAGING_SUFFIX = ".simb-new"
+"""A forced regeneration builds `.<name>.simb-new` beside the old dataset and swaps it in once complete."""
+
+NOT_IN_FINGERPRINT = ("show.py", "dir_lock.py", "errors.py")
+"""Source files of kernels/ that cannot change a dataset's bytes; every other one is part of the fingerprint."""
+
+_SIMB_FILES = frozenset({"meta.json", "meta.json.tmp", LOCK_FILE, *(f"{k}.memmap" for k in KEYS)})
+_MARKER = re.compile(r"\d{6}\.json(\.tmp)?")
+
 
 def simb_version() -> str:
     try:
@@ -37,9 +67,29 @@ def simb_version() -> str:
         return "0.1.0+src"
 
 
-def dataset_fields(cfg: SceneConfig, videos: int, frames: int) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
-    """Shape and dtype of every key, in checksum order."""
-    V, T, H, W, N = videos, frames, cfg.height, cfg.width, cfg.num_balls
+@lru_cache(maxsize=None)
+def generator_fingerprint() -> str:
+    """sha256 (hex) over what decides a dataset's bytes: the simb and warp-lang versions and every source file of
+    kernels/ but those in NOT_IN_FINGERPRINT. Recorded as `generator_fingerprint` in each dataset's metadata."""
+    try:
+        from importlib.metadata import version
+
+        warp_version = version("warp-lang")
+    except Exception:
+        warp_version = "unknown"
+    h = hashlib.sha256(f"simb {simb_version()}\nwarp-lang {warp_version}\n".encode())
+    here = Path(__file__).resolve().parent
+    for path in sorted(here.rglob("*.py")):
+        rel = path.relative_to(here).as_posix()
+        if rel not in NOT_IN_FINGERPRINT:
+            data = path.read_bytes()
+            h.update(f"{rel} {len(data)}\n".encode())
+            h.update(data)
+    return h.hexdigest()
+
+
+def _fields(height: int, width: int, balls: int, videos: int, frames: int) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
+    V, T, H, W, N = videos, frames, height, width, balls
     return {
         "pixels": ((V, T, H, W, 3), torch.uint8),
         "boxes": ((V, T, N, 4), torch.float32),
@@ -52,6 +102,20 @@ def dataset_fields(cfg: SceneConfig, videos: int, frames: int) -> dict[str, tupl
         "seed": ((V,), torch.int64),
         "scene_index": ((V,), torch.int64),
     }
+
+
+def dataset_fields(cfg: SceneConfig, videos: int, frames: int) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
+    """Shape and dtype of every key, in checksum order."""
+    return _fields(cfg.height, cfg.width, cfg.num_balls, videos, frames)
+
+
+def _meta_fields(meta: dict) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
+    sc = meta["scene_config"]
+    return _fields(sc["height"], sc["width"], sc["num_balls"], meta["videos"], meta["frames"])
+
+
+def _row_bytes(shape: tuple[int, ...], dtype: torch.dtype) -> int:
+    return math.prod(shape[1:]) * torch.empty((), dtype=dtype).element_size()
 
 
 def default_chunk_size(cfg: SceneConfig, frames: int) -> int:
@@ -72,7 +136,7 @@ class GenerateRequest:
     chunk_size: int
 
     def identity(self) -> dict:
-        return {
+        return _normalise({
             "format": FORMAT,
             "preset": self.preset,
             "scene_config": self.scene_config.to_dict(),
@@ -82,7 +146,7 @@ class GenerateRequest:
             "videos": self.videos,
             "frames": self.frames,
             "chunk_size": self.chunk_size,
-        }
+        })
 
     @property
     def num_chunks(self) -> int:
@@ -91,27 +155,95 @@ class GenerateRequest:
     def chunk_range(self, c: int) -> tuple[int, int]:
         return c * self.chunk_size, min(self.videos, (c + 1) * self.chunk_size)
 
+    def bytes_per_video(self) -> int:
+        return sum(_row_bytes(s, dt) for s, dt in dataset_fields(self.scene_config, 1, self.frames).values())
+
 
 def _normalise(obj):
     """JSON round trip, so tuples and lists compare equal."""
     return json.loads(json.dumps(obj))
 
 
+# --- metadata and its comparison ------------------------------------------------------------------------------------
 def read_meta(root: Path) -> dict | None:
     """Our metadata from a dataset directory, or None when there is none."""
     path = Path(root) / "meta.json"
-    if not path.exists():
-        return None
     try:
-        return json.loads(path.read_text()).get(META_KEY)
-    except (json.JSONDecodeError, AttributeError):
+        meta = json.loads(path.read_text()).get(META_KEY)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError):
         return None
+    return meta if isinstance(meta, dict) else None
 
 
+def _flat(meta: dict) -> dict:
+    """Metadata with the scene parameters lifted to the top level (so each difference is named by its field)."""
+    out = {k: v for k, v in meta.items() if k != "scene_config"}
+    out.update(meta.get("scene_config") or {})
+    return out
+
+
+def _value(v) -> str:
+    return "nothing" if v is None else repr(v) if isinstance(v, str) else json.dumps(v)
+
+
+def _short(fp) -> str:
+    return fp[:12] if isinstance(fp, str) else "nothing"
+
+
+def _differences(have: dict, want: dict) -> list[str]:
+    return [f"{k}: dataset has {_value(have.get(k))}, expected {_value(v)}" for k, v in want.items() if have.get(k) != v]
+
+
+def dataset_mismatch(
+    meta: dict | None,
+    *,
+    preset: str | None = None,
+    scene_config: SceneConfig | dict | None = None,
+    height: int | None = None,
+    width: int | None = None,
+    num_balls: int | None = None,
+    frames: int | None = None,
+    videos: int | None = None,
+    split: str | None = None,
+    seed: int | None = None,
+    fingerprint: str | bool = True,
+    complete: bool = True,
+) -> list[str]:
+    """How a dataset's metadata (`read_meta(root)`) differs from what a caller expects: one
+    'field: dataset has X, expected Y' line per difference, [] when it fits. None arguments are not checked; scene
+    parameters are named by their SceneConfig field. `fingerprint=True` compares with this code's
+    generator_fingerprint() (a different one means the bytes may differ from what this code writes), a string with
+    that fingerprint, False not at all; `complete=True` also requires a finished dataset."""
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        return ["dataset: not a simb dataset (no simb metadata)"]
+    want: dict = {}
+    if preset is not None:
+        want["preset"] = preset
+    if scene_config is not None:
+        want.update(scene_config.to_dict() if isinstance(scene_config, SceneConfig) else scene_config)
+    given = dict(height=height, width=width, num_balls=num_balls, frames=frames, videos=videos, split=split, seed=seed)
+    want.update({k: v for k, v in given.items() if v is not None})
+    if complete:
+        want["complete"] = True
+    diffs = _differences(_flat(meta), _normalise(want))
+    if fingerprint is not False:
+        expected = generator_fingerprint() if fingerprint is True else fingerprint
+        have = meta.get("generator_fingerprint")
+        if have != expected:
+            diffs.append(f"generator_fingerprint: dataset has {_short(have)}, expected {_short(expected)}")
+    return diffs
+
+
+# --- files ----------------------------------------------------------------------------------------------------------
 def _write_json_atomic(path: Path, obj: dict) -> None:
     tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    os.replace(tmp, path)
+    try:
+        tmp.write_text(json.dumps(obj, indent=1))
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
 
 
 def _write_meta(root: Path, simb_meta: dict) -> None:
@@ -121,37 +253,134 @@ def _write_meta(root: Path, simb_meta: dict) -> None:
     _write_json_atomic(path, td_meta)
 
 
-def _check_writable(out: Path) -> None:
-    probe = out
-    while not probe.exists():
+def _pwrite_rows(path: Path, first_row: int, arr: np.ndarray) -> None:
+    """Rows first_row.. of a memmap file, by pwrite: a full disk raises OSError (a write through a mapping would
+    kill the process with SIGBUS)."""
+    data = memoryview(np.ascontiguousarray(arr).reshape(-1).view(np.uint8))
+    offset = first_row * (data.nbytes // len(arr))
+    fd = os.open(path, os.O_WRONLY)
+    try:
+        while data:
+            n = os.pwrite(fd, data, offset)
+            data, offset = data[n:], offset + n
+    finally:
+        os.close(fd)
+
+
+def _size(n: int) -> str:
+    for unit, scale in (("PB", 1e15), ("TB", 1e12), ("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if n >= scale:
+            return f"{n / scale:.3g} {unit}"
+    return f"{n} B"
+
+
+def _entries(d: Path) -> list[Path]:
+    """Entries of a directory that count as content (simb's lock file does not)."""
+    return [p for p in d.iterdir() if p.name != LOCK_FILE]
+
+
+def _foreign_entries(d: Path) -> list[str]:
+    """What in d simb did not write (names relative to d, directories with a trailing /)."""
+    out = []
+    for p in sorted(d.iterdir()):
+        if p.is_symlink() or not (p.is_file() or p.is_dir()):
+            out.append(p.name)
+        elif p.is_dir() and p.name == CHUNK_DIR:
+            out += [f"{CHUNK_DIR}/{q.name}" for q in sorted(p.iterdir())
+                    if q.is_symlink() or not q.is_file() or not _MARKER.fullmatch(q.name)]
+        elif p.is_dir() or p.name not in _SIMB_FILES:
+            out.append(p.name + ("/" if p.is_dir() else ""))
+    return out
+
+
+def _names(names: list[str], most: int = 5) -> str:
+    more = f" and {len(names) - most} more" if len(names) > most else ""
+    return ", ".join(names[:most]) + more
+
+
+def _remove_simb_files(d: Path, rmdir: bool) -> None:
+    """Delete what simb wrote in d (and d itself when rmdir and nothing else is left); anything else stays."""
+    chunks = d / CHUNK_DIR
+    if chunks.is_dir() and not chunks.is_symlink():
+        for q in chunks.iterdir():
+            if _MARKER.fullmatch(q.name) and q.is_file() and not q.is_symlink():
+                q.unlink()
+        with contextlib.suppress(OSError):
+            chunks.rmdir()
+    for name in _SIMB_FILES:
+        p = d / name
+        if p.is_file() and not p.is_symlink():
+            p.unlink()
+    if rmdir:
+        with contextlib.suppress(OSError):
+            d.rmdir()
+
+
+def _disk_bytes(d: Path) -> int:
+    return sum(p.stat().st_blocks * 512 for p in d.rglob("*") if p.is_file())
+
+
+def _exchange(a: Path, b: Path) -> None:
+    """Swap the names of two directories: atomically where Linux's renameat2(RENAME_EXCHANGE) works."""
+    try:
+        fn = ctypes.CDLL(None, use_errno=True).renameat2
+        fn.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+        if fn(-100, os.fsencode(a), -100, os.fsencode(b), 2) == 0:  # AT_FDCWD, RENAME_EXCHANGE
+            return
+        err = ctypes.get_errno()
+        if err not in (errno.ENOSYS, errno.EINVAL, errno.EOPNOTSUPP):
+            raise OSError(err, os.strerror(err), str(a))
+    except AttributeError:  # no renameat2 in this C library
+        pass
+    old = a.with_name(a.name + ".simb-old")
+    os.rename(a, old)
+    os.rename(b, a)
+    os.rename(old, b)
+
+
+def _check_out_dir(root: Path) -> Path:
+    """Refuse a place that cannot hold a dataset; returns the nearest existing directory (for the free space)."""
+    where = f"out_dir={str(root)!r}"
+    probe = root
+    while not probe.exists() and probe != probe.parent:
         probe = probe.parent
-    if not probe.is_dir() or not os.access(probe, os.W_OK | os.X_OK):
-        raise SimbError(f"--out {str(out)!r}: not writable ({str(probe)!r} is not a writable directory)")
+    if probe == root and not root.is_dir():
+        raise SimbError(f"{where}: exists and is not a directory")
+    if not probe.is_dir():
+        raise SimbError(f"{where}: not writable ({str(probe)!r} is a file, not a directory)")
+    try:
+        st = os.statvfs(probe)
+    except OSError as e:
+        raise SimbError(f"{where}: cannot inspect {str(probe)!r} ({e.strerror})") from None
+    if st.f_blocks == 0:
+        raise SimbError(f"{where}: {str(probe)!r} is on a virtual file system (like /proc or /sys) that holds no "
+                        f"data files; choose a directory on a disk")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise SimbError(f"{where}: not writable ({str(probe)!r} is not a writable directory)")
+    return probe
 
 
-def chunk_checksum(data: TensorDict, keys) -> str:
-    """sha256 over the chunk's bytes, key by key in a fixed order."""
-    h = hashlib.sha256()
-    for k in keys:
-        h.update(k.encode())
-        h.update(data[k].contiguous().view(torch.uint8).numpy().tobytes())
-    return h.hexdigest()
-
-
-def render_videos(cfg: SceneConfig, seed: int, split: str, start: int, stop: int, frames: int, device: str = "cpu") -> dict[str, torch.Tensor]:
-    """Videos start..stop-1 of (config, seed, split), exactly as stored in a dataset (also used by the env's tests)."""
+# --- rendering ------------------------------------------------------------------------------------------------------
+def _placed(cfg: SceneConfig, seed: int, split: str, start: int, stop: int, frames: int, outputs: tuple[str, ...]):
+    """A BilliardSim holding scenes start..stop-1 at frame 0, or SimbError when one cannot be placed."""
     from .simulator import BilliardSim
 
-    B = stop - start
-    sim = BilliardSim(cfg, B, device=device, frames=frames, outputs=("pixels", "ball_mask"))
+    sim = BilliardSim(cfg, stop - start, frames=frames, outputs=outputs)
     sim.reset(seed, split_stream(split), torch.arange(start, stop, dtype=torch.int64))
     failed = sim.failed_scenes()
     if len(failed):
         raise SimbError(
-            f"could not place {cfg.num_balls} balls of radius {cfg.radius:g} in scene {start + int(failed[0])} "
-            f"after {cfg.init_max_tries} tries: use fewer or smaller balls"
+            f"num_balls={cfg.num_balls}: could not place {cfg.num_balls} balls of radius {cfg.radius:g} in scene "
+            f"{start + int(failed[0])} after {cfg.init_max_tries} tries: use fewer or smaller balls"
         )
+    return sim
+
+
+def render_videos(cfg: SceneConfig, seed: int, split: str, start: int, stop: int, frames: int, device: str = "cpu") -> dict[str, torch.Tensor]:
+    """Videos start..stop-1 of (config, seed, split), exactly as stored in a dataset (also used by the env's tests)."""
+    sim = _placed(cfg, seed, split, start, stop, frames, ("pixels", "ball_mask"))
     fb = sim.run()
+    B = stop - start
     return {
         "pixels": fb.pixels,
         "boxes": fb.boxes,
@@ -166,17 +395,24 @@ def render_videos(cfg: SceneConfig, seed: int, split: str, start: int, stop: int
     }
 
 
+def chunk_checksum(data: TensorDict, keys) -> str:
+    """sha256 over the chunk's bytes, key by key in a fixed order."""
+    h = hashlib.sha256()
+    for k in keys:
+        h.update(k.encode())
+        h.update(data[k].contiguous().view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
 def _generate_chunk(args: tuple[str, GenerateRequest, int]) -> tuple[int, str, int]:
-    """Worker body: render one chunk, write it into the memmap, then (and only then) its marker."""
+    """Worker body: render one chunk, write it into the memmap files, then (and only then) its marker."""
     root_s, req, c = args
     root = Path(root_s)
     start, stop = req.chunk_range(c)
     out = render_videos(req.scene_config, req.seed, req.split, start, stop, req.frames)
-    td = TensorDict.load_memmap(root)
-    keys = list(dataset_fields(req.scene_config, 1, 1))
-    for k in keys:
-        td[k][start:stop] = out[k]
-    checksum = chunk_checksum(TensorDict(out, [stop - start]), keys)
+    for k in KEYS:
+        _pwrite_rows(root / f"{k}.memmap", start, out[k].contiguous().numpy())
+    checksum = chunk_checksum(TensorDict(out, [stop - start]), KEYS)
     _write_json_atomic(root / CHUNK_DIR / f"{c:06d}.json", {"chunk": c, "start": start, "stop": stop, "sha256": checksum})
     return c, checksum, stop - start
 
@@ -184,6 +420,106 @@ def _generate_chunk(args: tuple[str, GenerateRequest, int]) -> tuple[int, str, i
 def _worker_init() -> None:
     # Each worker is one Warp CPU thread; keep torch from oversubscribing the cores for its copies.
     torch.set_num_threads(1)
+
+
+# --- generate -------------------------------------------------------------------------------------------------------
+def _need_int(name: str, value, low: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+        raise SimbError(f"{name}={value!r}: must be an integer >= {low}")
+
+
+def _done_chunks(root: Path) -> set[int]:
+    return {int(p.name[:6]) for p in (root / CHUNK_DIR).glob("*.json") if _MARKER.fullmatch(p.name)}
+
+
+class _Target:
+    """The directory a request is generated into, and how its failures are reported."""
+
+    def __init__(self, root: Path, where: str, req: GenerateRequest, identity: dict) -> None:
+        self.root, self.where, self.req, self.identity = root, where, req, identity
+
+    def pending(self) -> Sequence[int]:
+        done = _done_chunks(self.root) if (self.root / CHUNK_DIR).is_dir() else set()
+        every = range(self.req.num_chunks)  # a range, not a list: a huge request is refused at once
+        return [c for c in every if c not in done] if done else every
+
+    def videos(self, chunks: Sequence[int]) -> int:
+        if isinstance(chunks, range) and len(chunks) == self.req.num_chunks:
+            return self.req.videos
+        return sum(self.req.chunk_range(c)[1] - self.req.chunk_range(c)[0] for c in chunks)
+
+    def preflight(self, pending: Sequence[int], space_at: Path, kept: int = 0) -> None:
+        """Everything that can fail before a byte is written: scene placement (the first pending chunk, its first
+        scene alone first, so an impossible request fails in a fraction of a second) and the free space."""
+        req = self.req
+        if pending:
+            start, stop = req.chunk_range(pending[0])
+            for a, b in ((start, start + 1), (start + 1, stop)):
+                if a < b:
+                    _placed(req.scene_config, req.seed, req.split, a, b, 1, ())
+        needed = self.videos(pending) * req.bytes_per_video() + 4096 * (len(pending) + len(KEYS) + 4)
+        free = shutil.disk_usage(space_at).free
+        if pending and needed > free:
+            also = f" (the dataset there now, {_size(kept)}, is kept until its replacement is complete)" if kept else ""
+            raise SimbError(f"{self.where}: not enough free space: the dataset needs {_size(needed)} and the file "
+                            f"system at {str(space_at)!r} has {_size(free)} free{also}")
+
+    def create(self) -> None:
+        """The empty dataset: sparse memmap files, tensordict's meta.json, our metadata. On failure nothing stays."""
+        req = self.req
+        try:
+            fields = dataset_fields(req.scene_config, req.videos, req.frames)
+            # Zero-stride views: memmap_like only needs shapes and dtypes, and creates sparse files at once.
+            skeleton = TensorDict({k: torch.zeros((), dtype=dt).expand(s) for k, (s, dt) in fields.items()}, [req.videos])
+            skeleton.memmap_like(self.root, num_threads=0)
+            (self.root / CHUNK_DIR).mkdir(exist_ok=True)
+            _write_meta(self.root, {**self.identity, "complete": False, "simb_version": simb_version(),
+                                    "generator_fingerprint": generator_fingerprint(), "chunks": {}})
+        except OSError as e:
+            _remove_simb_files(self.root, rmdir=False)
+            raise SimbError(f"{self.where}: cannot create the dataset's files ({e.strerror or e}); nothing was kept") from None
+
+    def fill(self, pending: Sequence[int], workers: int, progress: bool) -> None:
+        """Generate the pending chunks, then mark the dataset complete."""
+        req, root = self.req, self.root
+        t0 = time.time()
+        from tqdm import tqdm
+
+        bar = tqdm(total=req.videos, initial=req.videos - self.videos(pending), unit="video", desc=f"generate {req.preset}/{req.split}",
+                   disable=not progress)
+        try:
+            _run_chunks([(str(root), req, c) for c in pending], workers, bar)
+        except (OSError, BrokenProcessPool) as e:
+            done = len(_done_chunks(root))
+            cause = ("a worker process died (killed by a signal, out of memory, or failed to start)" if isinstance(e, BrokenProcessPool)
+                     else f"writing failed ({e.strerror or e})")
+            raise SimbError(f"{self.where}: {cause}; {done} of {req.num_chunks} chunk(s) are finished and kept: "
+                            f"rerun the same command to resume") from None
+        finally:
+            bar.close()
+        checksums = {}
+        for c in range(req.num_chunks):
+            checksums[str(c)] = json.loads((root / CHUNK_DIR / f"{c:06d}.json").read_text())["sha256"]
+        meta = read_meta(root) or {}
+        meta.update({**self.identity, "complete": True, "simb_version": simb_version(),
+                     "generator_fingerprint": generator_fingerprint(), "chunks": checksums})
+        meta["wall_time_s_last_run"] = round(time.time() - t0, 3)
+        _write_meta(root, meta)
+
+
+def _run_chunks(jobs: list, workers: int, bar) -> None:
+    if workers == 1 or len(jobs) <= 1:
+        for job in jobs:
+            bar.update(_generate_chunk(job)[2])
+        return
+    # concurrent.futures, not multiprocessing.Pool: a worker that dies breaks the pool (BrokenProcessPool) instead
+    # of being replaced while its chunk is waited for forever.
+    pool = ProcessPoolExecutor(min(workers, len(jobs)), mp_context=mp.get_context("spawn"), initializer=_worker_init)
+    try:
+        for f in as_completed([pool.submit(_generate_chunk, job) for job in jobs]):
+            bar.update(f.result()[2])
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def generate_dataset(
@@ -199,85 +535,216 @@ def generate_dataset(
     chunk_size: int | None = None,
     progress: bool = True,
 ) -> Path:
-    """Write (or resume) a dataset; returns its directory. Raises SimbError on bad input before writing anything."""
-    if not isinstance(videos, int) or videos < 1:
-        raise SimbError(f"--videos {videos!r}: must be an integer >= 1")
-    if not isinstance(frames, int) or frames < 1:
-        raise SimbError(f"--frames {frames!r}: must be an integer >= 1")
-    if not isinstance(workers, int) or workers < 1:
-        raise SimbError(f"--workers {workers!r}: must be an integer >= 1")
-    if not 0 <= seed < 2**32:
-        raise SimbError(f"--seed {seed!r}: must be in [0, 2**32)")
+    """Write (or resume) a dataset; returns its directory. Raises SimbError (one line) on bad input before writing
+    anything; force=True replaces a simb dataset there, once the new one is complete."""
+    _need_int("videos", videos, 1)
+    _need_int("frames", frames, 1)
+    _need_int("workers", workers, 1)
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**32:
+        raise SimbError(f"seed={seed!r}: must be an integer in [0, 2**32)")
     split_stream(split)
-    chunk_size_given = chunk_size
-    if chunk_size is None:
-        chunk_size = default_chunk_size(scene_config, frames)
-    if chunk_size < 1:
-        raise SimbError(f"--chunk-size {chunk_size!r}: must be >= 1")
-    req = GenerateRequest(scene_config, preset_name, split, videos, frames, seed, chunk_size)
+    if not isinstance(scene_config, SceneConfig):
+        raise SimbError(f"scene_config={scene_config!r}: must be a SceneConfig")
+    if chunk_size is not None:
+        _need_int("chunk_size", chunk_size, 1)
     root = Path(out_dir)
-    _check_writable(root)
-    identity = _normalise(req.identity())
+    where = f"out_dir={str(root)!r}"
+    space_at = _check_out_dir(root)
+    if root.is_dir() and read_meta(root) is None:
+        foreign = _foreign_entries(root)
+        if foreign:
+            raise SimbError(f"{where}: not empty and not a simb dataset (holds {_names(foreign)}); simb writes only "
+                            f"into a new or empty directory and never deletes files it did not write")
 
-    existing = read_meta(root) if root.exists() else None
-    if root.exists() and any(root.iterdir()):
-        if existing is None and not force:
-            raise SimbError(f"--out {str(root)!r}: exists and is not a simb dataset; pass --force to overwrite it")
-        if existing is not None and not force:
-            # The chunk layout does not change a byte of the data: a resume keeps the layout it started with.
-            if chunk_size_given is None and "chunk_size" in existing:
-                req = GenerateRequest(scene_config, preset_name, split, videos, frames, seed, int(existing["chunk_size"]))
-                identity = _normalise(req.identity())
-            same = {k: existing.get(k) for k in identity} == identity
-            if not same:
-                raise SimbError(
-                    f"--out {str(root)!r}: holds a dataset made with other parameters; pass --force to overwrite it"
-                )
-            if existing.get("complete"):
-                if progress:
-                    print(f"{root}: already complete ({videos} videos); pass --force to regenerate")
-                return root
-        if force:
-            shutil.rmtree(root)
-            existing = None
+    created = []  # directories made here, removed again if nothing is generated
+    for d in reversed([root, *root.parents]):
+        if not d.exists():
+            try:
+                d.mkdir()
+            except OSError as e:
+                raise SimbError(f"{where}: cannot create directory {str(d)!r} ({e.strerror})") from None
+            created.append(d)
+    lock = DirLock(root, "generating a dataset")
+    try:
+        lock.acquire()
+    except BaseException as e:
+        for d in reversed(created):
+            _remove_simb_files(d, rmdir=True)
+        if isinstance(e, OSError):
+            raise SimbError(f"{where}: cannot lock it ({e.strerror or e})") from None
+        raise
+    try:
+        return _generate_locked(root, where, space_at, scene_config, preset_name, split, videos, frames, seed,
+                                workers, force, chunk_size, progress, created)
+    except OSError as e:  # what the steps above do not turn into their own message (the metadata's last write)
+        raise SimbError(f"{where}: {e.strerror or e} ({e.filename}); finished chunks are kept: rerun the same "
+                        f"command to resume") from None
+    finally:
+        lock.release()
 
-    t0 = time.time()
-    if existing is None:
-        root.mkdir(parents=True, exist_ok=True)
-        fields = dataset_fields(scene_config, videos, frames)
-        # Zero-stride views: memmap_like only needs shapes and dtypes, and creates sparse files at once.
-        skeleton = TensorDict({k: torch.zeros((), dtype=dt).expand(shape) for k, (shape, dt) in fields.items()}, [videos])
-        skeleton.memmap_like(root, num_threads=0)
-        (root / CHUNK_DIR).mkdir()
-        _write_meta(root, {**identity, "complete": False, "simb_version": simb_version(), "chunks": {}})
 
-    done = {int(p.stem) for p in (root / CHUNK_DIR).glob("*.json")}
-    pending = [c for c in range(req.num_chunks) if c not in done]
-    from tqdm import tqdm
+def _generate_locked(root, where, space_at, cfg, preset_name, split, videos, frames, seed, workers, force, chunk_size,
+                     progress, created) -> Path:
+    req = GenerateRequest(cfg, preset_name, split, videos, frames, seed, chunk_size or default_chunk_size(cfg, frames))
+    existing = read_meta(root)
+    if existing is not None and existing.get("format") == FORMAT and not force:
+        # The chunk layout does not change a byte of the data: a resume keeps the layout it started with.
+        if chunk_size is None and isinstance(existing.get("chunk_size"), int):
+            req = GenerateRequest(cfg, preset_name, split, videos, frames, seed, existing["chunk_size"])
+        diffs = _differences(_flat(existing), _flat(req.identity()))
+        if diffs:
+            raise SimbError(f"{where}: holds a dataset made with other parameters ({'; '.join(diffs)}); "
+                            f"pass force=True to replace it")
+        have, now = existing.get("generator_fingerprint"), generator_fingerprint()
+        if have != now:
+            raise SimbError(f"{where}: stale: made by another version of the generator (fingerprint {_short(have)}, "
+                            f"this code {_short(now)}), so its bytes may differ from what this code writes; pass "
+                            f"force=True to regenerate it")
+        if existing.get("complete"):
+            if progress:
+                print(f"{root}: already complete ({videos} videos); force=True regenerates it")
+            return root
+        target = _Target(root, where, req, req.identity())
+        pending = target.pending()
+        target.preflight(pending, space_at)
+        target.fill(pending, workers, progress)
+        return root
 
-    bar = tqdm(total=videos, initial=videos - sum(req.chunk_range(c)[1] - req.chunk_range(c)[0] for c in pending),
-               unit="video", desc=f"generate {preset_name}/{split}", disable=not progress)
-    jobs = [(str(root), req, c) for c in pending]
-    if workers == 1 or len(jobs) <= 1:
-        for job in jobs:
-            _, _, n = _generate_chunk(job)
-            bar.update(n)
-    else:
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(min(workers, len(jobs)), initializer=_worker_init) as pool:
-            for _, _, n in pool.imap_unordered(_generate_chunk, jobs):
-                bar.update(n)
-    bar.close()
+    if _entries(root):  # a simb dataset (or what is left of one) to replace
+        foreign = _foreign_entries(root)
+        if foreign:
+            raise SimbError(f"{where}: holds files simb did not write ({_names(foreign)}) beside the dataset; simb "
+                            f"replaces only its own files: move them away first")
+        if not force:
+            raise SimbError(f"{where}: holds an unfinished dataset without simb metadata (its creation was "
+                            f"interrupted); pass force=True to replace it")
+        return _replace(root, where, space_at, req, workers, progress)
 
-    checksums = {}
-    for c in range(req.num_chunks):
-        marker = json.loads((root / CHUNK_DIR / f"{c:06d}.json").read_text())
-        checksums[str(c)] = marker["sha256"]
-    meta = read_meta(root) or {}
-    meta.update({**identity, "complete": True, "simb_version": simb_version(), "chunks": checksums})
-    meta["wall_time_s_last_run"] = round(time.time() - t0, 3)
-    _write_meta(root, meta)
+    target = _Target(root, where, req, req.identity())
+    try:
+        pending = target.pending()
+        target.preflight(pending, space_at)
+        target.create()
+    except BaseException:
+        _remove_simb_files(root, rmdir=False)
+        for d in reversed(created):
+            with contextlib.suppress(OSError):
+                d.rmdir()
+        raise
+    target.fill(pending, workers, progress)
     return root
+
+
+def _replace(root: Path, where: str, space_at: Path, req: GenerateRequest, workers: int, progress: bool) -> Path:
+    """Build the new dataset beside the old one, resuming an interrupted build, then swap and delete the old one."""
+    staging = root.parent / f".{root.name}{STAGING_SUFFIX}"
+    identity = req.identity()
+    target = _Target(staging, where, req, identity)
+    if staging.exists():
+        meta = read_meta(staging)
+        same = meta is not None and not _differences(_flat(meta), _flat(identity)) \
+            and meta.get("generator_fingerprint") == generator_fingerprint()
+        if not same:
+            foreign = _foreign_entries(staging) if staging.is_dir() else [staging.name]
+            if foreign:
+                raise SimbError(f"{where}: {str(staging)!r}, where its replacement is built, holds files simb did "
+                                f"not write ({_names(foreign)}): move them away first")
+            _remove_simb_files(staging, rmdir=False)
+    fresh = not staging.exists() or not _entries(staging)
+    pending = target.pending() if not fresh else range(req.num_chunks)
+    target.preflight(pending, space_at, kept=_disk_bytes(root))
+    staging.mkdir(exist_ok=True)
+    with DirLock(staging, "generating a dataset"):
+        if fresh:
+            try:
+                target.create()
+            except BaseException:
+                _remove_simb_files(staging, rmdir=True)
+                raise
+        target.fill(pending, workers, progress)
+        _exchange(root, staging)
+        _remove_simb_files(staging, rmdir=True)  # the old dataset, now under the staging name
+    return root
+
+
+# --- reading --------------------------------------------------------------------------------------------------------
+def _dataset_meta(root: Path) -> dict:
+    meta = read_meta(root)
+    if meta is None or meta.get("format") != FORMAT:
+        why = "no such directory" if not root.exists() else "no simb entry in its meta.json"
+        raise SimbError(f"root={str(root)!r}: not a simb dataset ({why})")
+    return meta
+
+
+def _file_problems(root: Path, meta: dict) -> list[str]:
+    """Missing, truncated or overlong memmap files (their sizes against the metadata)."""
+    problems = []
+    for k, (shape, dt) in _meta_fields(meta).items():
+        expected = shape[0] * _row_bytes(shape, dt)
+        try:
+            size = (root / f"{k}.memmap").stat().st_size
+        except FileNotFoundError:
+            problems.append(f"{k}.memmap is missing")
+            continue
+        if size < expected:
+            problems.append(f"{k}.memmap is truncated ({size} of {expected} bytes)")
+        elif size > expected:
+            problems.append(f"{k}.memmap is too long ({size} bytes, expected {expected})")
+    return problems
+
+
+def _finished_chunks(root: Path, meta: dict) -> dict[int, str]:
+    """Checksum of every finished chunk: from the metadata when complete, else from the chunk markers."""
+    if meta.get("complete"):
+        return {int(c): s for c, s in meta.get("chunks", {}).items()}
+    out = {}
+    for c in sorted(_done_chunks(root)) if (root / CHUNK_DIR).is_dir() else []:
+        with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
+            out[c] = json.loads((root / CHUNK_DIR / f"{c:06d}.json").read_text())["sha256"]
+    return out
+
+
+def _read_rows(root: Path, key: str, shape, dtype, start: int, stop: int, sink=None) -> np.ndarray | None:
+    """Rows start..stop-1 of a memmap file by plain reads (no mapping, nothing written): into sink(bytes) block by
+    block, or returned as an array."""
+    row = _row_bytes(shape, dtype)
+    remaining, parts = (stop - start) * row, []
+    with open(root / f"{key}.memmap", "rb") as f:
+        f.seek(start * row)
+        while remaining:
+            block = f.read(min(remaining, 16 << 20))
+            if not block:
+                raise SimbError(f"root={str(root)!r}: {key}.memmap ends early (truncated while reading)")
+            remaining -= len(block)
+            sink(block) if sink else parts.append(block)
+    if sink:
+        return None
+    np_dtype = torch.empty((), dtype=dtype).numpy().dtype
+    return np.frombuffer(b"".join(parts), dtype=np_dtype).reshape(stop - start, *shape[1:])
+
+
+def read_video(root: str | os.PathLike, video: int, keys=("pixels", "boxes")) -> dict[str, np.ndarray]:
+    """keys of one video as arrays, read-only; SimbError when the video is not there (out of range, never
+    generated, or in a truncated file)."""
+    root = Path(root)
+    meta = _dataset_meta(root)
+    V, cs = meta["videos"], meta["chunk_size"]
+    if isinstance(video, bool) or not isinstance(video, int) or not 0 <= video < V:
+        raise SimbError(f"video={video!r}: the dataset holds videos 0..{V - 1}")
+    problems = [p for p in _file_problems(root, meta) if p.split(".memmap")[0] in keys]
+    if problems:
+        raise SimbError(f"video={video}: cannot be read: in {str(root)!r}, {'; '.join(problems)} (the dataset is "
+                        f"damaged; regenerate it with force=True)")
+    chunk, n_chunks = video // cs, -(-V // cs)
+    done = _finished_chunks(root, meta)
+    if chunk not in done:
+        raise SimbError(f"video={video}: not generated yet: {str(root)!r} is incomplete ({len(done)} of {n_chunks} "
+                        f"chunk(s) finished); rerun the same generate command to finish it")
+    fields = _meta_fields(meta)
+    try:
+        return {k: _read_rows(root, k, *fields[k], video, video + 1)[0] for k in keys}
+    except OSError as e:
+        raise SimbError(f"root={str(root)!r}: cannot read video {video} ({e.strerror or e})") from None
 
 
 @dataclass
@@ -289,50 +756,39 @@ class VerifyReport:
 
 
 def verify_dataset(root: str | os.PathLike) -> VerifyReport:
-    """Recompute every chunk's checksum and compare it with meta.json."""
+    """Recompute every finished chunk's checksum from the files and compare it with the metadata. Only reads:
+    a truncated file is reported, never extended. SimbError where root is not a simb dataset."""
     root = Path(root)
-    meta = read_meta(root)
-    if meta is None or meta.get("format") != FORMAT:
-        return VerifyReport(False, False, [], f"{root}: not a simb dataset (no simb entry in meta.json)")
-    td = TensorDict.load_memmap(root)
-    keys = list(dataset_fields(SceneConfig(**_scene_kwargs(meta["scene_config"])), 1, 1))
-    cs = meta["chunk_size"]
-    n_chunks = -(-meta["videos"] // cs)
-    recorded = meta.get("chunks", {})
-    if not meta.get("complete"):
-        recorded = {}
-        for p in (root / CHUNK_DIR).glob("*.json"):
-            recorded[str(int(p.stem))] = json.loads(p.read_text())["sha256"]
-    bad = []
-    for c in range(n_chunks):
-        if str(c) not in recorded:
-            continue
-        start, stop = c * cs, min(meta["videos"], (c + 1) * cs)
-        if chunk_checksum(td[start:stop], keys) != recorded[str(c)]:
-            bad.append(c)
+    meta = _dataset_meta(root)
+    cs, V = meta["chunk_size"], meta["videos"]
+    n_chunks = -(-V // cs)
     complete = bool(meta.get("complete"))
+    problems = _file_problems(root, meta)
+    if problems:
+        return VerifyReport(False, complete, [], f"{root}: {'; '.join(problems)}: the data is damaged; regenerate it "
+                                                 f"with force=True")
+    recorded = _finished_chunks(root, meta)
+    fields = _meta_fields(meta)
+    bad = []
+    try:
+        for c in sorted(recorded):
+            start, stop = c * cs, min(V, (c + 1) * cs)
+            h = hashlib.sha256()
+            for k in KEYS:
+                h.update(k.encode())
+                _read_rows(root, k, *fields[k], start, stop, sink=h.update)
+            if h.hexdigest() != recorded[c]:
+                bad.append(c)
+    except OSError as e:
+        raise SimbError(f"root={str(root)!r}: cannot read its files ({e.strerror or e})") from None
     missing = n_chunks - len(recorded)
     if bad:
         msg = f"{root}: checksum mismatch in chunk(s) {bad} of {n_chunks}: the data was modified or corrupted"
     elif not complete:
         msg = f"{root}: incomplete, {missing} of {n_chunks} chunk(s) not generated yet (rerun the same generate command)"
     else:
-        msg = f"{root}: OK, {n_chunks} chunk(s), {meta['videos']} videos x {meta['frames']} frames"
+        msg = f"{root}: OK, {n_chunks} chunk(s), {V} videos x {meta['frames']} frames"
     return VerifyReport(not bad and complete, complete, bad, msg)
-
-
-def _scene_kwargs(d: dict) -> dict:
-    """SceneConfig fields from JSON (lists back to tuples)."""
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, list):
-            v = tuple(tuple(x) if isinstance(x, list) else x for x in v)
-        out[k] = v
-    return out
-
-
-def load_scene_config(meta: dict) -> SceneConfig:
-    return SceneConfig(**_scene_kwargs(meta["scene_config"]))
 
 
 __all__ = [
@@ -340,7 +796,9 @@ __all__ = [
     "verify_dataset",
     "render_videos",
     "read_meta",
-    "load_scene_config",
+    "read_video",
+    "dataset_mismatch",
+    "generator_fingerprint",
     "dataset_fields",
     "VerifyReport",
 ]
