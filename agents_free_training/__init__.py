@@ -1,1 +1,13 @@
-"""RPCIN position-encoding study: model, probe, training and evaluation for the SimB scenes."""
+"""RPCIN position-encoding study: model, training, evaluation, probe, study and the `simb` command line.
+
+Layout, lowest layer first (each module imports only from modules above it in this list, and from envs/kernels):
+- errors, seeds: the layer's error type; every random stream and how its seed is derived.
+- model_config, model: RPCIN and the study's knobs.
+- run_config: TrainConfig (validates itself), the named protocols, resolve_config (the one path a knob takes).
+- windows: frames -> model input, box normalisation, flips, split_window.
+- objective: the loss and its schedules.   run_dir: a run's files, its name, loading its model.
+- batches: the dataset cache, training batches (pure functions of the step), evaluation windows.
+- trainer (train_step, Trainer), evaluate (P1/P2), probe (ridge read-out of position).
+- plots: every figure.   study: E1-E5 cells and reports.   demo: the README's quick job.
+- cli_args (flags from the config dataclasses), cli (parses, then calls one of the above).
+"""

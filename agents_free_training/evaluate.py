@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
@@ -9,9 +10,13 @@ from pathlib import Path
 
 import torch
 from torch import Tensor
+from tqdm import tqdm
 
+from .batches import EvalWindows
 from .run_config import TrainConfig
-from .trainer import RESULTS, atomic_write_text, load_trained_model, normalise_boxes, to_model_frames
+from .run_dir import RESULTS, atomic_write_text, load_trained_model, read_json
+from .seeds import random_input_seed
+from .windows import split_window
 
 P1_STEPS = 20
 """P1 averages steps 1..20, P2 steps 21..40 (rpcin-reference.md)."""
@@ -43,35 +48,25 @@ def summarise(centre_err: Tensor, size_err: Tensor) -> dict[str, float]:
 @torch.no_grad()
 def evaluate_model(model, cfg: TrainConfig, progress: bool = True) -> dict:
     """Every test window with eval_t_pred steps: P1, P2, S1, S2, and the same for predicting the mean centre."""
-    from tqdm import tqdm
-
-    from .batches import EvalWindows
-
     torch.set_num_threads(cfg.threads)
     model.eval()
     windows = EvalWindows(cfg, progress=progress)
-    H, W, T = cfg.model.image_height, cfg.model.image_width, cfg.eval_t_pred
+    T = cfg.eval_t_pred
     centre, size, targets = [], [], []
     t0 = time.perf_counter()
-    # `random` hourglass input draws from torch's global generator: fix it so evaluation is deterministic.
-    rng = torch.get_rng_state()
-    torch.manual_seed(cfg.seed + 2)
-    try:
-        bar = tqdm(total=len(windows), desc="eval", unit="window", disable=not progress)
-        device = next(model.parameters()).device
-        for pixels, boxes in windows.batches(cfg.eval_batch_size):
-            pixels, boxes = pixels.to(device), boxes.to(device)
-            frames = to_model_frames(pixels[:, : cfg.t_ref])  # [B, T_ref, 3, H, W]
-            target = normalise_boxes(boxes[:, cfg.t_ref :], H, W)  # [B, T, N, 4]
-            pred = model(frames, boxes[:, : cfg.t_ref], T)  # [B, T, N, 4]
-            c, s = box_errors(pred, target)
-            centre.append(c.cpu())
-            size.append(s.cpu())
-            targets.append(target.cpu())
-            bar.update(len(pixels))
-        bar.close()
-    finally:
-        torch.set_rng_state(rng)
+    # `random` hourglass inputs: the same draws at every evaluation of the run (seeds.py: random_input_eval).
+    model.reseed_random_input(random_input_seed(cfg.seed, "eval"))
+    bar = tqdm(total=len(windows), desc="eval", unit="window", disable=not progress)
+    device = next(model.parameters()).device
+    for pixels, boxes in windows.batches(cfg.eval_batch_size):
+        window = split_window(pixels.to(device), boxes.to(device), cfg.t_ref)
+        pred = model(window.frames, window.ref_boxes, T)  # [B, T, N, 4]
+        c, s = box_errors(pred, window.targets)
+        centre.append(c.cpu())
+        size.append(s.cpu())
+        targets.append(window.targets.cpu())
+        bar.update(len(pixels))
+    bar.close()
     centre_err, size_err = torch.cat(centre), torch.cat(size)  # [W, T, N]
     target = torch.cat(targets)  # [W, T, N, 4]
     results = summarise(centre_err, size_err)
@@ -99,12 +94,11 @@ def evaluate_run(run_dir: str | os.PathLike, progress: bool = True, overrides: d
     run_dir = Path(run_dir)
     model, cfg, step = load_trained_model(run_dir)
     if overrides:
-        from dataclasses import replace
-
-        cfg = replace(cfg, **overrides)
-    results = {"run": str(run_dir), "step": step, "protocol": cfg.protocol, "seed": cfg.seed,
+        cfg = dataclasses.replace(cfg, **overrides)  # validated like every TrainConfig
+    # The run's directory name, not its path: results stay true when the directory moves.
+    results = {"run": run_dir.name, "step": step, "protocol": cfg.protocol, "seed": cfg.seed,
                **evaluate_model(model, cfg, progress=progress)}
-    old = json.loads((run_dir / RESULTS).read_text()) if (run_dir / RESULTS).exists() else {}
+    old = read_json(run_dir / RESULTS, "results file") if (run_dir / RESULTS).exists() else {}
     old.update({"eval": results})
     atomic_write_text(run_dir / RESULTS, json.dumps(old, indent=1))
     return results

@@ -21,8 +21,14 @@ import torch
 from torch import Tensor
 from torchvision.ops import roi_align
 
+from kernels.generate import render_videos
+from kernels.scene_config import PRESETS
+
+from .errors import StudyError
 from .model import RPCIN
 from .model_config import ModelConfig
+from .run_dir import init_model
+from .seeds import PROBE_SCENE_SEED
 
 FeatureFn = Callable[[int, torch.Generator], Tensor]
 """(batch, generator) -> feature maps [batch, C, h, w]."""
@@ -187,7 +193,7 @@ def probe_position(
     """Position information in an RPCIN backbone's maps (eval mode, no grad).
 
     model: probed if given (must be built from a config equal to `config`), else a fresh
-    RPCIN(config) initialised under torch.manual_seed(seed) (the global RNG is restored after).
+    RPCIN(config) initialised from `seed`; its `random` input generator is reseeded with `seed` either way.
     source: "features" (the map boxes are pooled from; default), "hourglass_output" or
     "hourglass_input".
     frames_fn(batch, generator) supplies the frames for `visual` input; when None, frames are
@@ -197,37 +203,35 @@ def probe_position(
     and `frames` (how frames were made).
     """
     if source not in PROBE_SOURCES:
-        raise ValueError(f"source={source!r} is not one of {', '.join(PROBE_SOURCES)}")
+        raise StudyError(f"source={source!r}: not one of {', '.join(PROBE_SOURCES)}")
     if model is not None and model.config != config:
-        raise ValueError("model was built from a different ModelConfig than the one passed")
+        raise StudyError("model: built from a different ModelConfig than the one passed")
     height, width = config.image_height, config.image_width
     if config.hourglass_input != "visual":
         frames_kind = "unused (synthetic hourglass input)"
     else:
         frames_kind = "frames_fn" if frames_fn is not None else "uniform noise"
     make_frames = frames_fn if frames_fn is not None else uniform_noise_frames(height, width)
+    probed = model if model is not None else init_model(config, seed)
+    probed.reseed_random_input(seed)  # seeds.py: probe
+    was_training = probed.training
+    probed.eval()
+    device = next(probed.parameters()).device
 
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)  # model init and the `random` input's draws
-        probed = model if model is not None else RPCIN(config)
-        was_training = probed.training
-        probed.eval()
-        device = next(probed.parameters()).device
+    def feature_fn(count: int, generator: torch.Generator) -> Tensor:
+        frames = make_frames(count, generator).to(device)  # [count, 3, H, W]
+        return probed.feature_maps(frames)[source]  # [count, C, H/4, W/4]
 
-        def feature_fn(count: int, generator: torch.Generator) -> Tensor:
-            frames = make_frames(count, generator).to(device)  # [count, 3, H, W]
-            return probed.feature_maps(frames)[source]  # [count, C, H/4, W/4]
-
-        try:
-            with torch.no_grad():
-                result = probe_from_feature_fn(
-                    feature_fn, height, width, num_boxes=num_boxes, batch=batch,
-                    boxes_per_image=boxes_per_image, seed=seed, ridge=ridge,
-                    spatial_scale=config.spatial_scale, roi_size=config.roi_size,
-                    sampling_ratio=config.roi_sampling_ratio,
-                )
-        finally:
-            probed.train(was_training)
+    try:
+        with torch.no_grad():
+            result = probe_from_feature_fn(
+                feature_fn, height, width, num_boxes=num_boxes, batch=batch,
+                boxes_per_image=boxes_per_image, seed=seed, ridge=ridge,
+                spatial_scale=config.spatial_scale, roi_size=config.roi_size,
+                sampling_ratio=config.roi_sampling_ratio,
+            )
+    finally:
+        probed.train(was_training)
     return {
         "hourglass_input": config.hourglass_input,
         "padding_mode": config.padding_mode,
@@ -273,3 +277,17 @@ def format_probe_table(rows: list[dict[str, object]]) -> str:
             f"{row['r2_cx']:>7.3f} {row['r2_cy']:>7.3f} {row['r2']:>7.3f} {row['spatial_std']:>11.3f}"
         )
     return "\n".join(lines)
+
+
+def scene_frames(preset_name: str) -> FramesFn:
+    """Frames for `visual` input: first frames of consecutive test scenes of the preset (seeds.py: probe_scenes)."""
+    scene = PRESETS[preset_name]
+    counter = {"next": 0}
+
+    def frames(count: int, generator: torch.Generator) -> Tensor:
+        k = counter["next"]
+        counter["next"] += count
+        pixels = render_videos(scene, PROBE_SCENE_SEED, "test", k, k + count, 1)["pixels"][:, 0]  # [count, H, W, 3]
+        return pixels.permute(0, 3, 1, 2).float().div_(255.0)
+
+    return frames

@@ -1,18 +1,16 @@
-"""Typed run configurations (training + evaluation), the named protocols, and their command-line parsing."""
+"""Typed run configuration (training + evaluation), the named protocols that fill it, and its dict form."""
 
 from __future__ import annotations
 
-import argparse
-import ast
 import dataclasses
-import inspect
 import json
 import math
-import textwrap
 from dataclasses import dataclass, field
-from functools import lru_cache
-from typing import Any, get_type_hints
+from typing import Any
 
+from kernels.scene_config import PRESETS
+
+from .errors import StudyError
 from .model_config import ModelConfig
 
 
@@ -40,7 +38,8 @@ class TrainConfig:
     frames: int = 100
     """Frames per video."""
     data_seed: int = 0
-    """Dataset seed (train and test splits derive distinct streams from it)."""
+    """Scene seed of generated datasets, in [0, 2**32) (train and test splits derive distinct streams from it);
+    `seed` seeds the run, this seeds the scenes."""
     t_ref: int = 4
     """Reference frames per window."""
     t_pred: int = 20
@@ -66,7 +65,8 @@ class TrainConfig:
     flips: bool = True
     """Random horizontal and vertical flips (p = 0.5 each) of whole training windows."""
     seed: int = 0
-    """Run seed: initial weights, data order, flips, and the fixed_random hourglass input."""
+    """Run seed: initial weights, data order, flips, and the fixed_random and random hourglass inputs
+    (agents_free_training/seeds.py lists every stream); `data_seed` seeds the scenes."""
     nonfinite_grads: str = "zero"
     """What to do with non-finite gradient entries (loss still finite): zero them (counted in the log) or stop.
 
@@ -86,6 +86,9 @@ class TrainConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
     """The network and the study's knobs (image size and seed are set from the scenes and the run)."""
 
+    def __post_init__(self) -> None:
+        validate_train_config(self)
+
 
 PROTOCOLS: dict[str, dict[str, Any]] = {
     # The published schedule (rpcin-reference.md).
@@ -104,149 +107,99 @@ PROTOCOLS: dict[str, dict[str, Any]] = {
 
 CHOICES: dict[str, tuple[str, ...]] = {
     "protocol": tuple(PROTOCOLS),
+    "preset": tuple(PRESETS),
     "source": ("dataset", "env"),
     "nonfinite_grads": ("zero", "stop"),
 }
+"""TrainConfig fields that take one of a few names."""
+
+POSITIVE_INTS = ("train_videos", "test_videos", "frames", "t_ref", "t_pred", "eval_t_pred", "eval_window_stride",
+                 "eval_batch_size", "batch_size", "steps", "threads", "log_every", "checkpoint_every")
+NON_NEGATIVE_INTS = ("warmup_steps", "data_workers", "seed")
+SEED_LIMIT = 2**32
+"""data_seed (the scenes' seed) must lie in [0, SEED_LIMIT): the kernels' counter-based streams take 32 bits."""
 
 
-class ConfigValueError(ValueError):
-    """A configuration value is out of range; the message names it and what is allowed."""
+def _is_int(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
 
 
 def validate_train_config(cfg: TrainConfig) -> None:
-    from kernels.scene_config import PRESETS
-
+    """Raise StudyError naming the first bad field, its value and what is allowed."""
     for name, allowed in CHOICES.items():
         if getattr(cfg, name) not in allowed:
-            raise ConfigValueError(f"{name}={getattr(cfg, name)!r} is not one of {', '.join(allowed)}")
-    if cfg.preset not in PRESETS:
-        raise ConfigValueError(f"preset={cfg.preset!r} is not one of {', '.join(PRESETS)}")
-    for name in ("train_videos", "test_videos", "frames", "t_ref", "t_pred", "eval_t_pred", "eval_window_stride",
-                 "eval_batch_size", "batch_size", "steps", "threads", "log_every", "checkpoint_every"):
-        v = getattr(cfg, name)
-        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-            raise ConfigValueError(f"{name}={v!r} must be an integer >= 1")
-    if not (cfg.device == "cpu" or cfg.device.startswith("cuda")):
-        raise ConfigValueError(f"device={cfg.device!r} is not cpu or cuda[:i]")
-    if cfg.warmup_steps < 0 or cfg.data_workers < 0:
-        raise ConfigValueError("warmup_steps and data_workers must be >= 0")
-    if not (cfg.lr > 0 and math.isfinite(cfg.lr)):
-        raise ConfigValueError(f"lr={cfg.lr!r} must be a positive number")
-    if not 0 < cfg.tau_start <= 1:
-        raise ConfigValueError(f"tau_start={cfg.tau_start!r} must be in (0, 1]")
+            raise StudyError(f"{name}={getattr(cfg, name)!r}: not one of {', '.join(allowed)}")
+    for name in POSITIVE_INTS:
+        if not _is_int(v := getattr(cfg, name)) or v < 1:
+            raise StudyError(f"{name}={v!r}: must be an integer >= 1")
+    for name in NON_NEGATIVE_INTS:
+        if not _is_int(v := getattr(cfg, name)) or v < 0:
+            raise StudyError(f"{name}={v!r}: must be an integer >= 0")
+    if not _is_int(cfg.data_seed) or not 0 <= cfg.data_seed < SEED_LIMIT:
+        raise StudyError(f"data_seed={cfg.data_seed!r}: must be an integer in [0, 2**32)")
+    if not isinstance(cfg.device, str) or not (cfg.device == "cpu" or cfg.device.split(":")[0] == "cuda"):
+        raise StudyError(f"device={cfg.device!r}: must be cpu or cuda[:i]")
+    if not isinstance(cfg.lr, (int, float)) or not (cfg.lr > 0 and math.isfinite(cfg.lr)):
+        raise StudyError(f"lr={cfg.lr!r}: must be a finite number > 0")
+    if not isinstance(cfg.weight_decay, (int, float)) or not (cfg.weight_decay >= 0 and math.isfinite(cfg.weight_decay)):
+        raise StudyError(f"weight_decay={cfg.weight_decay!r}: must be a finite number >= 0")
+    if not isinstance(cfg.tau_start, (int, float)) or not 0 < cfg.tau_start <= 1:
+        raise StudyError(f"tau_start={cfg.tau_start!r}: must be in (0, 1]")
+    if not isinstance(cfg.flips, bool):
+        raise StudyError(f"flips={cfg.flips!r}: must be true or false")
+    for name in ("train_data", "test_data"):
+        if (v := getattr(cfg, name)) is not None and not isinstance(v, str):
+            raise StudyError(f"{name}={v!r}: must be a directory path or None")
+    if not isinstance(cfg.data_root, str) or not cfg.data_root:
+        raise StudyError(f"data_root={cfg.data_root!r}: must be a directory path")
     if cfg.eval_t_pred < 20:
-        raise ConfigValueError(f"eval_t_pred={cfg.eval_t_pred} must be >= 20 (P1 averages steps 1..20)")
+        raise StudyError(f"eval_t_pred={cfg.eval_t_pred}: must be >= 20 (P1 averages steps 1..20)")
     need = cfg.t_ref + max(cfg.t_pred, cfg.eval_t_pred)
     if cfg.frames < need:
-        raise ConfigValueError(f"frames={cfg.frames} is too short for windows of t_ref + t_pred = {need} frames")
+        raise StudyError(f"frames={cfg.frames}: too short for windows of t_ref + max(t_pred, eval_t_pred) = {need} frames")
+    if not isinstance(cfg.model, ModelConfig):
+        raise StudyError(f"model={cfg.model!r}: must be a ModelConfig")
+    if cfg.model.t_ref != cfg.t_ref:
+        raise StudyError(f"t_ref={cfg.t_ref}: the model was configured for t_ref={cfg.model.t_ref}")
 
 
 # --------------------------------------------------------------------------------------------------
-# Dataclass <-> dict / command line
-def to_dict(cfg) -> dict:
+def to_dict(cfg: TrainConfig) -> dict:
     return dataclasses.asdict(cfg)
 
 
+def _known(cls, values: dict, where: str) -> dict:
+    unknown = sorted(set(values) - {f.name for f in dataclasses.fields(cls)})
+    if unknown:
+        raise StudyError(f"{where}: unknown field(s) {unknown}; the fields are {', '.join(f.name for f in dataclasses.fields(cls))}")
+    return values
+
+
 def from_dict(d: dict) -> TrainConfig:
-    d = dict(d)
-    model = ModelConfig(**d.pop("model"))
+    """The TrainConfig a config.json's "config" entry describes (validated like any other)."""
+    if not isinstance(d, dict) or not isinstance(d.get("model"), dict):
+        raise StudyError("config: needs a dict of TrainConfig fields with a 'model' dict of ModelConfig fields")
+    d = _known(TrainConfig, dict(d), "config")
+    model = ModelConfig(**_known(ModelConfig, d.pop("model"), "config model"))
     return TrainConfig(**d, model=model)
 
 
-@lru_cache(maxsize=None)
-def field_docs(cls) -> dict[str, str]:
-    """Attribute docstrings (the string right under each field) of a dataclass, for --help."""
-    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
-    body = tree.body[0].body
-    docs = {}
-    for a, b in zip(body, body[1:]):
-        if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr) and isinstance(getattr(b, "value", None), ast.Constant):
-            docs[a.target.id] = " ".join(str(b.value.value).split())
-    return docs
-
-
-MODEL_FIELDS_SET_BY_RUN = {"image_height", "image_width", "num_balls", "seed", "t_ref"}
-"""Model fields that follow from the scenes and the run, so they get no flag of their own."""
-
-
-def _parse_bool(s: str) -> bool:
-    if s.lower() in ("1", "true", "yes", "on"):
-        return True
-    if s.lower() in ("0", "false", "no", "off"):
-        return False
-    raise argparse.ArgumentTypeError(f"{s!r} is not a boolean (true/false)")
-
-
-def _arg_type(tp):
-    if tp is bool:
-        return _parse_bool
-    if tp in (int, float, str):
-        return tp
-    if tp == (str | None):
-        return lambda s: None if s.lower() == "none" else s
-    raise TypeError(tp)
-
-
-def add_config_arguments(p: argparse.ArgumentParser) -> None:
-    """One flag per TrainConfig and ModelConfig field (defaults None: unset fields come from the protocol)."""
-    g = p.add_argument_group("run configuration (unset fields come from --protocol)")
-    hints = get_type_hints(TrainConfig)
-    docs = field_docs(TrainConfig)
-    for f in dataclasses.fields(TrainConfig):
-        if f.name == "model":
-            continue
-        extra = {"choices": CHOICES[f.name]} if f.name in CHOICES else {}
-        g.add_argument("--" + f.name.replace("_", "-"), dest=f.name, type=_arg_type(hints[f.name]), default=None,
-                       help=docs.get(f.name, ""), **extra)
-    m = p.add_argument_group("model (the study's knobs)")
-    mhints = get_type_hints(ModelConfig)
-    mdocs = field_docs(ModelConfig)
-    for f in dataclasses.fields(ModelConfig):
-        if f.name in MODEL_FIELDS_SET_BY_RUN:
-            continue
-        m.add_argument("--" + f.name.replace("_", "-"), dest="model__" + f.name, type=_arg_type(mhints[f.name]),
-                       default=None, help=mdocs.get(f.name, ""))
-
-
-def overrides_from_args(a: argparse.Namespace) -> dict:
-    out, model = {}, {}
-    for k, v in vars(a).items():
-        if v is None:
-            continue
-        if k.startswith("model__"):
-            model[k[len("model__"):]] = v
-        elif k in {f.name for f in dataclasses.fields(TrainConfig)}:
-            out[k] = v
-    if model:
-        out["model"] = model
-    return out
-
-
 def resolve_config(overrides: dict) -> TrainConfig:
-    """Protocol defaults, then explicit overrides; model image size and seed follow the scenes and the run."""
-    from kernels.scene_config import PRESETS
-
+    """Protocol defaults, then explicit overrides (model knobs under "model"); the model's image size, ball count,
+    t_ref and seed follow the scenes and the run. This is the one path by which any knob reaches a model."""
     protocol = overrides.get("protocol", TrainConfig.protocol)
     if protocol not in PROTOCOLS:
-        raise ConfigValueError(f"protocol={protocol!r} is not one of {', '.join(PROTOCOLS)}")
+        raise StudyError(f"protocol={protocol!r}: not one of {', '.join(PROTOCOLS)}")
     values = {**PROTOCOLS[protocol], **{k: v for k, v in overrides.items() if k != "model"}, "protocol": protocol}
+    _known(TrainConfig, values, "overrides")
     preset_name = values.get("preset", TrainConfig.preset)
     if preset_name not in PRESETS:
-        raise ConfigValueError(f"preset={preset_name!r} is not one of {', '.join(PRESETS)}")
+        raise StudyError(f"preset={preset_name!r}: not one of {', '.join(PRESETS)}")
     scene = PRESETS[preset_name]
-    model_kw = dict(overrides.get("model", {}))
-    unknown = set(model_kw) - {f.name for f in dataclasses.fields(ModelConfig)}
-    if unknown:
-        raise ConfigValueError(f"unknown model field(s) {sorted(unknown)}")
+    model_kw = _known(ModelConfig, dict(overrides.get("model", {})), "model overrides")
     model_kw.update(image_height=scene.height, image_width=scene.width, num_balls=scene.num_balls,
                     seed=values.get("seed", TrainConfig.seed), t_ref=values.get("t_ref", TrainConfig.t_ref))
-    try:
-        model = ModelConfig(**model_kw)
-        cfg = TrainConfig(**values, model=model)
-    except TypeError as e:
-        raise ConfigValueError(str(e)) from None
-    validate_train_config(cfg)
-    return cfg
+    return TrainConfig(**values, model=ModelConfig(**model_kw))
 
 
 def config_json(cfg: TrainConfig) -> str:

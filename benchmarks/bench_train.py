@@ -17,23 +17,26 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import torch  # noqa: E402
+
+from agents_free_training.batches import TrainBatches  # noqa: E402
+from agents_free_training.run_config import resolve_config  # noqa: E402
+from agents_free_training.run_dir import build_model  # noqa: E402
+from agents_free_training.seeds import random_input_seed  # noqa: E402
+from agents_free_training.trainer import make_optimizer, train_step  # noqa: E402
+
 PUBLISHED = {16: 23.0, 64: 30.0}
 """Samples/s of the published RPCIN code on a 2-core CPU (rpcin-reference.md)."""
 
 
 def measure(batch: int, steps: int, warmup: int, data_root: str, threads: int) -> tuple[float, float]:
-    import torch
-
-    from agents_free_training.run_config import resolve_config
-    from agents_free_training.batches import TrainBatches
-    from agents_free_training.trainer import build_model, lr_at, normalise_boxes, prediction_loss, tau_at, time_weights
-    from agents_free_training.trainer import to_model_frames
-
+    """Samples/s of the trainer's own train_step over `steps` steps after `warmup`, and the data-wait share."""
     cfg = resolve_config({"protocol": "cpu", "batch_size": batch, "t_pred": 20, "steps": warmup + steps,
                           "train_videos": 64, "data_root": data_root, "threads": threads})
     torch.set_num_threads(threads)
     model = build_model(cfg).train()
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    model.reseed_random_input(random_input_seed(cfg.seed, "train"))
+    opt = make_optimizer(model, cfg)
     batches = TrainBatches(cfg, progress=False)
     t_start, waited = None, 0.0
     for step, (pixels, boxes) in batches.iterate(0):
@@ -41,15 +44,7 @@ def measure(batch: int, steps: int, warmup: int, data_root: str, threads: int) -
             t_start, waited = time.perf_counter(), 0.0
         elif t_start is not None:
             waited += batches.last_wait_s
-        for g in opt.param_groups:
-            g["lr"] = lr_at(cfg, step)
-        frames = to_model_frames(pixels)
-        target = normalise_boxes(boxes[:, cfg.t_ref :], 64, 64)
-        pred = model(frames[:, : cfg.t_ref], boxes[:, : cfg.t_ref], cfg.t_pred)
-        loss = prediction_loss(pred, target, time_weights(tau_at(cfg, step), cfg.t_pred))
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
+        train_step(model, opt, cfg, step, pixels, boxes)
     elapsed = time.perf_counter() - t_start
     batches.close()
     return steps * batch / elapsed, waited / elapsed

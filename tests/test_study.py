@@ -9,6 +9,7 @@ import sys
 import pytest
 
 from agents_free_training.run_config import resolve_config
+from agents_free_training.errors import StudyError
 from agents_free_training.study import EXPERIMENTS, experiment_cells, run_study, write_report
 from agents_free_training.trainer import Trainer
 
@@ -26,7 +27,7 @@ def test_every_experiment_has_the_protocols_cells():
     e3 = {(c.overrides["model"]["padding_mode"], c.overrides["model"]["padding_size"]) for c in experiment_cells("E3")}
     assert len(e3) == 16 and all(c.overrides["model"]["hourglass_input"] == "fixed_random" for c in experiment_cells("E3"))
     assert {c.overrides["preset"] for c in experiment_cells("E5")} == {"simb-border", "simb-split"}
-    with pytest.raises(ValueError, match="experiment='E9' is not one of E1"):
+    with pytest.raises(StudyError, match="experiment='E9': not one of E1"):
         experiment_cells("E9")
 
 
@@ -44,7 +45,7 @@ def test_study_runs_resumes_and_reports(tmp_path):
     run_study("E3", tmp_path / "E3", [0, 1], base, progress=False, cells=cells)
     assert {p: p.stat().st_mtime_ns for p in mtimes} == mtimes
     assert write_report("E3", tmp_path / "E3").exists()
-    with pytest.raises(ValueError, match="not in E3"):
+    with pytest.raises(StudyError, match=r"cells=\['nope'\]: not in E3"):
         run_study("E3", tmp_path / "E3", [0], base, progress=False, cells=["nope"])
 
 
@@ -64,7 +65,7 @@ def test_study_and_maps_commands(tmp_path):
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "maps" / "feature_maps.png").stat().st_size > 10_000
     r = simb("study", "--experiment", "E7")
-    assert r.returncode == 2 and "--experiment 'E7'" in r.stderr
+    assert r.returncode == 2 and "--experiment: invalid choice: 'E7'" in r.stderr
 
 
 def test_demo_end_to_end(tmp_path):
@@ -77,7 +78,7 @@ def test_demo_end_to_end(tmp_path):
 
 
 def test_probe_command(tmp_path):
-    r = simb("probe", "--inputs", "ones", "visual", "--padding-modes", "replicate", "--bias", "on", "--num-boxes", "256",
+    r = simb("probe", "--inputs", "ones", "visual", "--padding-modes", "replicate", "--biases", "with", "--num-boxes", "256",
              "--source", "hourglass_output", "--out", tmp_path / "probe.json")
     assert r.returncode == 0, r.stderr
     rows = {row["hourglass_input"]: row for row in json.loads((tmp_path / "probe.json").read_text())}

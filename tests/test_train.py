@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import signal
@@ -13,19 +14,14 @@ import pytest
 import torch
 
 import agents_free_training.trainer as train_mod
-from agents_free_training.run_config import ConfigValueError, resolve_config
+from agents_free_training.batches import EvalWindows
+from agents_free_training.errors import StudyError
 from agents_free_training.evaluate import box_errors, evaluate_run, summarise
-from agents_free_training.trainer import (
-    Trainer,
-    TrainingError,
-    flip_windows,
-    load_trained_model,
-    lr_at,
-    normalise_boxes,
-    prediction_loss,
-    tau_at,
-    time_weights,
-)
+from agents_free_training.objective import lr_at, prediction_loss, tau_at, time_weights
+from agents_free_training.run_config import from_dict, resolve_config, to_dict
+from agents_free_training.run_dir import build_model, load_trained_model
+from agents_free_training.trainer import Trainer
+from agents_free_training.windows import flip_windows, normalise_boxes, to_model_frames
 from kernels import preset
 from kernels.generate import render_videos
 
@@ -33,6 +29,15 @@ from kernels.generate import render_videos
 @pytest.fixture(scope="module")
 def data_root(tmp_path_factory):
     return str(tmp_path_factory.mktemp("data"))
+
+
+def same_value(a, b) -> bool:
+    """Exact equality of state-dict entries: tensors, or the plain dicts of tensors a module's extra state is."""
+    if isinstance(a, torch.Tensor):
+        return isinstance(b, torch.Tensor) and torch.equal(a, b)
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(same_value(a[k], b[k]) for k in a)
+    return a == b
 
 
 def tiny(data_root, **kw):
@@ -109,10 +114,8 @@ def test_flips_move_frames_and_boxes_together(name):
 # --------------------------------------------------------------------------------------------------
 def test_tiny_training_run_lowers_the_loss(tmp_path, data_root):
     cfg = tiny(data_root, steps=40, tau_start=1.0, batch_size=8)
-    from agents_free_training.batches import EvalWindows
-
     pixels, boxes = next(EvalWindows(cfg, progress=False).batches(16))
-    frames = train_mod.to_model_frames(pixels[:, : cfg.t_ref])
+    frames = to_model_frames(pixels[:, : cfg.t_ref])
     target = normalise_boxes(boxes[:, cfg.t_ref : cfg.t_ref + 10], 64, 64)
     weights = time_weights(1.0, 10)
 
@@ -121,7 +124,7 @@ def test_tiny_training_run_lowers_the_loss(tmp_path, data_root):
         with torch.no_grad():
             return prediction_loss(model(frames, boxes[:, : cfg.t_ref], 10), target, weights).item()
 
-    before = held_out_loss(train_mod.build_model(cfg))
+    before = held_out_loss(build_model(cfg))
     Trainer(cfg, tmp_path / "run", progress=False).run()
     after = held_out_loss(load_trained_model(tmp_path / "run")[0])
     assert after < 0.5 * before, (before, after)
@@ -154,8 +157,9 @@ def test_resume_reaches_the_same_parameters(tmp_path, data_root, monkeypatch):
     Trainer(cfg, tmp_path / "part", progress=False).run()
     a = torch.load(tmp_path / "full" / "checkpoint.pt", weights_only=False)
     b = torch.load(tmp_path / "part" / "checkpoint.pt", weights_only=False)
+    assert a["model"].keys() == b["model"].keys()
     for k in a["model"]:
-        assert torch.equal(a["model"][k], b["model"][k]), k
+        assert same_value(a["model"][k], b["model"][k]), k
     steps = [json.loads(x)["step"] for x in (tmp_path / "part" / "metrics.jsonl").read_text().splitlines()]
     assert steps == sorted(set(steps))  # the log reads as one run
 
@@ -171,7 +175,7 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, data
         return out * float("nan") if calls["n"] == 6 else out
 
     monkeypatch.setattr(train_mod, "prediction_loss", nan_at_step_6)
-    with pytest.raises(TrainingError, match="non-finite loss .* at step 5: stopped; the last good checkpoint \\(step 4\\)"):
+    with pytest.raises(StudyError, match="step=5: non-finite loss .*: stopped; the last good checkpoint \\(step 4\\)"):
         Trainer(cfg, tmp_path / "run", progress=False).run()
     ckpt = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
     assert ckpt["step"] == 4 and all(torch.isfinite(v).all() for v in ckpt["model"].values() if v.is_floating_point())
@@ -179,7 +183,7 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, data
 
 def test_other_config_in_a_run_dir_is_refused(tmp_path, data_root):
     Trainer(tiny(data_root, steps=2), tmp_path / "run", progress=False).run()
-    with pytest.raises(TrainingError, match="another configuration .*steps"):
+    with pytest.raises(StudyError, match="another configuration .*steps"):
         Trainer(tiny(data_root, steps=3), tmp_path / "run", progress=False).run()
 
 
@@ -195,15 +199,33 @@ def test_evaluation_is_deterministic_and_complete(tmp_path, data_root):
 
 
 @pytest.mark.parametrize("overrides,match", [
-    ({"protocol": "gpu"}, "protocol='gpu' is not one of paper, cpu, cpu-sweep, tiny"),
-    ({"steps": 0}, "steps=0 must be an integer >= 1"),
-    ({"source": "web"}, "source='web' is not one of dataset, env"),
-    ({"model": {"padding_mode": "mirror"}}, "padding_mode='mirror' is not one of zeros, reflect"),
-    ({"frames": 30}, "frames=30 is too short"),
+    ({"protocol": "gpu"}, "protocol='gpu': not one of paper, cpu, cpu-sweep, tiny"),
+    ({"steps": 0}, "steps=0: must be an integer >= 1"),
+    ({"source": "web"}, "source='web': not one of dataset, env"),
+    ({"model": {"padding_mode": "mirror"}}, "padding_mode='mirror': must be one of zeros, reflect"),
+    ({"frames": 30}, "frames=30: too short"),
+    ({"weight_decay": -1.0}, "weight_decay=-1.0: must be a finite number >= 0"),
+    ({"data_seed": -1}, r"data_seed=-1: must be an integer in \[0, 2\*\*32\)"),
+    ({"eval_window_stride": 0}, "eval_window_stride=0: must be an integer >= 1"),
+    ({"stepz": 3}, r"unknown field\(s\) \['stepz'\]"),
+    ({"model": {"normm": "batch"}}, r"unknown field\(s\) \['normm'\]"),
 ])
 def test_bad_configs_are_refused(overrides, match):
-    with pytest.raises(ValueError, match=match):
+    with pytest.raises(StudyError, match=match):
         resolve_config(overrides)
+
+
+def test_configs_validate_themselves_however_they_are_made(data_root):
+    """dataclasses.replace and from_dict go through the same checks as resolve_config (they skipped them once)."""
+    cfg = tiny(data_root)
+    with pytest.raises(StudyError, match="eval_window_stride=0: must be an integer >= 1"):
+        dataclasses.replace(cfg, eval_window_stride=0)
+    d = to_dict(cfg)
+    d["batch_size"] = -3
+    with pytest.raises(StudyError, match="batch_size=-3: must be an integer >= 1"):
+        from_dict(d)
+    with pytest.raises(StudyError, match="needs a dict of TrainConfig fields"):
+        from_dict({"steps": 3})
 
 
 # --------------------------------------------------------------------------------------------------
@@ -224,7 +246,7 @@ def test_train_and_eval_as_subprocesses(tmp_path, data_root):
     assert r.returncode == 0 and "P1 " in r.stdout and "constant predictor" in r.stdout
     assert "eval" in json.loads((run / "results.json").read_text())
     r = simb("train", "--protocol", "tiny", "--padding-size", "0", "--run-dir", tmp_path / "bad")
-    assert r.returncode == 2 and "padding_size=0" in r.stderr
+    assert r.returncode == 2 and r.stderr == "simb train: error: --padding-size 0: must be an integer >= 1\n"
 
 
 def test_killed_cli_run_resumes(tmp_path, data_root):
@@ -254,6 +276,9 @@ def test_non_finite_predictions_count_as_failing(data_root):
         def __init__(self):
             super().__init__()
             self.w = torch.nn.Parameter(torch.zeros(1))
+
+        def reseed_random_input(self, seed):
+            pass
 
         def forward(self, frames, boxes, steps):
             out = torch.full((frames.shape[0], steps, boxes.shape[2], 4), 0.5)

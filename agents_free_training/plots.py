@@ -1,0 +1,165 @@
+"""Every figure simb draws: the study's P1 plot, the hourglass feature maps, and predicted against true paths."""
+
+from __future__ import annotations
+
+import math
+import statistics
+from pathlib import Path
+
+import matplotlib.patheffects as path_effects
+import torch
+from matplotlib.figure import Figure  # the object API: no pyplot state, no display backend to choose
+from matplotlib.lines import Line2D
+from matplotlib.patches import Rectangle
+
+from kernels.generate import render_videos
+from kernels.scene_config import PRESETS
+
+from .batches import EvalWindows
+from .model_config import HOURGLASS_INPUTS, PADDING_MODES
+from .run_config import resolve_config
+from .run_dir import CHECKPOINT, build_model, load_trained_model, run_name
+from .seeds import PICTURE_SCENE_SEED, random_input_seed
+from .windows import normalise_boxes, split_window, to_model_frames
+
+FAIL_COLOUR, PASS_COLOUR = "#c44", "#48c"
+
+
+def study_plot(experiment: str, rows: list[dict], path: Path) -> Path | None:
+    """P1 by cell against the constant predictor; error bars are the std over seeds (none with one seed)."""
+    done = [r for r in rows if r["P1"] is not None]
+    if not done:
+        return None
+    fig = Figure(figsize=(7, 4))
+    ax = fig.subplots()
+    several = any(len(r["seeds"]) > 1 for r in done)
+    spread = (lambda values: values) if several else (lambda values: None)
+    if experiment == "E3":
+        for mode in dict.fromkeys(r["row"] for r in done):
+            pts = sorted((int(r["col"][2:]), r["P1"], r["P1_std"]) for r in done if r["row"] == mode)
+            ax.errorbar([p[0] for p in pts], [p[1] for p in pts], yerr=spread([p[2] for p in pts]), marker="o",
+                        capsize=3, label=mode)
+        ax.set_xlabel("padding size p")
+        ax.set_xticks([1, 2, 3, 4])
+    else:
+        labels = [f"{r['row']}\n{r['col']}" for r in done]
+        ax.bar(range(len(done)), [r["P1"] for r in done], yerr=spread([r["P1_std"] for r in done]), capsize=2,
+               color=[FAIL_COLOUR if r["fails"] and all(r["fails"]) else PASS_COLOUR for r in done])
+        ax.set_xticks(range(len(done)), labels, rotation=90, fontsize=6)
+        # Diverged cells have no finite P1 to draw: say so where their bar would be, not leave a gap.
+        for k, r in enumerate(done):
+            if not math.isfinite(r["P1"]):
+                ax.text(k, 2, "diverged ✗", rotation=90, ha="center", va="bottom", fontsize=7, color=FAIL_COLOUR)
+    ax.axhline(statistics.fmean(r["P1_constant"] for r in done), color="k", ls="--", lw=1, label="constant predictor")
+    seeds = sorted({s for r in done for s in r["seeds"]})
+    ax.set_ylabel("P1 (lower is better)")
+    ax.set_title(f"{experiment}: P1 by cell ({'mean ± std over seeds ' if several else 'seed '}"
+                 f"{', '.join(map(str, seeds))}; red: fails to encode position)", fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=130)
+    return path
+
+
+@torch.no_grad()
+def feature_map_picture(out: str | Path, preset: str = "simb", runs_dir: str | Path | None = None, seed: int = 0,
+                        protocol: str = "cpu-sweep", channels: int = 3, bias: bool = True,
+                        model_overrides: dict | None = None) -> Path:
+    """The hourglass module's output for every hourglass input x padding mode, boxes drawn on.
+
+    Uses a trained run of the cell where `runs_dir` has one (named as `simb study` names it for `protocol`), else
+    a freshly initialised model: whether the map varies across space is already visible at initialisation.
+    """
+    video = render_videos(PRESETS[preset], PICTURE_SCENE_SEED, "test", 0, 1, 1)
+    frames = to_model_frames(video["pixels"])[:, 0]  # [1, 3, H, W]
+    boxes = video["boxes"][0, 0]  # [N, 4]
+    inputs, modes = HOURGLASS_INPUTS, PADDING_MODES
+    fig = Figure(figsize=(1.6 * len(modes) * channels, 1.9 * len(inputs)))
+    axes = fig.subplots(len(inputs), len(modes) * channels)
+    sources = {}
+    for i, hin in enumerate(inputs):
+        for j, mode in enumerate(modes):
+            knobs = {**(model_overrides or {}), "hourglass_input": hin, "padding_mode": mode, "hourglass_bias": bias}
+            cfg = resolve_config({"preset": preset, "seed": seed, "protocol": protocol, "model": knobs})
+            run = Path(runs_dir) / run_name(cfg) if runs_dir else None
+            if run is not None and (run / CHECKPOINT).exists():
+                model, _, step = load_trained_model(run)
+                sources[(hin, mode)] = f"trained {step} steps"
+            else:
+                model = build_model(cfg).eval()
+                sources[(hin, mode)] = "initialisation"
+            model.reseed_random_input(random_input_seed(seed, "eval"))
+            fmap = model.hourglass_output(frames)[0]  # [C, H/4, W/4]
+            # The channels that vary most across space show best whether the map encodes position.
+            order = fmap.flatten(1).std(1).argsort(descending=True)[:channels]
+            for c in range(channels):
+                ax = axes[i, j * channels + c]
+                ax.imshow(fmap[order[c]].numpy(), cmap="viridis", interpolation="nearest")
+                for x1, y1, x2, y2 in (boxes / 4).tolist():
+                    ax.add_patch(Rectangle((x1 - 0.5, y1 - 0.5), x2 - x1, y2 - y1, fill=False, ec="r", lw=0.8))
+                ax.set_xticks([])
+                ax.set_yticks([])
+                if c == 0:
+                    ax.set_title(f"{mode}", fontsize=8)
+            axes[i, 0].set_ylabel(hin, fontsize=8)
+    kinds = sorted(set(sources.values()))
+    fig.suptitle(f"Hourglass output on {preset} ({', '.join(kinds)}); {channels} most varying channels per cell "
+                 f"(columns: padding mode; rows: hourglass input); red: ball boxes / 4", fontsize=9)
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    return out
+
+
+BALL_COLOURS = ("#ff4040", "#40ff40", "#4090ff", "#ffd000", "#00e0e0", "#ff40ff")
+
+
+@torch.no_grad()
+def trajectory_picture(run_dirs: list[Path], out: Path, window: int = 0) -> Path:
+    """One test window per panel (one panel per run): each ball's reference centres, true path and predicted path.
+
+    Both paths start at the ball's centre in the last reference frame, so a reader sees where the prediction leaves
+    the truth; the frame behind them is that last reference frame, dimmed so the lines stay visible.
+    """
+    models = [load_trained_model(r) for r in run_dirs]
+    cfg = models[0][1]
+    pixels, boxes = next(EvalWindows(cfg, progress=False).batches(window + 1))
+    pixels, boxes = pixels[window : window + 1], boxes[window : window + 1]  # [1, L, H, W, 3], [1, L, N, 4]
+    H, W = pixels.shape[2], pixels.shape[3]
+    centres = normalise_boxes(boxes, H, W)[0, :, :, :2] * torch.tensor([W, H])  # [L, N, 2] px
+    t_ref, num_balls = cfg.t_ref, boxes.shape[2]
+    outline = [path_effects.Stroke(linewidth=3, foreground="black"), path_effects.Normal()]
+    fig = Figure(figsize=(4.4 * len(models), 4.9))
+    axes = fig.subplots(1, len(models), squeeze=False)
+    for ax, run, (model, mcfg, step) in zip(axes[0], run_dirs, models):
+        model.reseed_random_input(random_input_seed(mcfg.seed, "eval"))
+        w = split_window(pixels, boxes, t_ref)
+        pred = model(w.frames, w.ref_boxes, cfg.eval_t_pred)[0, :, :, :2] * torch.tensor([W, H])  # [T, N, 2] px
+        ax.imshow(pixels[0, t_ref - 1].numpy(), extent=(0, W, H, 0), alpha=0.45)
+        for i in range(num_balls):
+            colour = BALL_COLOURS[i % len(BALL_COLOURS)]
+            start = centres[t_ref - 1, i][None]  # [1, 2]
+            truth = torch.cat([start, centres[t_ref:, i]])  # [T + 1, 2]
+            guess = torch.cat([start, pred[:, i]])  # [T + 1, 2]
+            ax.plot(truth[:, 0], truth[:, 1], "-", color=colour, lw=1.8, path_effects=outline)
+            ax.plot(guess[:, 0], guess[:, 1], "--", color=colour, lw=1.4, path_effects=outline)
+            ax.plot(centres[:t_ref, i, 0], centres[:t_ref, i, 1], "x", color=colour, ms=5, mew=1.5)
+            ax.plot(start[0, 0], start[0, 1], "o", mfc="none", mec=colour, ms=9, mew=1.8)
+        ax.set_xlim(0, W)
+        ax.set_ylim(H, 0)
+        ax.set_title(f"{run.name}\n({step} training steps, {cfg.eval_t_pred} predicted frames)", fontsize=8)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    legend = [Line2D([], [], color=BALL_COLOURS[i % len(BALL_COLOURS)], lw=3, label=f"ball {i + 1}")
+              for i in range(num_balls)]
+    legend += [Line2D([], [], color="grey", ls="-", label="true path"),
+               Line2D([], [], color="grey", ls="--", label="predicted path"),
+               Line2D([], [], color="grey", ls="none", marker="x", label=f"{t_ref} reference frames"),
+               Line2D([], [], color="grey", ls="none", marker="o", mfc="none", label="start (last reference)")]
+    fig.legend(handles=legend, loc="lower center", ncol=len(legend), fontsize=7, frameon=False)
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    return out

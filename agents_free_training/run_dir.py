@@ -1,0 +1,141 @@
+"""A training run's directory: its file names, atomic writes, its name, and loading the model it trained."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import time
+from pathlib import Path
+
+import torch
+
+from .errors import StudyError
+from .model import RPCIN
+from .model_config import ModelConfig
+from .run_config import TrainConfig, config_json, from_dict
+
+CHECKPOINT = "checkpoint.pt"
+CONFIG = "config.json"
+METRICS = "metrics.jsonl"
+RESULTS = "results.json"
+RUN_FILES = (CHECKPOINT, CONFIG, METRICS, RESULTS)
+"""Every file simb writes in a run directory (plus the lock file and *.tmp while writing)."""
+
+
+def cell_name(cfg: TrainConfig) -> str:
+    """Everything that tells runs apart except the seed: preset, the study's knobs, norm and protocol.
+
+    Knobs at their defaults that older runs did not have are left out, so names stay short and stable.
+    """
+    m = cfg.model
+    parts = [cfg.preset, m.hourglass_input, m.padding_mode, f"p{m.padding_size}",
+             "bias" if m.hourglass_bias else "nobias", m.norm]
+    defaults = {"norm_numerics": "native", "random_share": "frame", "random_dist": "normal", "padding_scope": "hourglass"}
+    parts += [str(getattr(m, k)) for k, default in defaults.items() if getattr(m, k, default) != default]
+    return "-".join([*parts, cfg.protocol])
+
+
+def run_name(cfg: TrainConfig) -> str:
+    """The run directory name of a config: the same in `simb train`, `simb study` and the pictures."""
+    return f"{cell_name(cfg)}-s{cfg.seed}"
+
+
+def git_commit() -> str:
+    """HEAD of the source checkout (with -dirty for uncommitted tracked changes), or "unknown"."""
+    here = Path(__file__).resolve().parent
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=10)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return out.stdout.strip() + ("-dirty" if dirty else "") if out.returncode == 0 else "unknown"
+
+
+def run_meta(cfg: TrainConfig) -> dict:
+    """What config.json records beside the config: where and when the run started, and from which code."""
+    return {"config": json.loads(config_json(cfg)), "git_commit": git_commit(), "torch": torch.__version__,
+            "host": platform.node(), "started": time.strftime("%Y-%m-%dT%H:%M:%S")}
+
+
+def _tmp_path(path: Path) -> Path:
+    return path.with_suffix(path.suffix + ".tmp")
+
+
+def atomic_torch_save(obj, path: Path) -> None:
+    """Write to path.tmp, then rename: a kill leaves the old file or the new one, never half of one."""
+    tmp = _tmp_path(path)
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    tmp = _tmp_path(path)
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def read_json(path: Path, what: str) -> dict:
+    """A JSON file simb wrote, or a one-line StudyError saying what is wrong with it."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise StudyError(f"{str(path)!r}: no {what} there") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise StudyError(f"{str(path)!r}: not a readable {what} ({type(e).__name__}: {e})") from None
+    if not isinstance(data, dict):
+        raise StudyError(f"{str(path)!r}: not a {what} (a JSON object was expected)")
+    return data
+
+
+def read_run_config(run_dir: str | os.PathLike) -> TrainConfig:
+    meta = read_json(Path(run_dir) / CONFIG, "run config")
+    if "config" not in meta:
+        raise StudyError(f"{str(Path(run_dir) / CONFIG)!r}: has no 'config' entry (not written by simb train)")
+    return from_dict(meta["config"])
+
+
+def load_checkpoint(path: Path) -> dict:
+    """A checkpoint simb wrote (tensors and plain data only), or a one-line StudyError."""
+    try:
+        ckpt = torch.load(path, weights_only=True, map_location="cpu")
+    except FileNotFoundError:
+        raise StudyError(f"{str(path)!r}: no checkpoint there") from None
+    except Exception as e:  # torch raises RuntimeError, EOFError, UnpicklingError... for damaged files
+        raise StudyError(f"{str(path)!r}: damaged checkpoint ({type(e).__name__}); delete it to train from the "
+                         f"start, or restore it") from None
+    if not isinstance(ckpt, dict) or not {"model", "step"} <= set(ckpt):
+        raise StudyError(f"{str(path)!r}: not a simb checkpoint (no model/step entries)")
+    return ckpt
+
+
+def init_model(config: ModelConfig, seed: int) -> RPCIN:
+    """A freshly initialised model whose weights are a pure function of `seed` (seeds.py: model_init)."""
+    torch.manual_seed(seed)
+    return RPCIN(config)
+
+
+def build_model(cfg: TrainConfig) -> RPCIN:
+    """The freshly initialised model of a run."""
+    return init_model(cfg.model, cfg.seed)
+
+
+def load_trained_model(run_dir: str | os.PathLike) -> tuple[RPCIN, TrainConfig, int]:
+    """The model of a run directory at its last checkpoint, in eval mode, with its config and step."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise StudyError(f"run_dir={str(run_dir)!r}: not a directory")
+    cfg = read_run_config(run_dir)
+    ckpt = load_checkpoint(run_dir / CHECKPOINT)
+    model = RPCIN(cfg.model)
+    try:
+        model.load_state_dict(ckpt["model"])
+    except RuntimeError as e:
+        first = str(e).strip().splitlines()[0]
+        raise StudyError(f"{str(run_dir / CHECKPOINT)!r}: does not fit the run's config ({first})") from None
+    if cfg.device.startswith("cuda") and torch.cuda.is_available():
+        model = model.to(cfg.device)
+    model.eval()
+    return model, cfg, int(ckpt["step"])
