@@ -1,8 +1,17 @@
 """Batched TorchRL environments over the Warp billiard simulator, and the training-window data sources."""
 
-from .billiards_env import ACTION_KEY, BilliardsEnv, PassivePolicy, resolve_scene_config
+from .billiards_env import (
+    ACTION_KEY,
+    DEFAULT_MAX_IMPULSE,
+    ENV_FRAME_KEYS,
+    BilliardsEnv,
+    PassivePolicy,
+    make_parallel_env,
+    resolve_scene_config,
+)
+from .errors import EnvError
 from .window_sources import (
-    FRAME_KEYS,
+    WINDOW_FRAME_KEYS,
     WINDOW_KEYS,
     DatasetWindows,
     EnvWindows,
@@ -14,13 +23,17 @@ from .window_sources import (
 __all__ = [
     "BilliardsEnv",
     "PassivePolicy",
+    "make_parallel_env",
     "resolve_scene_config",
+    "EnvError",
     "ACTION_KEY",
+    "DEFAULT_MAX_IMPULSE",
+    "ENV_FRAME_KEYS",
     "DatasetWindows",
     "EnvWindows",
     "make_window_buffer",
     "add_rollout",
     "sample_windows",
     "WINDOW_KEYS",
-    "FRAME_KEYS",
+    "WINDOW_FRAME_KEYS",
 ]

@@ -11,37 +11,67 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from kernels import BilliardSim, SimbError, SceneConfig, split_stream
+from kernels import BilliardSim, SceneConfig, split_stream
 from kernels import preset as preset_config
 
+from .errors import EnvError, as_env_errors, is_int, need
+
 ACTION_KEY = "impulse"
+DEFAULT_MAX_IMPULSE = 6.0
+"""Default bound on each impulse component, px/frame: the presets' top speed, so one step can strike a resting ball
+to any speed the generator draws."""
 IMAGE_KEYS = ("pixels", "pixels_float", "ball_mask")
 """Per-frame image observations, each optional."""
-FRAME_KEYS = ("pixels", "pixels_float", "ball_mask", "boxes", "position", "velocity")
-"""Every observation that changes from frame to frame (the others are per episode or bookkeeping)."""
+ENV_FRAME_KEYS = ("pixels", "pixels_float", "ball_mask", "boxes", "position", "velocity")
+"""Every observation of BilliardsEnv that changes from frame to frame (the others are per episode or bookkeeping);
+the shared-frame rollout writes these once into one buffer per key."""
 
 
-def _need(ok: bool, message: str) -> None:
-    if not ok:
-        raise ValueError(message)
+def _describe(value) -> str:
+    """A short form of a bad input for an error message (tensors by dtype and shape, not by their values)."""
+    if isinstance(value, torch.Tensor):
+        return f"{str(value.dtype).removeprefix('torch.')} tensor of shape {tuple(value.shape)} on {value.device}"
+    return repr(value)
 
 
-def _is_int(value) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool)
+def check_device(device) -> torch.device:
+    """`device` as a torch.device the Warp simulator can run on; EnvError otherwise (before torch or Warp complain)."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError):
+        raise EnvError(f"device={device!r}: not a device; use 'cpu' or 'cuda[:k]'") from None
+    need(dev.type in ("cpu", "cuda"), f"device={str(device)!r}: the Warp simulator runs on 'cpu' or 'cuda[:k]' only")
+    if dev.type == "cuda":
+        need(torch.cuda.is_available(), f"device={str(device)!r}: CUDA is not available on this machine; use device='cpu'")
+        count = torch.cuda.device_count()
+        if dev.index is None:
+            dev = torch.device("cuda", torch.cuda.current_device())
+        need(dev.index < count, f"device={str(device)!r}: this machine has {count} CUDA device(s), cuda:0..cuda:{count - 1}")
+    return dev
 
 
 def resolve_scene_config(preset: str, scene_config: SceneConfig | Mapping | None) -> SceneConfig:
-    """The preset's SceneConfig; a mapping in scene_config replaces some of its fields, a SceneConfig replaces it all."""
-    base = preset_config(preset)  # raises SimbError (a ValueError) naming the preset and the known ones
-    if isinstance(scene_config, SceneConfig):
-        return scene_config
-    if scene_config is None:
-        return base
-    _need(isinstance(scene_config, Mapping), f"scene_config={scene_config!r}: must be a SceneConfig, a mapping of SceneConfig fields, or None")
-    known = {f.name for f in dataclasses.fields(SceneConfig)}
-    unknown = sorted(set(scene_config) - known)
-    _need(not unknown, f"scene_config fields {unknown}: unknown; SceneConfig has {', '.join(sorted(known))}")
-    return base.replace(**dict(scene_config))
+    """The preset's SceneConfig; a mapping in scene_config replaces some of its fields, a SceneConfig replaces it all.
+
+    Args:
+        preset: "simb", "simb-border" or "simb-split".
+        scene_config: None (the preset as it is), a mapping of SceneConfig fields to replace, or a whole SceneConfig.
+
+    Example:
+        >>> resolve_scene_config("simb", {"num_balls": 4}).num_balls
+        4
+    """
+    with as_env_errors():  # the kernels layer names the preset (or field) and what is allowed
+        base = preset_config(preset)
+        if isinstance(scene_config, SceneConfig):
+            return scene_config
+        if scene_config is None:
+            return base
+        need(isinstance(scene_config, Mapping), f"scene_config={scene_config!r}: must be a SceneConfig, a mapping of SceneConfig fields, or None")
+        known = {f.name for f in dataclasses.fields(SceneConfig)}
+        unknown = sorted(set(scene_config) - known)
+        need(not unknown, f"scene_config={dict(scene_config)!r}: unknown fields {unknown}; SceneConfig has {', '.join(sorted(known))}")
+        return base.replace(**dict(scene_config))
 
 
 class BilliardsEnv(EnvBase):
@@ -49,11 +79,40 @@ class BilliardsEnv(EnvBase):
 
     Every step launches the step kernel and the render kernel once for all scenes; there is no per-scene Python.
 
+    Args:
+        preset: scene family, "simb", "simb-border" or "simb-split" (defaults to "simb-split").
+        num_scenes: scenes B stepped together; the env's batch_size is [B] (defaults to 1024).
+        seed: dataset seed in [0, 2**32), as `simb generate --seed` (defaults to 0).
+        split: "train", "test" or "val"; each split draws its own scenes (defaults to "train").
+        device: "cpu" or "cuda[:k]": where the simulator, the specs and every returned tensor live. The env stays
+            there: `env.to(device)` is a no-op for that device and raises EnvError for any other (see Devices).
+        max_steps: steps per episode before truncation (defaults to 100).
+        scene_offset: slot b holds scene `scene_offset + b` (defaults to 0); disjoint offsets give disjoint scenes.
+        pixels: expose `pixels` uint8 [B, H, W, 3] (defaults to True).
+        pixels_float: expose `pixels_float` float32 [B, 3, H, W] in [0, 1] (defaults to False).
+        masks: expose `ball_mask` and `env_mask` (defaults to True).
+        reward_fn: `reward_fn(next_td) -> [B, 1]`, or None for zero rewards (defaults to None).
+        scene_config: None, a mapping of SceneConfig fields to replace in the preset, or a whole SceneConfig.
+        max_impulse: bound on each impulse component, px/frame (defaults to 6, the presets' top speed). The action
+            spec is Bounded(-max_impulse, max_impulse), and `step` refuses non-finite or larger impulses.
+
+    Example:
+        >>> from envs import BilliardsEnv, PassivePolicy
+        >>> env = BilliardsEnv("simb", num_scenes=4, seed=0, max_steps=10)
+        >>> rollout = env.rollout(10, policy=PassivePolicy(env), break_when_any_done=False)
+        >>> rollout.batch_size
+        torch.Size([4, 10])
+        >>> rollout["pixels"].shape, rollout["next", "boxes"].shape
+        (torch.Size([4, 10, 64, 64, 3]), torch.Size([4, 10, 3, 4]))
+
     Scenes and seeding: slot b in its e-th episode (e = 0, 1, ... counted per slot, +1 at each reset of that slot)
     is scene `scene_offset + b` at episode e of (scene config, `seed`, `split`). Episode 0 is therefore byte for byte
     video `scene_offset + b` of `simb generate --preset P --split S --seed s` (positions, velocities, boxes, pixels,
     masks). `set_seed(s)` switches the dataset seed and restarts every slot's episode count, so the next reset
     gives episode 0 of seed s again; `set_next_episode(e)` makes the next reset start every slot at episode e.
+    Several workers (ParallelEnv, SerialEnv, multi-process collectors): give each its own `scene_offset`, as
+    `make_parallel_env` does, and seed them with `set_seed(s, static_seed=True)` (TorchRL's default derives a new
+    seed per worker, i.e. another dataset per worker).
 
     Time: `reset()` returns frame 0 of the episode (nothing is stepped); each `step()` adds the `impulse` action
     [B, N, 2] (px/frame) to the ball velocities, advances one frame and renders it, returning frame t+1. A passive
@@ -61,8 +120,15 @@ class BilliardsEnv(EnvBase):
     truncated after `max_steps` steps (per-slot `step_count`); billiards never terminate, so `terminated` is
     always False and `done == truncated`.
 
-    Partial resets: a `"_reset"` entry ([B] or [B, 1] bool) resets only the marked slots, without host syncs;
-    before the first reset (and after `set_seed`) every slot is reset whatever the mask, as none has a state.
+    Actions: `impulse` float32 [B, N, 2] on the env's device, each component finite and within
+    [-max_impulse, max_impulse]; anything else raises EnvError naming the entry and its value (one host sync a
+    step for the check). The physics tests collisions once a substep, so it stays faithful while a ball moves less
+    than two radii a substep (speeds below 2 r / dt = 20 px/frame for the presets); repeated impulses can add up
+    past that, which is the agent's business.
+
+    Partial resets: a `"_reset"` entry (bool, [B] or [B, 1]) resets only the marked slots, without host syncs;
+    before the first reset (and after `set_seed`) every slot is reset whatever the mask, as none has a state. Any
+    other mask (another shape, a float or integer dtype) raises EnvError before any state is touched.
 
     Observations: `boxes` [B, N, 4], `position`, `velocity` [B, N, 2] (float32, px and px/frame, the state at the
     start of the frame), `step_count` [B, 1], `scene_index`, `episode` [B] (int64, which scene this is), and, by
@@ -70,21 +136,32 @@ class BilliardsEnv(EnvBase):
     `ball_mask` uint8 [B, H, W] (0 = no ball, k = ball k-1) and `env_mask` uint8 [B, H, W] (0 free, 1 border, 2 bar).
     Returned tensors are never written again by the env (frames are copied out of the simulator's reused frame
     buffer, or into a rollout's buffer slot written once), so tensordicts from earlier steps stay valid.
+    TorchRL transforms work on `pixels` as on any image env, e.g.
+    `TransformedEnv(env, Compose(ToTensorImage(), Resize(32, 32), CatFrames(4, dim=-3)))`.
 
-    Rollouts: `env.rollout(T)` with T <= max_steps (no reset inside; other arguments at their defaults apart from
-    policy, break_when_any_done/all_done and trust_policy) writes each frame once, straight into one
-    [B, T+1] buffer per frame key, and returns `rollout[key] = buffer[:, :T]`, `rollout["next", key] = buffer[:, 1:]`:
+    Rollouts: `env.rollout(T)` with 1 <= T <= max_steps (no reset inside; other arguments at their defaults apart
+    from policy, break_when_any_done/all_done and trust_policy; policy None, a TensorDictModuleBase such as
+    PassivePolicy, or any policy with trust_policy=True) writes each frame once, straight into one [B, T+1]
+    buffer per frame key, and returns `rollout[key] = buffer[:, :T]`, `rollout["next", key] = buffer[:, 1:]`:
     the same values as TorchRL's generic rollout, without its stack of two more copies of every frame. The two
     entries are overlapping views (an in-place edit of one shows in the other; `.clone()` to separate them), and
-    `env_mask` is one tensor shared by both. Longer rollouts, `return_contiguous=True` and every other option take
-    TorchRL's generic path (separate, contiguous tensors).
+    `env_mask` is one tensor shared by both. Longer rollouts, other policies (TorchRL wraps those),
+    `return_contiguous=True` and every other option take TorchRL's generic path (separate, contiguous tensors).
+    `rollout(T)` with T < 1 raises EnvError.
 
     Reward: zeros [B, 1] unless `reward_fn(next_td) -> [B, 1]` is given; it sees the step's new observations
     and the `impulse` that led to them.
 
     Random actions: `env.rollout(T)` with no policy (and TorchRL collectors with policy=None) draws the action
-    from the action spec, i.e. impulses ~ N(0, 1) px/frame on every ball at every step -- NOT the passive
-    SimB dynamics. Agents-free (passive) rollouts are `env.rollout(T, policy=PassivePolicy(env))`.
+    from the action spec, i.e. impulses uniform in [-max_impulse, max_impulse] on every ball at every step -- NOT
+    the passive SimB dynamics. Agents-free (passive) rollouts are `env.rollout(T, policy=PassivePolicy(env))`.
+
+    Devices: build the env where it should run (`device=`); `to()` does not move the simulator, so TorchRL
+    collectors must get `env_device=None` (they then use the env's device) or the env's own device, and a
+    different `env_device` raises EnvError at the collector's construction. `policy_device` is free: the
+    collector moves each observation to the policy's device and the action back to the env's device, where
+    `step` checks it (an impulse on another device raises EnvError). `storing_device` chooses where collected
+    batches are kept.
     """
 
     def __init__(
@@ -101,17 +178,23 @@ class BilliardsEnv(EnvBase):
         masks: bool = True,
         reward_fn: Callable[[TensorDictBase], torch.Tensor] | None = None,
         scene_config: SceneConfig | Mapping | None = None,
+        max_impulse: float = DEFAULT_MAX_IMPULSE,
     ) -> None:
-        _need(_is_int(num_scenes) and num_scenes >= 1, f"num_scenes={num_scenes!r}: must be an integer >= 1")
-        _need(_is_int(max_steps) and max_steps >= 1, f"max_steps={max_steps!r}: must be an integer >= 1")
-        _need(_is_int(scene_offset) and scene_offset >= 0, f"scene_offset={scene_offset!r}: must be an integer >= 0")
+        need(is_int(num_scenes) and num_scenes >= 1, f"num_scenes={num_scenes!r}: must be an integer >= 1")
+        need(is_int(max_steps) and max_steps >= 1, f"max_steps={max_steps!r}: must be an integer >= 1")
+        need(is_int(scene_offset) and scene_offset >= 0, f"scene_offset={scene_offset!r}: must be an integer >= 0")
         self._check_seed(seed)
-        stream = split_stream(split)  # raises SimbError naming the split and the known ones
-        _need(reward_fn is None or callable(reward_fn), f"reward_fn={reward_fn!r}: must be a callable td -> [B, 1] or None")
+        with as_env_errors():
+            stream = split_stream(split)  # names the split and the known ones
+        need(reward_fn is None or callable(reward_fn), f"reward_fn={reward_fn!r}: must be a callable td -> [B, 1] or None")
         for name, flag in (("pixels", pixels), ("pixels_float", pixels_float), ("masks", masks)):
-            _need(isinstance(flag, bool), f"{name}={flag!r}: must be True or False")
+            need(isinstance(flag, bool), f"{name}={flag!r}: must be True or False")
+        need(
+            isinstance(max_impulse, (int, float)) and not isinstance(max_impulse, bool) and 0 < max_impulse < float("inf"),
+            f"max_impulse={max_impulse!r}: must be a positive finite number (px/frame)",
+        )
         config = resolve_scene_config(preset, scene_config)
-        device = torch.device(device)
+        device = check_device(device)
         super().__init__(device=device, batch_size=torch.Size([num_scenes]))
 
         self.preset = preset
@@ -123,6 +206,7 @@ class BilliardsEnv(EnvBase):
         self.max_steps = max_steps
         self.scene_offset = scene_offset
         self.reward_fn = reward_fn
+        self.max_impulse = float(max_impulse)
         self.with_pixels, self.with_pixels_float, self.with_masks = pixels, pixels_float, masks
         # The simulator renders only the images asked for: a state-only env costs no pixel writes.
         outputs = tuple(k for k, on in zip(IMAGE_KEYS, (pixels, pixels_float, masks)) if on)
@@ -147,7 +231,7 @@ class BilliardsEnv(EnvBase):
     # ----------------------------------------------------------------------------------------------
     @staticmethod
     def _check_seed(seed) -> None:
-        _need(_is_int(seed) and 0 <= seed < 2**32, f"seed={seed!r}: must be an integer in [0, 2**32)")
+        need(is_int(seed) and 0 <= seed < 2**32, f"seed={seed!r}: must be an integer in [0, 2**32)")
 
     def _make_specs(self) -> None:
         cfg, B = self.scene_config, self.num_scenes
@@ -169,8 +253,9 @@ class BilliardsEnv(EnvBase):
             obs["ball_mask"] = Bounded(0, N, shape=(B, H, W), dtype=torch.uint8, device=dev)
             obs["env_mask"] = Bounded(0, 2, shape=(B, H, W), dtype=torch.uint8, device=dev)
         self.observation_spec = Composite(obs, shape=(B,), device=dev)
+        m = self.max_impulse
         self.action_spec = Composite(
-            {ACTION_KEY: Unbounded(shape=(B, N, 2), dtype=torch.float32, device=dev)}, shape=(B,), device=dev
+            {ACTION_KEY: Bounded(-m, m, shape=(B, N, 2), dtype=torch.float32, device=dev)}, shape=(B,), device=dev
         )
         self.reward_spec = Composite(
             {"reward": Unbounded(shape=(B, 1), dtype=torch.float32, device=dev)}, shape=(B,), device=dev
@@ -218,16 +303,15 @@ class BilliardsEnv(EnvBase):
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         B, dev = self.num_scenes, self.device
+        reset = self._checked_reset_mask(tensordict)  # before any state changes
         if self._frame_sink is not None and self._sink_slot != 0:
             raise RuntimeError("BilliardsEnv: reset during a shared-frame rollout (its frames would be misplaced)")
-        reset = None if tensordict is None else tensordict.get("_reset", None)
         if reset is None or not self._initialised:
             mask = None
             self._episode = self._episode + 1
             self._step_count = torch.zeros(B, 1, dtype=torch.int64, device=dev)
         else:
-            _need(reset.numel() == B, f"_reset of shape {tuple(reset.shape)}: must hold one flag per scene ([{B}] or [{B}, 1])")
-            mask = reset.reshape(B).to(device=dev, dtype=torch.bool)  # [B]
+            mask = reset.reshape(B).to(device=dev)  # [B] bool
             self._episode = self._episode + mask
             self._step_count = self._step_count.masked_fill(mask[:, None], 0)
         self.sim.reset(self.seed, self.stream, self._scene_index, self._episode, mask=mask)
@@ -241,16 +325,28 @@ class BilliardsEnv(EnvBase):
         obs = self._observation()
         false = torch.zeros(B, 1, dtype=torch.bool, device=dev)  # [B, 1]
         obs.update(done=false, terminated=false.clone(), truncated=false.clone())
-        return TensorDict._new_unsafe(obs, batch_size=self.batch_size, device=dev)
+        return TensorDict(obs, batch_size=self.batch_size, device=dev)
+
+    def _checked_reset_mask(self, tensordict: TensorDictBase | None) -> torch.Tensor | None:
+        """The `_reset` entry, or None; EnvError unless it is a bool tensor [B] or [B, 1] (no host sync)."""
+        reset = None if tensordict is None else tensordict.get("_reset", None)
+        if reset is None:
+            return None
+        B = self.num_scenes
+        need(
+            isinstance(reset, torch.Tensor) and reset.dtype == torch.bool and tuple(reset.shape) in ((B,), (B, 1)),
+            f"_reset={_describe(reset)}: must be a bool tensor of shape ({B},) or ({B}, 1), True for each scene to reset",
+        )
+        return reset
 
     def _check_placed(self) -> None:
         """One host sync per full reset: a custom config may be too crowded to place every scene."""
         failed = self.sim.failed_scenes()
         if len(failed):
             cfg = self.scene_config
-            raise SimbError(
-                f"scene {self.scene_offset + int(failed[0])}: could not place {cfg.num_balls} balls of radius "
-                f"{cfg.radius:g} after {cfg.init_max_tries} tries; use fewer or smaller balls"
+            raise EnvError(
+                f"num_balls={cfg.num_balls}: could not place {cfg.num_balls} balls of radius {cfg.radius:g} in scene "
+                f"{self.scene_offset + int(failed[0])} after {cfg.init_max_tries} tries; use fewer or smaller balls"
             )
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -266,7 +362,7 @@ class BilliardsEnv(EnvBase):
             terminated=torch.zeros_like(truncated),
             truncated=truncated.clone(),
         )
-        out = TensorDict._new_unsafe(obs, batch_size=self.batch_size, device=self.device)
+        out = TensorDict(obs, batch_size=self.batch_size, device=self.device)
         if self.reward_fn is None:
             reward = torch.zeros(self.num_scenes, 1, dtype=torch.float32, device=self.device)  # [B, 1]
         else:
@@ -277,20 +373,29 @@ class BilliardsEnv(EnvBase):
         return out
 
     def _check_action(self, impulse) -> None:
-        if impulse is None:
-            raise KeyError(f"{ACTION_KEY!r}: missing from the tensordict passed to step(); write a [B, N, 2] float32 impulse (zeros = passive)")
-        _need(
+        shape = tuple(self._action_shape)
+        need(impulse is not None, f"{ACTION_KEY}=None: step() needs a float32 impulse {shape} in the tensordict (zeros = passive)")
+        need(
             isinstance(impulse, torch.Tensor) and impulse.shape == self._action_shape,
-            f"{ACTION_KEY} of shape {tuple(getattr(impulse, 'shape', ()))}: must be {tuple(self._action_shape)} (scenes, balls, xy)",
+            f"{ACTION_KEY}={_describe(impulse)}: must have shape {shape} (scenes, balls, xy)",
         )
-        _need(impulse.dtype == torch.float32, f"{ACTION_KEY} of dtype {impulse.dtype}: must be torch.float32 (px/frame)")
-        _need(impulse.device == self.device, f"{ACTION_KEY} on device {impulse.device}: must be on the env's device {self.device}")
+        need(impulse.dtype == torch.float32, f"{ACTION_KEY}={_describe(impulse)}: must be float32 (px/frame)")
+        need(impulse.device == self.device, f"{ACTION_KEY}={_describe(impulse)}: must be on the env's device {self.device}")
+        m = self.max_impulse
+        # One reduction and one host sync: NaN fails the comparison as inf and too-large values do.
+        if not bool(impulse.abs().amax() <= m):
+            bad = (~(impulse.abs() <= m)).nonzero()[0].tolist()
+            value = impulse[tuple(bad)].item()
+            raise EnvError(
+                f"{ACTION_KEY}[{', '.join(map(str, bad))}]={value!r}: impulses must be finite and within "
+                f"[-{m:g}, {m:g}] px/frame (max_impulse={m:g}, the action spec's bounds)"
+            )
 
     def _checked_reward(self, reward) -> torch.Tensor:
         B = self.num_scenes
-        _need(
+        need(
             isinstance(reward, torch.Tensor) and reward.numel() == B,
-            f"reward_fn returned shape {tuple(getattr(reward, 'shape', ()))}: must return one reward per scene, [{B}, 1]",
+            f"reward={_describe(reward)}: reward_fn must return one reward per scene, [{B}, 1]",
         )
         return reward.reshape(B, 1).to(device=self.device, dtype=torch.float32)
 
@@ -309,31 +414,35 @@ class BilliardsEnv(EnvBase):
     """rollout() options the shared-frame path supports only at these values (others: break_when_*, trust_policy)."""
 
     def rollout(self, max_steps: int, policy=None, callback=None, **kwargs) -> TensorDictBase:
-        """TorchRL's rollout; up to max_steps steps from a fresh reset, frames are written once (see the class doc)."""
+        """TorchRL's rollout; up to max_steps steps from a fresh reset, frames are written once (see the class doc).
+
+        Args:
+            max_steps: steps to take, an integer >= 1 (EnvError otherwise).
+            policy: None (random impulses from the action spec), PassivePolicy(env) (agents-free), or any TorchRL policy.
+            callback: as in TorchRL's rollout; given, the generic path is taken.
+            **kwargs: TorchRL's rollout options (break_when_any_done, return_contiguous, ...).
+        """
+        need(is_int(max_steps) and max_steps >= 1, f"max_steps={max_steps!r}: a rollout takes an integer >= 1 steps")
         free = {"break_when_any_done", "break_when_all_done", "trust_policy"}
+        trust_policy = bool(kwargs.get("trust_policy", False))
         shared = (
             callback is None
-            and _is_int(max_steps)
-            and 1 <= max_steps <= self.max_steps
+            and max_steps <= self.max_steps
+            # Policies TorchRL's rollout uses as they are (anything else it wraps): public API only, no private wrapper.
+            and (policy is None or trust_policy or isinstance(policy, TensorDictModuleBase))
             and all(k in free or (k in self._SHARED_ROLLOUT_DEFAULTS and v is self._SHARED_ROLLOUT_DEFAULTS[k])
                     for k, v in kwargs.items())
             and not (kwargs.get("break_when_any_done") and kwargs.get("break_when_all_done"))
         )
         if not shared:
             return super().rollout(max_steps, policy, callback, **kwargs)
-        return self._rollout_shared_frames(max_steps, policy, bool(kwargs.get("trust_policy", False)))
+        return self._rollout_shared_frames(max_steps, self.rand_action if policy is None else policy)
 
-    def _rollout_shared_frames(self, steps: int, policy, trust_policy: bool) -> TensorDictBase:
+    def _rollout_shared_frames(self, steps: int, policy) -> TensorDictBase:
         """No reset can happen before the last step (it truncates at the earliest), so frame t+1 of step t is the root
         frame of step t+1 and both can live in one buffer; TorchRL's loop and stack handle every other entry."""
-        from torchrl.envs.utils import _make_compatible_policy
-
-        if policy is None:
-            policy = self.rand_action
-        else:
-            policy = _make_compatible_policy(policy, self.observation_spec, env=self, fast_wrap=True, trust_policy=trust_policy)
         sink: dict[str, torch.Tensor] = {}
-        shared_keys = [*FRAME_KEYS, "env_mask"]
+        shared_keys = [*ENV_FRAME_KEYS, "env_mask"]
         skip = [*shared_keys, *(("next", k) for k in shared_keys)]
         kept = []
         self._frame_sink, self._sink_frames, self._sink_slot = sink, steps + 1, 0
@@ -362,9 +471,22 @@ class BilliardsEnv(EnvBase):
 
     def set_next_episode(self, episode: int) -> None:
         """Make the next reset a full one that starts every slot at `episode` (e.g. to resume a stream of episodes)."""
-        _need(_is_int(episode) and episode >= 0, f"episode={episode!r}: must be an integer >= 0")
+        need(is_int(episode) and episode >= 0, f"episode={episode!r}: must be an integer >= 0")
         self._episode = torch.full_like(self._episode, episode - 1)
         self._initialised = False
+
+    def to(self, device) -> BilliardsEnv:
+        """No-op for the env's own device; EnvError for any other (the simulator stays where it was built).
+
+        TorchRL's collectors call this with their `env_device`: leave that None, or give the env's device.
+        """
+        target = check_device(device)  # a one-line error for unknown devices or a CUDA-less machine
+        if target == self.device:
+            return self
+        raise EnvError(
+            f"device={str(device)!r}: a BilliardsEnv stays on the device it was built on ({self.device}); build it "
+            f"there with BilliardsEnv(..., device={str(target)!r}), and give collectors env_device=None"
+        )
 
     def _set_seed(self, seed: int | None) -> None:
         """Switch the dataset seed; every slot starts again at episode 0 with its next (full) reset."""
@@ -384,6 +506,16 @@ class PassivePolicy(TensorDictModuleBase):
     impulses on every ball at every step.
 
     Holds only the action's shape, dtype and device (not the env), so it pickles cheaply to collector workers.
+
+    Args:
+        env: the env (BilliardsEnv, or a batched or transformed env over it) whose `impulse` spec gives the shape,
+            dtype and device of the zeros.
+
+    Example:
+        >>> from envs import BilliardsEnv, PassivePolicy
+        >>> env = BilliardsEnv("simb", num_scenes=2)
+        >>> PassivePolicy(env)(env.reset())["impulse"].abs().sum()
+        tensor(0.)
     """
 
     def __init__(self, env: EnvBase) -> None:
@@ -401,4 +533,55 @@ class PassivePolicy(TensorDictModuleBase):
         return tensordict
 
 
-__all__ = ["BilliardsEnv", "PassivePolicy", "resolve_scene_config", "ACTION_KEY"]
+def make_parallel_env(
+    preset: str = "simb-split",
+    num_workers: int = 2,
+    scenes_per_worker: int = 64,
+    seed: int = 0,
+    split: str = "train",
+    serial: bool = False,
+    scene_offset: int = 0,
+    **env_kwargs,
+) -> EnvBase:
+    """A ParallelEnv (or SerialEnv) of BilliardsEnv workers holding disjoint, consecutive scene ranges.
+
+    Worker w holds scenes `scene_offset + w * scenes_per_worker ... + scenes_per_worker - 1`, so the batched env's
+    [num_workers, scenes_per_worker] batch, flattened, is scenes scene_offset, scene_offset + 1, ... in order, and
+    its first episode equals `simb generate --preset P --seed s --split x` byte for byte. (Built with TorchRL's
+    defaults, `ParallelEnv(n, BilliardsEnv)` gives every worker the same scenes.) Reseed with
+    `env.set_seed(s, static_seed=True)`: TorchRL's default derives another seed, i.e. another dataset, per worker.
+
+    Args:
+        preset: scene family, "simb", "simb-border" or "simb-split".
+        num_workers: worker envs (processes for ParallelEnv), an integer >= 1.
+        scenes_per_worker: scenes each worker steps at once (its BilliardsEnv's num_scenes), an integer >= 1.
+        seed: dataset seed, the same for every worker.
+        split: "train", "test" or "val".
+        serial: True for a SerialEnv (one process), False for a ParallelEnv.
+        scene_offset: first scene of worker 0.
+        **env_kwargs: other BilliardsEnv arguments, the same for every worker (they must pickle for ParallelEnv).
+
+    Example:
+        >>> from envs import PassivePolicy, make_parallel_env
+        >>> env = make_parallel_env("simb", num_workers=2, scenes_per_worker=3, seed=0, serial=True, max_steps=5)
+        >>> rollout = env.rollout(5, PassivePolicy(env), break_when_any_done=False)
+        >>> rollout.batch_size, rollout["scene_index"][:, :, 0].flatten().tolist()
+        (torch.Size([2, 3, 5]), [0, 1, 2, 3, 4, 5])
+        >>> env.close()
+    """
+    from torchrl.envs import ParallelEnv, SerialEnv
+
+    need(is_int(num_workers) and num_workers >= 1, f"num_workers={num_workers!r}: must be an integer >= 1")
+    need(is_int(scenes_per_worker) and scenes_per_worker >= 1, f"scenes_per_worker={scenes_per_worker!r}: must be an integer >= 1")
+    need(is_int(scene_offset) and scene_offset >= 0, f"scene_offset={scene_offset!r}: must be an integer >= 0")
+    need(isinstance(serial, bool), f"serial={serial!r}: must be True or False")
+    need("num_scenes" not in env_kwargs, f"num_scenes={env_kwargs.get('num_scenes')!r}: set by scenes_per_worker here, not as a BilliardsEnv argument")
+    common = dict(preset=preset, num_scenes=scenes_per_worker, seed=seed, split=split, **env_kwargs)
+    # Build one worker here first, so bad arguments raise EnvError now rather than inside a worker process.
+    BilliardsEnv(**{**common, "num_scenes": 1, "scene_offset": scene_offset}).close()
+    per_worker = [{**common, "scene_offset": scene_offset + w * scenes_per_worker} for w in range(num_workers)]
+    batched = SerialEnv if serial else ParallelEnv
+    return batched(num_workers, BilliardsEnv, create_env_kwargs=per_worker)
+
+
+__all__ = ["BilliardsEnv", "PassivePolicy", "make_parallel_env", "resolve_scene_config", "check_device", "ACTION_KEY", "ENV_FRAME_KEYS"]

@@ -13,32 +13,28 @@ from torchrl.data import LazyMemmapStorage, ReplayBuffer, SliceSampler
 from kernels import SceneConfig
 
 from .billiards_env import BilliardsEnv, PassivePolicy
+from .errors import is_int, need
 
 WINDOW_KEYS = ("pixels", "boxes")
 """The sample format shared by every source: pixels uint8 [..., L, H, W, 3] and boxes float32 [..., L, N, 4]."""
 
-FRAME_KEYS = ("pixels", "boxes", "position", "velocity", "ball_mask")
-"""Per-frame entries a window may carry (the dataset and the env name them alike)."""
+WINDOW_FRAME_KEYS = ("pixels", "boxes", "position", "velocity", "ball_mask")
+"""Per-frame entries a training window may carry: those a generated dataset and the env both have, named alike."""
 
 PROVENANCE_KEYS = ("scene_index", "episode", "step_count")
 """Stored beside the frames in a replay buffer, so every sampled frame says which scene, episode and step it is."""
 
 
-def _need(ok: bool, message: str) -> None:
-    if not ok:
-        raise ValueError(message)
-
-
 def _check_window(t_ref, t_pred) -> int:
-    _need(isinstance(t_ref, int) and t_ref >= 1, f"t_ref={t_ref!r}: must be an integer >= 1")
-    _need(isinstance(t_pred, int) and t_pred >= 0, f"t_pred={t_pred!r}: must be an integer >= 0")
+    need(is_int(t_ref) and t_ref >= 1, f"t_ref={t_ref!r}: must be an integer >= 1")
+    need(is_int(t_pred) and t_pred >= 0, f"t_pred={t_pred!r}: must be an integer >= 0")
     return t_ref + t_pred
 
 
 def _check_keys(keys) -> tuple[str, ...]:
-    keys = tuple(keys)
-    bad = [k for k in keys if k not in FRAME_KEYS]
-    _need(keys and not bad, f"keys={list(keys)!r}: choose a non-empty subset of {', '.join(FRAME_KEYS)}")
+    keys = (keys,) if isinstance(keys, str) else tuple(keys)
+    bad = [k for k in keys if k not in WINDOW_FRAME_KEYS]
+    need(keys and not bad, f"keys={list(keys)!r}: choose a non-empty subset of {', '.join(WINDOW_FRAME_KEYS)}")
     return keys
 
 
@@ -49,6 +45,24 @@ class DatasetWindows(torch.utils.data.Dataset):
     (L = t_ref + t_pred) with `pixels` uint8 [L, H, W, 3] and `boxes` float32 [L, N, 4]; `ds.get_batch(indices)`
     gathers a TensorDict [n, L] straight from the memmap (one row gather per key). A DataLoader fetches whole batches
     through `__getitems__`: `DataLoader(ds, batch_size=64, shuffle=True, collate_fn=lambda batch: batch)`.
+
+    Args:
+        root: a directory written by `simb generate` (a tensordict memmap dataset).
+        t_ref: reference frames a window starts with, an integer >= 1 (defaults to 4).
+        t_pred: frames to predict after them, an integer >= 0 (defaults to 20).
+        keys: per-frame entries to load, a non-empty subset of WINDOW_FRAME_KEYS (defaults to pixels and boxes).
+
+    Example:
+        >>> import tempfile
+        >>> from kernels import preset
+        >>> from kernels.generate import generate_dataset
+        >>> root = generate_dataset(tempfile.mkdtemp() + "/simb", preset("simb"), "simb", "train", videos=2,
+        ...                         frames=10, seed=0, progress=False)
+        >>> ds = DatasetWindows(root, t_ref=2, t_pred=3)
+        >>> len(ds), ds.locate(7)
+        (12, (1, 1))
+        >>> ds.get_batch([0, 7])["pixels"].shape
+        torch.Size([2, 5, 64, 64, 3])
     """
 
     def __init__(self, root: str | os.PathLike, t_ref: int = 4, t_pred: int = 20, keys: Sequence[str] = WINDOW_KEYS) -> None:
@@ -56,12 +70,12 @@ class DatasetWindows(torch.utils.data.Dataset):
         self.t_ref, self.t_pred = t_ref, t_pred
         self.keys = _check_keys(keys)
         self.root = Path(root)
-        _need((self.root / "meta.json").is_file(), f"root={str(root)!r}: not a tensordict memmap dataset (no meta.json)")
+        need((self.root / "meta.json").is_file(), f"root={str(root)!r}: not a tensordict memmap dataset (no meta.json)")
         self.data = TensorDict.load_memmap(self.root)
         missing = [k for k in self.keys if k not in self.data.keys()]
-        _need(not missing, f"keys {missing}: not in the dataset at {str(root)!r} (it has {', '.join(sorted(self.data.keys()))})")
+        need(not missing, f"keys={list(self.keys)!r}: {missing} not in the dataset at {str(root)!r} (it has {', '.join(sorted(self.data.keys()))})")
         self.videos, self.frames = self.data[self.keys[0]].shape[:2]
-        _need(L <= self.frames, f"t_ref + t_pred = {L}: longer than the dataset's {self.frames} frames per video")
+        need(L <= self.frames, f"t_ref={t_ref}, t_pred={t_pred}: t_ref + t_pred = {L} is longer than the dataset's {self.frames} frames per video")
         self.starts_per_video = self.frames - L + 1
         from kernels.generate import read_meta
 
@@ -76,7 +90,7 @@ class DatasetWindows(torch.utils.data.Dataset):
     def locate(self, index: int) -> tuple[int, int]:
         """(video, first frame) of window `index`."""
         n = len(self)
-        _need(-n <= index < n, f"index={index}: out of range for {n} windows")
+        need(-n <= index < n, f"index={index}: out of range for {n} windows (allowed -{n}..{n - 1})")
         index %= n
         return index // self.starts_per_video, index % self.starts_per_video
 
@@ -89,10 +103,9 @@ class DatasetWindows(torch.utils.data.Dataset):
         """Windows `indices` as one TensorDict [n, L]."""
         idx = torch.as_tensor(indices, dtype=torch.int64).reshape(-1)  # [n]
         n = len(self)
-        _need(
-            idx.numel() == 0 or (int(idx.min()) >= -n and int(idx.max()) < n),
-            f"indices span [{int(idx.min()) if idx.numel() else 0}, {int(idx.max()) if idx.numel() else 0}]: out of range for {n} windows",
-        )
+        if idx.numel():
+            lo, hi = int(idx.min()), int(idx.max())
+            need(lo >= -n and hi < n, f"indices=[{lo} .. {hi}] (min .. max): out of range for {n} windows (allowed -{n}..{n - 1})")
         idx = idx % n
         video, start = idx // self.starts_per_video, idx % self.starts_per_video  # [n], [n]
         rows = (video * self.frames + start)[:, None] + self._offsets  # [n, L]
@@ -113,6 +126,26 @@ class EnvWindows:
     the batch number); `max_start = F - L` samples windows as uniformly over starts as DatasetWindows over F-frame
     videos does, at the cost of rolling out up to max_start more steps per batch. Iteration starts at batch
     `start_batch` (to resume a run) and stops before batch `num_batches` (None: endless).
+
+    Args:
+        preset: scene family, "simb", "simb-border" or "simb-split".
+        batch_size: windows a batch, the env's num_scenes (defaults to 64).
+        t_ref: reference frames a window starts with, an integer >= 1 (defaults to 4).
+        t_pred: frames to predict after them, an integer >= 0 (defaults to 20).
+        seed: dataset seed, as `simb generate --seed` (defaults to 0).
+        split: "train", "test" or "val".
+        scene_offset: first scene of every batch (defaults to 0).
+        max_start: latest window start, an integer >= 0 (defaults to 0: every window starts at frame 0).
+        device: the env's device ("cpu" or "cuda[:k]").
+        scene_config: None, a mapping of SceneConfig fields to replace in the preset, or a whole SceneConfig.
+        keys: per-frame entries, a non-empty subset of WINDOW_FRAME_KEYS (defaults to pixels and boxes).
+        num_batches: stop before this batch, None for endless (defaults to None).
+        start_batch: first batch, to resume (defaults to 0).
+
+    Example:
+        >>> windows = EnvWindows("simb", batch_size=2, t_ref=2, t_pred=3, num_batches=2)
+        >>> [batch["boxes"].shape for batch in windows]
+        [torch.Size([2, 5, 3, 4]), torch.Size([2, 5, 3, 4])]
     """
 
     def __init__(
@@ -133,9 +166,10 @@ class EnvWindows:
     ) -> None:
         self.window = L = _check_window(t_ref, t_pred)
         self.keys = _check_keys(keys)
-        _need(isinstance(max_start, int) and max_start >= 0, f"max_start={max_start!r}: must be an integer >= 0")
-        _need(num_batches is None or (isinstance(num_batches, int) and num_batches >= 1), f"num_batches={num_batches!r}: must be None (endless) or an integer >= 1")
-        _need(isinstance(start_batch, int) and start_batch >= 0, f"start_batch={start_batch!r}: must be an integer >= 0")
+        need(is_int(batch_size) and batch_size >= 1, f"batch_size={batch_size!r}: must be an integer >= 1")
+        need(is_int(max_start) and max_start >= 0, f"max_start={max_start!r}: must be an integer >= 0")
+        need(num_batches is None or (is_int(num_batches) and num_batches >= 1), f"num_batches={num_batches!r}: must be None (endless) or an integer >= 1")
+        need(is_int(start_batch) and start_batch >= 0, f"start_batch={start_batch!r}: must be an integer >= 0")
         self.seed, self.max_start, self.num_batches, self.start_batch = seed, max_start, num_batches, start_batch
         self.env = BilliardsEnv(
             preset,
@@ -199,9 +233,21 @@ def make_window_buffer(
     The storage is a LazyMemmapStorage with ndim=2 (scene, time), so `max_size` counts frames (scenes x steps);
     SliceSampler cuts slices of `t_ref + t_pred` at ("next", "done"), which the env sets at every truncation and
     `add_rollout` sets at the last step of every rollout.
+
+    Args:
+        max_size: frames the buffer holds (scenes x steps), an integer >= t_ref + t_pred.
+        t_ref, t_pred: the window, t_ref + t_pred consecutive frames of one episode.
+        scratch_dir: where the memmap storage lives (None: a temporary directory).
+
+    Example:
+        >>> from envs import BilliardsEnv
+        >>> buffer = make_window_buffer(1000, t_ref=2, t_pred=3)
+        >>> stored = add_rollout(buffer, BilliardsEnv("simb", num_scenes=2, max_steps=8), steps=8)
+        >>> sample_windows(buffer, 4)["pixels"].shape
+        torch.Size([4, 5, 64, 64, 3])
     """
     L = _check_window(t_ref, t_pred)
-    _need(isinstance(max_size, int) and max_size >= L, f"max_size={max_size!r}: must be an integer >= t_ref + t_pred = {L}")
+    need(is_int(max_size) and max_size >= L, f"max_size={max_size!r}: must be an integer >= t_ref + t_pred = {L}")
     return ReplayBuffer(
         storage=LazyMemmapStorage(max_size, scratch_dir=scratch_dir, ndim=2),
         sampler=SliceSampler(slice_len=L, end_key=("next", "done"), strict_length=True, output_layout="batch_time"),
@@ -222,7 +268,7 @@ def add_rollout(
     in ("next", ...), so windows are drawn from frames 0 .. max_steps - 1 of each episode.
     """
     keys = _check_keys(keys)
-    _need(isinstance(steps, int) and steps >= 1, f"steps={steps!r}: must be an integer >= 1")
+    need(is_int(steps) and steps >= 1, f"steps={steps!r}: must be an integer >= 1")
     policy = PassivePolicy(env) if policy is None else policy
     rollout = env.rollout(steps, policy=policy, break_when_any_done=False, set_truncated=True)  # [B, steps]
     stored = rollout.select(*keys, *PROVENANCE_KEYS, ("next", "done"), ("next", "truncated"))
@@ -233,7 +279,7 @@ def add_rollout(
 def sample_windows(buffer: ReplayBuffer, num_windows: int) -> TensorDictBase:
     """`num_windows` windows [num_windows, L] from a buffer made by make_window_buffer."""
     L = buffer.sampler.slice_len
-    _need(isinstance(num_windows, int) and num_windows >= 1, f"num_windows={num_windows!r}: must be an integer >= 1")
+    need(is_int(num_windows) and num_windows >= 1, f"num_windows={num_windows!r}: must be an integer >= 1")
     return buffer.sample(num_windows * L)
 
 
@@ -244,5 +290,5 @@ __all__ = [
     "add_rollout",
     "sample_windows",
     "WINDOW_KEYS",
-    "FRAME_KEYS",
+    "WINDOW_FRAME_KEYS",
 ]

@@ -18,6 +18,7 @@ from envs import (
     make_window_buffer,
     sample_windows,
 )
+from envs.errors import EnvError
 from kernels import BilliardSim, SceneConfig, preset, split_stream
 from kernels.generate import generate_dataset, render_videos
 
@@ -395,65 +396,69 @@ def test_replay_slices_never_cross_episode_ends(tmp_path):
         (dict(seed=-1), r"seed=-1: must be an integer in \[0, 2\*\*32\)"),
         (dict(max_steps=0), r"max_steps=0: must be an integer >= 1"),
         (dict(scene_offset=-3), r"scene_offset=-3: must be an integer >= 0"),
-        (dict(scene_config={"num_balls": 3, "colour": 1}), r"scene_config fields \['colour'\]: unknown"),
+        (dict(scene_config={"num_balls": 3, "colour": 1}), r"scene_config=\{'num_balls': 3, 'colour': 1\}: unknown fields \['colour'\]"),
         (dict(scene_config={"radius": 40.0}), r"radius=40.0: too large for the table"),
         (dict(pixels="yes"), r"pixels='yes': must be True or False"),
         (dict(reward_fn=3), r"reward_fn=3: must be a callable"),
     ],
 )
 def test_bad_env_arguments(kwargs, match):
-    with pytest.raises(ValueError, match=match):
+    with pytest.raises(EnvError, match="^" + match):
         BilliardsEnv(**{"num_scenes": 2, **kwargs})
 
 
 @pytest.mark.parametrize(
     "impulse, match",
     [
-        (torch.zeros(2, 3), r"impulse of shape \(2, 3\): must be \(2, 3, 2\)"),
-        (torch.zeros(2, 4, 2), r"impulse of shape \(2, 4, 2\): must be \(2, 3, 2\)"),
-        (torch.zeros(2, 3, 2, dtype=torch.float64), r"impulse of dtype torch.float64: must be torch.float32"),
-        (torch.zeros(2, 3, 2, dtype=torch.int64), r"impulse of dtype torch.int64: must be torch.float32"),
+        (torch.zeros(2, 3), r"impulse=float32 tensor of shape \(2, 3\) on cpu: must have shape \(2, 3, 2\)"),
+        (torch.zeros(2, 4, 2), r"impulse=float32 tensor of shape \(2, 4, 2\) on cpu: must have shape \(2, 3, 2\)"),
+        (torch.zeros(2, 3, 2, dtype=torch.float64), r"impulse=float64 tensor of shape \(2, 3, 2\) on cpu: must be float32"),
+        (torch.zeros(2, 3, 2, dtype=torch.int64), r"impulse=int64 tensor of shape \(2, 3, 2\) on cpu: must be float32"),
     ],
 )
 def test_bad_actions(impulse, match):
     env = BilliardsEnv("simb", num_scenes=2)
     td = env.reset()
     td.set("impulse", impulse)
-    with pytest.raises(ValueError, match=match):
+    with pytest.raises(EnvError, match="^" + match):
         env.step(td)
 
 
 def test_missing_action_and_bad_reward_and_bad_reset_mask():
     env = BilliardsEnv("simb", num_scenes=2)
-    with pytest.raises(KeyError, match="'impulse': missing"):
+    with pytest.raises(EnvError, match=r"^impulse=None: step\(\) needs a float32 impulse \(2, 3, 2\)"):
         env.step(env.reset())
     env = BilliardsEnv("simb", num_scenes=2, reward_fn=lambda td: torch.zeros(3))
-    with pytest.raises(ValueError, match=r"reward_fn returned shape \(3,\): must return one reward per scene, \[2, 1\]"):
+    with pytest.raises(EnvError, match=r"^reward=float32 tensor of shape \(3,\) on cpu: reward_fn must return one reward per scene, \[2, 1\]"):
         env.rollout(1, PassivePolicy(env))
     env = BilliardsEnv("simb", num_scenes=2)
     env.reset()
-    with pytest.raises((ValueError, RuntimeError)):
+    with pytest.raises(EnvError, match=r"^_reset=bool tensor of shape \(2, 2\) on cpu: must be a bool tensor of shape \(2,\) or \(2, 1\)"):
         env.reset(TensorDict({"_reset": torch.ones(2, 2, dtype=torch.bool)}, batch_size=[2]))
 
 
 def test_bad_window_arguments(dataset, tmp_path):
-    with pytest.raises(ValueError, match=r"t_ref=0: must be an integer >= 1"):
+    with pytest.raises(EnvError, match=r"^t_ref=0: must be an integer >= 1"):
         DatasetWindows(dataset, t_ref=0)
-    with pytest.raises(ValueError, match=r"t_ref \+ t_pred = 40: longer than the dataset's 30 frames per video"):
+    with pytest.raises(EnvError, match=r"^t_ref=True: must be an integer >= 1"):
+        DatasetWindows(dataset, t_ref=True)
+    with pytest.raises(EnvError, match=r"^t_ref=20, t_pred=20: t_ref \+ t_pred = 40 is longer than the dataset's 30 frames per video"):
         DatasetWindows(dataset, t_ref=20, t_pred=20)
-    with pytest.raises(ValueError, match=r"keys=\['pixels', 'depth'\]: choose a non-empty subset"):
+    with pytest.raises(EnvError, match=r"^keys=\['pixels', 'depth'\]: choose a non-empty subset"):
         DatasetWindows(dataset, keys=("pixels", "depth"))
-    with pytest.raises(ValueError, match=r"not a tensordict memmap dataset"):
+    with pytest.raises(EnvError, match=r"^root='.*': not a tensordict memmap dataset"):
         DatasetWindows(tmp_path)
     ds = DatasetWindows(dataset)
-    with pytest.raises(ValueError, match=r"index=35: out of range for 35 windows"):
+    with pytest.raises(EnvError, match=r"^index=35: out of range for 35 windows \(allowed -35..34\)"):
         ds[35]
-    with pytest.raises(ValueError, match=r"indices span \[0, 99\]: out of range for 35 windows"):
+    with pytest.raises(EnvError, match=r"^indices=\[0 .. 99\] \(min .. max\): out of range for 35 windows"):
         ds.get_batch([0, 99])
-    with pytest.raises(ValueError, match=r"max_size=10: must be an integer >= t_ref \+ t_pred = 24"):
+    with pytest.raises(EnvError, match=r"^max_size=10: must be an integer >= t_ref \+ t_pred = 24"):
         make_window_buffer(10)
-    with pytest.raises(ValueError, match=r"max_start=-1: must be an integer >= 0"):
+    with pytest.raises(EnvError, match=r"^max_start=-1: must be an integer >= 0"):
         EnvWindows("simb", batch_size=2, max_start=-1)
+    with pytest.raises(EnvError, match=r"^batch_size=0: must be an integer >= 1"):
+        EnvWindows("simb", batch_size=0)
 
 
 def test_scene_config_overrides_and_replaces_the_preset():
