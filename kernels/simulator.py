@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import sys
 import tempfile
@@ -134,7 +135,7 @@ class BilliardSim:
         self._dummy_f = torch.zeros(1, 1, 1, 1, dtype=torch.float32, device=dev)  # [1, 1, 1, 1]
         self._dummy_mask = torch.zeros(1, 1, 1, dtype=torch.uint8, device=dev)  # [1, 1, 1]
 
-        self.buffers = FrameBuffers(
+        self.buffers = FrameBuffers(  # shapes and units: see FrameBuffers
             boxes=torch.zeros(B, T, N, 4, dtype=torch.float32, device=dev),
             position=torch.zeros(B, T, N, 2, dtype=torch.float32, device=dev),
             velocity=torch.zeros(B, T, N, 2, dtype=torch.float32, device=dev),
@@ -156,9 +157,9 @@ class BilliardSim:
             # One scratch slot (a few hundred KB) on the CPU, whose Warp backend runs a launch's threads one after
             # another; one a scene elsewhere, where they run at once.
             slots = 1 if self.device.type == "cpu" else B
-            self._scratch_pixels = torch.zeros(slots, H, W, 3, dtype=torch.uint8, device=dev)
-            self._scratch_float = torch.zeros(slots, 3, H, W, dtype=torch.float32, device=dev)
-            self._scratch_mask = torch.zeros(slots, H, W, dtype=torch.uint8, device=dev)
+            self._scratch_pixels = torch.zeros(slots, H, W, 3, dtype=torch.uint8, device=dev)  # [slots, H, W, 3]
+            self._scratch_float = torch.zeros(slots, 3, H, W, dtype=torch.float32, device=dev)  # [slots, 3, H, W]
+            self._scratch_mask = torch.zeros(slots, H, W, dtype=torch.uint8, device=dev)  # [slots, H, W]
         self._make_views()
 
     # ----------------------------------------------------------------------------------------------
@@ -207,6 +208,7 @@ class BilliardSim:
         out.position = v(fb.position.view(B * T, N, 2), dtype=wp.vec2f)
         out.velocity = v(fb.velocity.view(B * T, N, 2), dtype=wp.vec2f)
         self._w_out = out
+        self._w_lut = _profile_lut(self.wp_device.alias)
 
         u8 = fb.pixels.view(B * T, H, W, 3) if fb.pixels is not None else self._dummy_u8  # [B*T, H, W, 3]
         fl = fb.pixels_float.view(B * T, 3, H, W) if fb.pixels_float is not None else self._dummy_f  # [B*T, 3, H, W]
@@ -309,14 +311,7 @@ class BilliardSim:
         the CPU's one-pass render writes whole frames and needs no fill either way.
         """
         if not 0 <= frame < self.frames:
-            raise SimbError(f"frame={frame}: buffers hold frames 0..{self.frames - 1}")
-        if not hasattr(self, "_w_lut"):
-            # The exact 8-bit table of the ball profile (the same for every radius and preset), on this device.
-            table = profile_tables()
-            lut = S.ProfileLut()
-            lut.scale, lut.q_visible, lut.q_zero = table["scale"], table["q_visible"], table["q_zero"]
-            lut.cells = wp.array(table["cells"], dtype=wp.vec2d, device=self.wp_device)
-            self._w_lut = lut
+            raise SimbError(f"frame={frame!r}: not a frame of the buffers; allowed 0..{self.frames - 1}")
         common = [frame, self._w_scene, self._w_state, self._w_lut]
         if self.one_pass:
             # Background and balls in one pass: the frame is written whole, whatever `fill` says.
@@ -339,6 +334,16 @@ class BilliardSim:
             if t + 1 < T:
                 self.step()
         return self.buffers
+
+
+@functools.lru_cache(maxsize=None)
+def _profile_lut(device: str) -> S.ProfileLut:
+    """The exact 8-bit table of the ball profile on `device`: the same for every radius and preset, so made once."""
+    table = profile_tables()
+    lut = S.ProfileLut()
+    lut.scale, lut.q_visible, lut.q_zero = table["scale"], table["q_visible"], table["q_zero"]
+    lut.cells = wp.array(table["cells"], dtype=wp.vec2d, device=device)  # [cells] (threshold, level)
+    return lut
 
 
 def _images(pixels_u8: torch.Tensor, pixels_float: torch.Tensor, ball_mask: torch.Tensor,

@@ -31,6 +31,7 @@ def intensity(px: wp.float64, py: wp.float64, c: wp.vec2d, inv_r2: wp.float64) -
 
 @wp.func
 def is_unit_channel(x: wp.float64) -> wp.bool:
+    """A colour channel of exactly 0 or 1: such a ball's level is the same in every lit channel (the table's)."""
     return x == wp.float64(0.0) or x == wp.float64(1.0)
 
 
@@ -77,6 +78,7 @@ def neighbour_bits(position: wp.array2d(dtype=wp.vec2d), b: wp.int32, i: wp.int3
 
 @wp.func
 def is_neighbour(neighbours: wp.uint64, k: wp.int32) -> wp.bool:
+    """Is bit k of neighbour_bits set."""
     return (neighbours & (wp.uint64(1) << wp.uint64(k))) != wp.uint64(0)
 
 
