@@ -149,6 +149,14 @@ def test_rollout_length_below_one_is_a_clear_error(steps):
 
 # --------------------------------------------------------------------------------------------------
 # Item 15: devices. The simulator stays where it was built; to() another device refuses instead of moving the specs only.
+@pytest.fixture
+def fake_cuda(monkeypatch):
+    """As if one CUDA device were there (none is on this machine): refusals must come from the env, before any spec moves."""
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    monkeypatch.setattr(torch.cuda, "current_device", lambda: 0)
+
+
 def test_to_own_device_is_a_no_op():
     env = BilliardsEnv("simb", num_scenes=2)
     assert env.to("cpu") is env and env.to(torch.device("cpu")) is env
@@ -162,11 +170,7 @@ def test_to_cuda_without_cuda_is_a_one_line_error():
     assert env.device == torch.device("cpu") and env.action_spec.device == torch.device("cpu")
 
 
-def test_to_another_device_refuses_and_leaves_simulator_and_specs(monkeypatch):
-    # As if CUDA were there: the refusal must come from the env, before any spec is moved.
-    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
-    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
-    monkeypatch.setattr(torch.cuda, "current_device", lambda: 0)
+def test_to_another_device_refuses_and_leaves_simulator_and_specs(fake_cuda):
     env = BilliardsEnv("simb", num_scenes=2)
     td = env.reset()
     with pytest.raises(EnvError, match=r"^device='cuda': a BilliardsEnv stays on the device it was built on \(cpu\); build it there with BilliardsEnv\(\.\.\., device='cuda:0'\)"):
@@ -178,12 +182,9 @@ def test_to_another_device_refuses_and_leaves_simulator_and_specs(monkeypatch):
     env.step(PassivePolicy(env)(td))  # still usable
 
 
-def test_collector_with_another_env_device_refuses(monkeypatch):
+def test_collector_with_another_env_device_refuses(fake_cuda):
     from torchrl.collectors import Collector
 
-    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
-    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
-    monkeypatch.setattr(torch.cuda, "current_device", lambda: 0)
     env = BilliardsEnv("simb", num_scenes=2, max_steps=3)
     with pytest.raises(EnvError, match=r"^device='cuda(:0)?': a BilliardsEnv stays on the device it was built on"):
         Collector(env, PassivePolicy(env), frames_per_batch=6, total_frames=6, env_device="cuda",
