@@ -338,6 +338,17 @@ def _exchange(a: Path, b: Path) -> None:
     os.rename(old, b)
 
 
+def _memory_available() -> int | None:
+    """MemAvailable of /proc/meminfo in bytes (None where unknown)."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
 def _check_out_dir(root: Path) -> Path:
     """Refuse a place that cannot hold a dataset; returns the nearest existing directory (for the free space)."""
     where = f"out_dir={str(root)!r}"
@@ -400,7 +411,7 @@ def chunk_checksum(data: TensorDict, keys) -> str:
     h = hashlib.sha256()
     for k in keys:
         h.update(k.encode())
-        h.update(data[k].contiguous().view(torch.uint8).numpy().tobytes())
+        h.update(data[k].contiguous().view(torch.uint8).numpy())
     return h.hexdigest()
 
 
@@ -448,18 +459,29 @@ class _Target:
             return self.req.videos
         return sum(self.req.chunk_range(c)[1] - self.req.chunk_range(c)[0] for c in chunks)
 
-    def preflight(self, pending: Sequence[int], space_at: Path, kept: int = 0) -> None:
-        """Everything that can fail before a byte is written: scene placement (the first pending chunk, its first
-        scene alone first, so an impossible request fails in a fraction of a second) and the free space."""
+    def preflight(self, pending: Sequence[int], space_at: Path, workers: int, kept: int = 0) -> None:
+        """Everything that can fail before a byte is written: free space, memory for a chunk, and scene placement
+        (of the first pending chunk, its first scene alone first, so an impossible request fails at once)."""
         req = self.req
-        if pending:
-            start, stop = req.chunk_range(pending[0])
-            for a, b in ((start, start + 1), (start + 1, stop)):
-                if a < b:
-                    _placed(req.scene_config, req.seed, req.split, a, b, 1, ())
+        if not pending:
+            return
+        self._check_space(pending, space_at, kept)
+        chunk = min(req.chunk_size, req.videos) * req.bytes_per_video()
+        avail = _memory_available()
+        if avail is not None and chunk * min(workers, len(pending)) > avail:
+            raise SimbError(f"chunk_size={req.chunk_size}: rendering a chunk of {min(req.chunk_size, req.videos)} "
+                            f"video(s) needs {_size(chunk)} of memory per worker, {_size(avail)} is available: use "
+                            f"fewer workers, a smaller chunk_size, fewer frames or smaller frames")
+        start, stop = req.chunk_range(pending[0])
+        for a, b in ((start, start + 1), (start + 1, stop)):
+            if a < b:
+                _placed(req.scene_config, req.seed, req.split, a, b, 1, ())
+
+    def _check_space(self, pending: Sequence[int], space_at: Path, kept: int) -> None:
+        req = self.req
         needed = self.videos(pending) * req.bytes_per_video() + 4096 * (len(pending) + len(KEYS) + 4)
         free = shutil.disk_usage(space_at).free
-        if pending and needed > free:
+        if needed > free:
             also = f" (the dataset there now, {_size(kept)}, is kept until its replacement is complete)" if kept else ""
             raise SimbError(f"{self.where}: not enough free space: the dataset needs {_size(needed)} and the file "
                             f"system at {str(space_at)!r} has {_size(free)} free{also}")
@@ -606,7 +628,7 @@ def _generate_locked(root, where, space_at, cfg, preset_name, split, videos, fra
             return root
         target = _Target(root, where, req, req.identity())
         pending = target.pending()
-        target.preflight(pending, space_at)
+        target.preflight(pending, space_at, workers)
         target.fill(pending, workers, progress)
         return root
 
@@ -623,7 +645,7 @@ def _generate_locked(root, where, space_at, cfg, preset_name, split, videos, fra
     target = _Target(root, where, req, req.identity())
     try:
         pending = target.pending()
-        target.preflight(pending, space_at)
+        target.preflight(pending, space_at, workers)
         target.create()
     except BaseException:
         _remove_simb_files(root, rmdir=False)
@@ -652,7 +674,7 @@ def _replace(root: Path, where: str, space_at: Path, req: GenerateRequest, worke
             _remove_simb_files(staging, rmdir=False)
     fresh = not staging.exists() or not _entries(staging)
     pending = target.pending() if not fresh else range(req.num_chunks)
-    target.preflight(pending, space_at, kept=_disk_bytes(root))
+    target.preflight(pending, space_at, workers, kept=_disk_bytes(root))
     staging.mkdir(exist_ok=True)
     with DirLock(staging, "generating a dataset"):
         if fresh:

@@ -259,6 +259,15 @@ def test_request_larger_than_the_free_space_is_refused(tmp_path):
     assert not (tmp_path / "huge").exists()
 
 
+def test_chunk_larger_than_the_memory_is_refused(tmp_path, monkeypatch):
+    monkeypatch.setattr(gen, "_memory_available", lambda: 100_000)  # a chunk of 2 SimB videos x 3 frames is ~100 kB
+    with pytest.raises(SimbError) as e:
+        small(tmp_path / "d", workers=2)
+    msg = one_line(e.value)
+    assert msg.startswith("chunk_size=2: ") and "of memory per worker" in msg and "100 kB is available" in msg, msg
+    assert not (tmp_path / "d").exists()
+
+
 def test_disk_full_while_writing_is_one_line_and_resumable(tmp_path, monkeypatch):
     with tmpfs(tmp_path / "mnt", "2m") as mnt:
         # 10 videos x 8 frames of 64 x 64 is 1.3 MB of frames and masks: 2 MB holds it, unless something else is there.
