@@ -128,6 +128,13 @@ def cmd_bench(a: argparse.Namespace) -> int:
 
 # --------------------------------------------------------------------------------------------------
 # Parsers
+class OneLineParser(argparse.ArgumentParser):
+    """Bad flags get one line on stderr and exit status 2, like every other bad input (no usage dump)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def add_scene_arguments(p: argparse.ArgumentParser, default_preset: str = "simb") -> None:
     g = p.add_argument_group("scene")
     g.add_argument("--preset", default=default_preset, choices=tuple(PRESETS), metavar="{" + ",".join(PRESETS) + "}",
@@ -165,7 +172,7 @@ def _add_quiet(p: argparse.ArgumentParser) -> None:
 
 def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParser]]:
     """The `simb` parser and its subcommands' parsers by name (for naming flags in error messages)."""
-    p = argparse.ArgumentParser(prog="simb", description="Billiard scenes, TorchRL envs and the RPCIN position study")
+    p = OneLineParser(prog="simb", description="Billiard scenes, TorchRL envs and the RPCIN position study")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     g = sub.add_parser("generate", help="generate a dataset (tensordict memmap directory)")
@@ -259,7 +266,10 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
 
 def main(argv: list[str] | None = None) -> int:
     parser, commands = build_parser()
-    a = parser.parse_args(argv)
+    try:
+        a = parser.parse_args(argv)
+    except SystemExit as e:  # --help, or a flag argparse refused (one line already printed)
+        return int(e.code or 0)
     try:
         return int(a.func(a) or 0)
     except SimbError as e:

@@ -144,6 +144,9 @@ def probe_from_feature_fn(
     on the second half (so the test maps are unseen). Returns r2 (mean over cx, cy), r2_cx, r2_cy,
     spatial_std (see `_SpatialVariation`), num_train, num_test, feature_dim.
     """
+    for name, value in (("num_boxes", num_boxes), ("batch", batch), ("boxes_per_image", boxes_per_image)):
+        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            raise StudyError(f"{name}={value!r}: must be an integer >= 1")
     generator = torch.Generator().manual_seed(seed)
     num_maps = max(2, math.ceil(num_boxes / boxes_per_image))
     features, targets = [], []

@@ -36,7 +36,15 @@ class Cell:
     """Table column label."""
 
     def config(self, base_overrides: dict, seed: int) -> TrainConfig:
-        """The cell's run config for one seed: base overrides (protocol, ...) under the cell's own knobs."""
+        """The cell's run config for one seed: base overrides (protocol, ...) beside the cell's own knobs.
+
+        A base override of a field the cell sets (its knobs, its preset, the seed) would be silently replaced, so it
+        is refused instead."""
+        own = {k for k in self.overrides if k != "model"} | {"seed"}
+        clash = sorted(own & set(base_overrides)) + sorted(set(self.overrides.get("model", {})) & set(base_overrides.get("model", {})))
+        if clash:
+            raise StudyError(f"{clash[0]}={(base_overrides.get(clash[0], base_overrides.get('model', {}).get(clash[0])))!r}: "
+                             f"set by the study's cells (and seeds), so it cannot be given for the whole study")
         model = {**base_overrides.get("model", {}), **self.overrides.get("model", {})}
         return resolve_config({**base_overrides, **self.overrides, "seed": seed, "model": model})
 

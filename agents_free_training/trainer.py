@@ -129,7 +129,12 @@ class Trainer:
         """Check that the run directory belongs to this config; return its checkpoint, if any."""
         d, cfg = self.run_dir, self.cfg
         if (d / CONFIG).exists():
-            old = read_json(d / CONFIG, "run config").get("config", {})
+            try:
+                old = read_json(d / CONFIG, "run config").get("config", {})
+            except StudyError as e:
+                if not self.force:
+                    raise StudyError(f"{e}; restore it, or start over there with force") from None
+                old = None  # unreadable: with force it is replaced like any other config
             new = json.loads(config_json(cfg))
             if old != new:
                 if not self.force:

@@ -1,0 +1,175 @@
+"""The study layer under hostile use: data workers, kills, shared run directories, damaged files, bad flags."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+import agents_free_training.trainer as train_mod
+from agents_free_training.cli import build_parser, main
+from agents_free_training.errors import StudyError
+from agents_free_training.run_config import resolve_config
+from agents_free_training.trainer import Trainer
+from kernels.dir_lock import DirLock
+from kernels.errors import SimbError
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory):
+    return str(tmp_path_factory.mktemp("data"))
+
+
+def tiny(data_root, **kw):
+    return resolve_config({"protocol": "tiny", "data_root": data_root, "threads": 1, **kw})
+
+
+def final_parameters(run_dir) -> dict:
+    return torch.load(run_dir / "checkpoint.pt", weights_only=True)["model"]
+
+
+def metric_steps(run_dir) -> list[int]:
+    return [json.loads(line)["step"] for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+
+
+def run_cli(capsys, *args) -> tuple[int, str, str]:
+    code = main([str(a) for a in args])
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+# --------------------------------------------------------------------------------------------------
+def test_any_number_of_data_workers_trains_the_same_parameters(tmp_path, data_root):
+    """Each worker used to make every step, so N workers fed N copies of each batch (Adam made N updates a step)."""
+    runs = {}
+    for workers in (0, 1, 2, 3):
+        cfg = tiny(data_root, steps=7, log_every=1, checkpoint_every=7, data_workers=workers)
+        Trainer(cfg, tmp_path / f"w{workers}", progress=False).run()
+        assert metric_steps(tmp_path / f"w{workers}") == list(range(1, 8)), workers
+        runs[workers] = final_parameters(tmp_path / f"w{workers}")
+    for workers in (1, 2, 3):
+        for k, v in runs[0].items():
+            if isinstance(v, torch.Tensor):
+                assert torch.equal(v, runs[workers][k]), (workers, k)
+
+
+def test_a_kill_before_the_first_checkpoint_leaves_no_duplicate_log_lines(tmp_path, data_root, monkeypatch):
+    cfg = tiny(data_root, steps=8, log_every=1, checkpoint_every=100)
+    real, calls = train_mod.train_step, {"n": 0}
+
+    def dies_at_step_5(*a, **kw):
+        calls["n"] += 1
+        if calls["n"] == 5:
+            raise KeyboardInterrupt
+        return real(*a, **kw)
+
+    monkeypatch.setattr(train_mod, "train_step", dies_at_step_5)
+    with pytest.raises(KeyboardInterrupt):
+        Trainer(cfg, tmp_path / "run", progress=False).run()
+    assert metric_steps(tmp_path / "run") == [1, 2, 3, 4] and not (tmp_path / "run" / "checkpoint.pt").exists()
+    monkeypatch.setattr(train_mod, "train_step", real)
+    Trainer(cfg, tmp_path / "run", progress=False).run()
+    assert metric_steps(tmp_path / "run") == list(range(1, 9))
+
+
+def test_a_second_trainer_on_a_run_directory_is_refused(tmp_path, data_root):
+    cfg = tiny(data_root, steps=2)
+    (tmp_path / "run").mkdir()
+    with DirLock(tmp_path / "run", "training"):
+        with pytest.raises(SimbError, match=r"in use by another simb process \(pid \d+ on .*, training since"):
+            Trainer(cfg, tmp_path / "run", progress=False).run()
+    assert not (tmp_path / "run" / "config.json").exists()
+    Trainer(cfg, tmp_path / "run", progress=False).run()  # free again once the holder is gone
+
+
+def test_a_refused_run_leaves_no_files(tmp_path, data_root, capsys):
+    code, _, err = run_cli(capsys, "train", "--protocol", "tiny", "--device", "cuda", "--run-dir", tmp_path / "r",
+                           "--data-root", data_root, "--quiet")
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    assert code == 2 and err == "simb train: error: --device 'cuda': no CUDA device on this machine; use cpu\n"
+    assert not (tmp_path / "r").exists()
+
+
+def test_another_config_in_a_run_directory_exits_2_and_names_the_difference(tmp_path, data_root, capsys):
+    args = ["train", "--protocol", "tiny", "--data-root", data_root, "--run-dir", tmp_path / "r", "--quiet", "--no-eval",
+            "--threads", "1"]
+    assert run_cli(capsys, *args, "--steps", "2")[0] == 0
+    code, _, err = run_cli(capsys, *args, "--steps", "3")
+    assert code == 2 and "holds a run with another configuration (steps: 2 -> 3)" in err and err.count("\n") == 1
+
+
+def test_damaged_run_files_give_one_line_errors(tmp_path, data_root, capsys):
+    run = tmp_path / "r"
+    args = ["train", "--protocol", "tiny", "--data-root", data_root, "--run-dir", run, "--quiet", "--no-eval",
+            "--threads", "1", "--steps", "2"]
+    assert run_cli(capsys, *args)[0] == 0
+    good = (run / "checkpoint.pt").read_bytes()
+    (run / "checkpoint.pt").write_bytes(good[: len(good) // 2])  # truncated, as a full disk would leave it
+    for cmd in (args, ["eval", run, "--quiet"]):
+        code, _, err = run_cli(capsys, *cmd)
+        assert code == 2 and "damaged checkpoint" in err and err.count("\n") == 1, err
+    (run / "checkpoint.pt").write_bytes(good)
+    code, _, err = run_cli(capsys, "eval", run, "--eval-window-stride", "0", "--quiet")
+    assert code == 2 and err == "simb eval: error: --eval-window-stride 0: must be an integer >= 1\n"
+    meta = json.loads((run / "config.json").read_text())
+    (run / "config.json").write_text(json.dumps({"config": {k: v for k, v in meta["config"].items() if k != "model"}}))
+    code, _, err = run_cli(capsys, "eval", run, "--quiet")
+    assert code == 2 and "needs a dict of TrainConfig fields with a 'model' dict" in err and err.count("\n") == 1
+    (run / "config.json").write_text("garbage")
+    code, _, err = run_cli(capsys, *args)
+    assert code == 2 and "not a readable run config" in err and "start over there with force" in err
+    assert run_cli(capsys, *args, "--force")[0] == 0  # force gets past a config it cannot read
+
+
+def test_a_run_directory_that_is_a_file_is_refused(tmp_path, data_root, capsys):
+    (tmp_path / "f").write_text("mine")
+    code, _, err = run_cli(capsys, "train", "--protocol", "tiny", "--run-dir", tmp_path / "f", "--data-root", data_root)
+    assert code == 2 and err == f"simb train: error: --run-dir {str(tmp_path / 'f')!r}: exists and is not a directory\n"
+    assert (tmp_path / "f").read_text() == "mine"
+
+
+# --------------------------------------------------------------------------------------------------
+# The bad-input matrix: every flag of every study-layer command, out of range, of the wrong type, and missing.
+COMMANDS = {
+    "train": ["--protocol", "tiny", "--steps", "1", "--quiet", "--no-eval"],
+    "study": ["--experiment", "E1", "--protocol", "tiny", "--steps", "1", "--quiet", "--cells", "simb-visual-zeros-p1-bias"],
+    "probe": ["--num-boxes", "32", "--inputs", "zeros", "--padding-modes", "zeros", "--biases", "with"],
+    "eval": [],
+    "demo": ["--quiet", "--steps", "1"],
+    "bench": ["generate", "--quick"],
+}
+OUT_OF_RANGE = {int: "-5", float: "-5.0", str: "bogus"}
+SKIP = {"help", "quiet", "force", "no_eval", "report_only", "eval", "quick", "out", "run_dir", "runs", "run",
+        "data_root", "train_data", "test_data"}
+"""Flags without a value to get wrong (switches) or paths (their failures are the file tests above)."""
+
+
+def flag_cases():
+    _, commands = build_parser()
+    for name, parser in commands.items():
+        if name not in COMMANDS:
+            continue  # generate, verify, show: their matrix is in test_generate_hostile.py
+        for action in parser._actions:  # argparse has no public accessor for a parser's actions
+            longs = [s for s in action.option_strings if s.startswith("--")]
+            if not longs or action.dest.split("__")[-1] in SKIP or action.nargs == 0:
+                continue
+            flag = longs[0]
+            kind = action.type if action.type in (int, float) else str
+            yield pytest.param(name, flag, OUT_OF_RANGE[kind], id=f"{name}{flag}=range")
+            if kind is not str:
+                yield pytest.param(name, flag, "x1", id=f"{name}{flag}=type")
+            yield pytest.param(name, flag, None, id=f"{name}{flag}=missing")
+
+
+@pytest.mark.parametrize("command,flag,value", list(flag_cases()))
+def test_bad_flag_values_get_one_line_and_exit_2(command, flag, value, tmp_path, data_root, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    argv = [command, *(["RUN"] if command == "eval" else []), *COMMANDS[command]]
+    if command in ("train", "study", "demo") and flag != "--data-root":
+        argv += ["--data-root", data_root] if command != "demo" else []
+    argv += [flag] if value is None else [flag, value]
+    code, out, err = run_cli(capsys, *argv)
+    assert code == 2, (argv, out, err)
+    assert err.count("\n") == 1 and err.startswith(f"simb {command}: error: "), err
