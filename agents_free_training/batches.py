@@ -12,7 +12,7 @@ from torch import Tensor
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from envs.window_sources import DatasetWindows, EnvWindows
-from kernels.generate import generate_dataset, read_meta
+from kernels.generate import dataset_mismatch, generate_dataset, read_meta
 from kernels.scene_config import PRESETS
 
 from .errors import StudyError
@@ -33,17 +33,28 @@ def dataset_dir(cfg: TrainConfig, split: str) -> Path:
 
 
 def ensure_dataset(cfg: TrainConfig, split: str, progress: bool = True, workers: int = 2) -> Path:
-    """Generate the split's dataset unless it is complete already (generation itself resumes)."""
+    """The split's dataset, checked against the run's config; a cached one is (re)generated when it is missing,
+    unfinished (generation resumes) or made by other generator code (its fingerprint differs)."""
     root = dataset_dir(cfg, split)
     given = cfg.train_data if split == "train" else cfg.test_data
     meta = read_meta(root) if root.exists() else None
-    if meta is not None and meta.get("complete"):
-        return root
+    model = cfg.model
     if given is not None:
-        raise StudyError(f"{split}_data={given!r}: not a complete simb dataset (generate it first)")
+        # A dataset the user names: its scenes must be the run's, whatever code made them.
+        diffs = dataset_mismatch(meta, preset=cfg.preset, height=model.image_height, width=model.image_width,
+                                 num_balls=model.num_balls, frames=cfg.frames, fingerprint=False)
+        if diffs:
+            raise StudyError(f"{split}_data={given!r}: does not fit the run ({'; '.join(diffs)})")
+        return root
     videos = cfg.train_videos if split == "train" else cfg.test_videos
+    diffs = dataset_mismatch(meta, preset=cfg.preset, scene_config=PRESETS[cfg.preset], frames=cfg.frames,
+                             videos=videos, split=split, seed=cfg.data_seed)
+    if not diffs:
+        return root
+    # The cache directory is simb's own: anything in it that does not fit is remade, an unfinished one resumed.
+    stale = meta is not None and any(not d.startswith("complete:") for d in diffs)
     return generate_dataset(root, PRESETS[cfg.preset], cfg.preset, split, videos, cfg.frames, cfg.data_seed,
-                            workers=workers, progress=progress)
+                            workers=workers, progress=progress, force=stale)
 
 
 # --------------------------------------------------------------------------------------------------

@@ -14,7 +14,7 @@ from tqdm import tqdm
 
 from .batches import EvalWindows
 from .run_config import TrainConfig
-from .run_dir import RESULTS, atomic_write_text, load_trained_model, read_json
+from .run_dir import RESULTS, atomic_write_text, dataset_provenance, load_trained_model, read_json
 from .seeds import random_input_seed
 from .windows import split_window
 
@@ -86,6 +86,7 @@ def evaluate_model(model, cfg: TrainConfig, progress: bool = True) -> dict:
     results["windows"] = int(centre_err.shape[0])
     results["eval_t_pred"] = T
     results["eval_time_s"] = round(time.perf_counter() - t0, 3)
+    results["test_dataset"] = dataset_provenance(windows.root)
     return results
 
 

@@ -11,6 +11,8 @@ from pathlib import Path
 
 import torch
 
+from kernels.generate import generator_fingerprint, read_meta
+
 from .errors import StudyError
 from .model import RPCIN
 from .model_config import ModelConfig
@@ -54,10 +56,20 @@ def git_commit() -> str:
     return out.stdout.strip() + ("-dirty" if dirty else "") if out.returncode == 0 else "unknown"
 
 
-def run_meta(cfg: TrainConfig) -> dict:
-    """What config.json records beside the config: where and when the run started, and from which code."""
+def dataset_provenance(root: Path | None) -> dict | None:
+    """Which dataset a run used and which generator code made it (its fingerprint), for config.json/results.json."""
+    if root is None:
+        return None
+    meta = read_meta(root) or {}
+    return {"dir": Path(root).name, "generator_fingerprint": meta.get("generator_fingerprint"),
+            "videos": meta.get("videos"), "frames": meta.get("frames")}
+
+
+def run_meta(cfg: TrainConfig, train_dataset: Path | None = None) -> dict:
+    """What config.json records beside the config: where and when the run started, from which code and data."""
     return {"config": json.loads(config_json(cfg)), "git_commit": git_commit(), "torch": torch.__version__,
-            "host": platform.node(), "started": time.strftime("%Y-%m-%dT%H:%M:%S")}
+            "host": platform.node(), "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
+            "generator_fingerprint": generator_fingerprint(), "train_dataset": dataset_provenance(train_dataset)}
 
 
 def _tmp_path(path: Path) -> Path:

@@ -162,7 +162,7 @@ class Trainer:
             return self._result(ckpt.get("last_loss", float("nan")), wall, wait)
         batches = TrainBatches(cfg, progress=self.progress)  # the dataset is checked (or made) before config.json
         if not (self.run_dir / CONFIG).exists():
-            atomic_write_text(self.run_dir / CONFIG, json.dumps(run_meta(cfg), indent=1))
+            atomic_write_text(self.run_dir / CONFIG, json.dumps(run_meta(cfg, batches.root), indent=1))
         self._truncate_metrics(start)
         if self.progress:
             print(f"RPCIN: {count_parameters(model):,} parameters; {cfg.protocol} protocol, {cfg.steps} steps of "

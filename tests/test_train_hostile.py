@@ -13,6 +13,8 @@ from agents_free_training.errors import StudyError
 from agents_free_training.run_config import resolve_config
 from agents_free_training.trainer import Trainer
 from kernels.dir_lock import DirLock
+from kernels.generate import generate_dataset
+from kernels.scene_config import PRESETS
 from kernels.errors import SimbError
 
 
@@ -173,3 +175,18 @@ def test_bad_flag_values_get_one_line_and_exit_2(command, flag, value, tmp_path,
     code, out, err = run_cli(capsys, *argv)
     assert code == 2, (argv, out, err)
     assert err.count("\n") == 1 and err.startswith(f"simb {command}: error: "), err
+
+
+def test_a_dataset_that_does_not_fit_the_run_is_refused(tmp_path, data_root, capsys):
+    """A SimB-Border (or 96x96) test set under a SimB run used to be evaluated as if it fitted (P1 857)."""
+    other = generate_dataset(tmp_path / "border", PRESETS["simb-border"], "simb-border", "test", 2, 40, 0,
+                             progress=False)
+    run = tmp_path / "r"
+    args = ["train", "--protocol", "tiny", "--data-root", data_root, "--run-dir", run, "--quiet", "--no-eval",
+            "--threads", "1", "--steps", "2"]
+    assert run_cli(capsys, *args)[0] == 0
+    meta = json.loads((run / "config.json").read_text())
+    assert len(meta["generator_fingerprint"]) == 64 and meta["train_dataset"]["generator_fingerprint"]
+    code, _, err = run_cli(capsys, "eval", run, "--test-data", other, "--quiet")
+    assert code == 2 and "does not fit the run (preset: dataset has 'simb-border', expected 'simb'; height: dataset has 96, expected 64" in err, err
+    assert err.count("\n") == 1
