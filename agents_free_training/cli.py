@@ -20,7 +20,7 @@ from .errors import StudyError
 from .evaluate import evaluate_run, one_line
 from .model_config import HOURGLASS_INPUTS, PADDING_MODES
 from .plots import feature_map_picture
-from .probe import PROBE_SOURCES, format_probe_table, probe_grid, probe_position, scene_frames
+from .probe import NORM_STATISTICS, PROBE_SOURCES, format_probe_table, probe_grid, probe_position, scene_frames
 from .run_config import resolve_config
 from .run_dir import CHECKPOINT, load_trained_model, run_name
 from .study import EXPERIMENTS, run_study, write_report
@@ -90,7 +90,7 @@ def cmd_study(a: argparse.Namespace) -> int:
 
 def cmd_probe(a: argparse.Namespace) -> int:
     t0 = time.perf_counter()
-    kw = dict(num_boxes=a.num_boxes, seed=a.seed, source=a.source)
+    kw = dict(num_boxes=a.num_boxes, seed=a.seed, source=a.source, norm_statistics=a.norm_statistics)
     if a.run:
         model, cfg, _ = load_trained_model(a.run)
         frames = scene_frames(cfg.preset) if a.visual_frames == "scenes" else None
@@ -240,6 +240,10 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
     pr.add_argument("--biases", default="both", choices=("both", "with", "without"),
                     help="hourglass convs with bias, without, or both (default both)")
     pr.add_argument("--source", default="features", choices=PROBE_SOURCES, help="which map is pooled (default features)")
+    pr.add_argument("--norm-statistics", choices=NORM_STATISTICS, default="running",
+                    help="BatchNorm statistics in the probe's eval-mode passes: the model's own (running, default; "
+                         "0 and 1 in a fresh model) or recomputed from a few probe batches first (calibrated: "
+                         "precise BatchNorm on the probe's frames)")
     pr.add_argument("--visual-frames", default="scenes", choices=("scenes", "noise"),
                     help="images for visual input: rendered test scenes or uniform noise (default scenes)")
     pr.add_argument("--num-boxes", type=int, default=2048, metavar="N", help="boxes pooled per configuration")

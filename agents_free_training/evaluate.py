@@ -12,9 +12,10 @@ import torch
 from torch import Tensor
 from tqdm import tqdm
 
-from .batches import EvalWindows
+from .batches import EvalWindows, TrainBatches
+from .norm_statistics import recompute_batchnorm_statistics
 from .run_config import TrainConfig
-from .run_dir import RESULTS, atomic_write_text, dataset_provenance, load_trained_model, read_json
+from .run_dir import METRICS, RESULTS, atomic_write_text, dataset_provenance, load_trained_model, read_json
 from .seeds import random_input_seed
 from .windows import split_window
 
@@ -23,6 +24,32 @@ P1_STEPS = 20
 
 FAILS_FRACTION = 0.9
 """A cell fails to encode position when its P1 is above this fraction of the constant predictor's P1."""
+
+VERDICTS = {
+    "learns": "P1 at or below 90 % of the constant predictor's: the model encodes position",
+    "fails": "P1 above 90 % of the constant predictor's: predictions no better than the mean centre",
+    "eval overflow": "non-finite predictions in eval mode (normalisation amplifying a constant map's gap to its "
+                     "running mean); training itself stayed finite",
+}
+"""What each verdict of a cell means (the evaluator gives one, the report prints it)."""
+
+
+def recalibrate_batchnorm(model: torch.nn.Module, cfg: TrainConfig, num_batches: int) -> int:
+    """Precise BatchNorm statistics from `num_batches` training batches (steps 0.. of the run's data order, flips
+    included); returns how many BatchNorm layers were recomputed (0 when num_batches is 0 or with GroupNorm)."""
+    if num_batches == 0:
+        return 0
+    device = next(model.parameters()).device
+
+    def run_batches() -> None:
+        model.reseed_random_input(random_input_seed(cfg.seed, "eval"))
+        batches = TrainBatches(dataclasses.replace(cfg, steps=num_batches, data_workers=0), progress=False)
+        for _, (pixels, boxes) in batches.iterate(0):
+            window = split_window(pixels.to(device), boxes.to(device), cfg.t_ref)
+            model.encode(window.frames, window.ref_boxes)  # the backbone is where every BatchNorm is
+        batches.close()
+
+    return recompute_batchnorm_statistics(model, run_batches)
 
 
 def box_errors(pred: Tensor, target: Tensor) -> tuple[Tensor, Tensor]:
@@ -49,6 +76,7 @@ def summarise(centre_err: Tensor, size_err: Tensor) -> dict[str, float]:
 def evaluate_model(model, cfg: TrainConfig, progress: bool = True) -> dict:
     """Every test window with eval_t_pred steps: P1, P2, S1, S2, and the same for predicting the mean centre."""
     torch.set_num_threads(cfg.threads)
+    recalibrated = recalibrate_batchnorm(model, cfg, cfg.precise_bn_batches)
     model.eval()
     windows = EvalWindows(cfg, progress=progress)
     T = cfg.eval_t_pred
@@ -79,10 +107,14 @@ def evaluate_model(model, cfg: TrainConfig, progress: bool = True) -> dict:
     # gap between the map and the running mean by gamma / sqrt(eps) per layer) count as a failure, not as NaN < x.
     finite = torch.isfinite(centre_err).all(-1).all(-1)  # [W]
     results["nonfinite_windows"] = int((~finite).sum())
-    results["diverged"] = bool(results["nonfinite_windows"] > 0)
+    results["eval_overflow"] = bool(results["nonfinite_windows"] > 0)
     results["fails_to_encode_position"] = bool(
-        results["diverged"] or not results["P1"] <= FAILS_FRACTION * results["P1_constant"]
+        results["eval_overflow"] or not results["P1"] <= FAILS_FRACTION * results["P1_constant"]
     )
+    results["verdict"] = ("eval overflow" if results["eval_overflow"] else
+                          "fails" if results["fails_to_encode_position"] else "learns")
+    results["precise_bn_batches"] = cfg.precise_bn_batches
+    results["precise_bn_layers"] = recalibrated
     results["windows"] = int(centre_err.shape[0])
     results["eval_t_pred"] = T
     results["eval_time_s"] = round(time.perf_counter() - t0, 3)
@@ -98,18 +130,28 @@ def evaluate_run(run_dir: str | os.PathLike, progress: bool = True, overrides: d
         cfg = dataclasses.replace(cfg, **overrides)  # validated like every TrainConfig
     # The run's directory name, not its path: results stay true when the directory moves.
     results = {"run": run_dir.name, "step": step, "protocol": cfg.protocol, "seed": cfg.seed,
-               **evaluate_model(model, cfg, progress=progress)}
+               **evaluate_model(model, cfg, progress=progress),
+               "nonfinite_grad_steps": nonfinite_grad_steps(run_dir)}
     old = read_json(run_dir / RESULTS, "results file") if (run_dir / RESULTS).exists() else {}
     old.update({"eval": results})
     atomic_write_text(run_dir / RESULTS, json.dumps(old, indent=1))
     return results
 
 
+def nonfinite_grad_steps(run_dir: Path) -> int:
+    """Training steps of a run whose non-finite gradient entries were zeroed (from its metrics log)."""
+    path = Path(run_dir) / METRICS
+    if not path.exists():
+        return 0
+    return sum(json.loads(line).get("nonfinite_grad_steps", 0) for line in path.read_text().splitlines() if line)
+
+
 def one_line(results: dict) -> str:
-    flag = "  FAILS to encode position" if results.get("fails_to_encode_position") else ""
-    if results.get("diverged"):
-        flag += (f"  (DIVERGED: non-finite predictions in {results['nonfinite_windows']} of {results['windows']} "
-                 f"windows)")
+    flag = {"learns": "  learns position", "fails": "  FAILS to encode position",
+            "eval overflow": (f"  EVAL OVERFLOW: non-finite predictions in {results['nonfinite_windows']} of "
+                              f"{results['windows']} windows (eval-mode normalisation; counts as failing)")}[results["verdict"]]
+    if results.get("nonfinite_grad_steps"):
+        flag += f"; {results['nonfinite_grad_steps']} training steps had non-finite gradients (zeroed)"
     return (f"P1 {results['P1']:.2f}  P2 {results['P2']:.2f}  S1 {results['S1']:.3f}  S2 {results['S2']:.3f}  "
             f"(constant predictor P1 {results['P1_constant']:.2f}, P2 {results['P2_constant']:.2f}; "
             f"{results['windows']} windows){flag}")

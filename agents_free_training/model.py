@@ -70,9 +70,11 @@ class ExactBatchNorm2d(nn.BatchNorm2d):
             raise ValueError(f"Expected more than 1 value per channel when training, got {count}")
         self.num_batches_tracked.add_(1)
         factor = 1.0 / float(self.num_batches_tracked) if self.momentum is None else self.momentum
-        # The same update as PyTorch's kernels: r = (1 - f) r + f s, with the unbiased batch variance.
-        self.running_mean.mul_(1 - factor).add_(mean, alpha=factor)
-        self.running_var.mul_(1 - factor).add_(var * (count / (count - 1)), alpha=factor)
+        # PyTorch's update r = (1 - f) r + f s written as r + f (s - r), with the unbiased batch variance: the same in
+        # exact arithmetic, and a batch statistic equal to the running one leaves it exactly unchanged (the
+        # (1 - f) form rounds c (1 - f) + c f away from c, e.g. for f = 1/3, and eval mode then amplifies that gap).
+        self.running_mean.add_(mean - self.running_mean, alpha=factor)
+        self.running_var.add_(var * (count / (count - 1)) - self.running_var, alpha=factor)
 
 
 class ExactGroupNorm(nn.GroupNorm):

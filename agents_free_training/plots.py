@@ -46,10 +46,10 @@ def study_plot(experiment: str, rows: list[dict], path: Path) -> Path | None:
         ax.bar(range(len(done)), [r["P1"] for r in done], yerr=spread([r["P1_std"] for r in done]), capsize=2,
                color=[FAIL_COLOUR if r["fails"] and all(r["fails"]) else PASS_COLOUR for r in done])
         ax.set_xticks(range(len(done)), labels, rotation=90, fontsize=6)
-        # Diverged cells have no finite P1 to draw: say so where their bar would be, not leave a gap.
+        # Cells whose eval overflowed have no finite P1 to draw: say so where their bar would be, not leave a gap.
         for k, r in enumerate(done):
             if not math.isfinite(r["P1"]):
-                ax.text(k, 2, "diverged ✗", rotation=90, ha="center", va="bottom", fontsize=7, color=FAIL_COLOUR)
+                ax.text(k, 2, "eval overflow ✗", rotation=90, ha="center", va="bottom", fontsize=7, color=FAIL_COLOUR)
     ax.axhline(statistics.fmean(r["P1_constant"] for r in done), color="k", ls="--", lw=1, label="constant predictor")
     seeds = sorted({s for r in done for s in r["seeds"]})
     ax.set_ylabel("P1 (lower is better)")

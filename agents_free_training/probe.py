@@ -27,6 +27,7 @@ from kernels.scene_config import PRESETS
 from .errors import StudyError
 from .model import RPCIN
 from .model_config import ModelConfig
+from .norm_statistics import recompute_batchnorm_statistics
 from .run_dir import init_model
 from .seeds import PROBE_SCENE_SEED
 
@@ -37,6 +38,9 @@ FramesFn = Callable[[int, torch.Generator], Tensor]
 """(batch, generator) -> float32 frames [batch, 3, H, W] in [0, 1]."""
 
 PROBE_SOURCES = ("features", "hourglass_output", "hourglass_input")
+NORM_STATISTICS = ("calibrated", "running")
+CALIBRATION_BATCHES = 4
+"""Probe batches whose statistics become a fresh model's BatchNorm statistics (norm_statistics="calibrated")."""
 BALL_RADIUS = 2.0  # SimB ball radius in pixels: boxes are 2r = 4 px wide
 
 
@@ -192,6 +196,7 @@ def probe_position(
     frames_fn: FramesFn | None = None,
     source: str = "features",
     boxes_per_image: int = 16,
+    norm_statistics: str = "running",
 ) -> dict[str, object]:
     """Position information in an RPCIN backbone's maps (eval mode, no grad).
 
@@ -202,8 +207,13 @@ def probe_position(
     frames_fn(batch, generator) supplies the frames for `visual` input; when None, frames are
     uniform random pixel noise, so any position signal comes from the network (padding, input
     variation), not from the image. Synthetic inputs ignore frames, and `random` input draws fresh
-    values every batch. Returns probe_from_feature_fn's dict plus the config's knobs, `source`
-    and `frames` (how frames were made).
+    values every batch. norm_statistics: "calibrated" first recomputes every BatchNorm's statistics
+    from CALIBRATION_BATCHES batches of the same frames (precise BatchNorm; a fresh model's running
+    statistics are 0 and 1, which no trained model has), "running" uses the statistics the model has;
+    both probe in eval mode, so every batch is normalised alike. The model's state is restored
+    afterwards.
+    Returns probe_from_feature_fn's dict plus the config's knobs, `source`, `frames` (how frames
+    were made) and `norm_statistics`.
     """
     if source not in PROBE_SOURCES:
         raise StudyError(f"source={source!r}: not one of {', '.join(PROBE_SOURCES)}")
@@ -215,17 +225,27 @@ def probe_position(
     else:
         frames_kind = "frames_fn" if frames_fn is not None else "uniform noise"
     make_frames = frames_fn if frames_fn is not None else uniform_noise_frames(height, width)
+    if norm_statistics not in NORM_STATISTICS:
+        raise StudyError(f"norm_statistics={norm_statistics!r}: not one of {', '.join(NORM_STATISTICS)}")
     probed = model if model is not None else init_model(config, seed)
     probed.reseed_random_input(seed)  # seeds.py: probe
     was_training = probed.training
-    probed.eval()
+    saved = {k: v.clone() for k, v in probed.state_dict().items() if isinstance(v, Tensor)}
     device = next(probed.parameters()).device
 
     def feature_fn(count: int, generator: torch.Generator) -> Tensor:
         frames = make_frames(count, generator).to(device)  # [count, 3, H, W]
         return probed.feature_maps(frames)[source]  # [count, C, H/4, W/4]
 
+    def calibration_batches() -> None:
+        generator = torch.Generator().manual_seed(seed + 1)  # other frames than the probed ones
+        for _ in range(CALIBRATION_BATCHES):
+            feature_fn(batch, generator)
+
     try:
+        if norm_statistics == "calibrated":
+            recompute_batchnorm_statistics(probed, calibration_batches)
+        probed.eval()
         with torch.no_grad():
             result = probe_from_feature_fn(
                 feature_fn, height, width, num_boxes=num_boxes, batch=batch,
@@ -234,6 +254,7 @@ def probe_position(
                 sampling_ratio=config.roi_sampling_ratio,
             )
     finally:
+        probed.load_state_dict({**probed.state_dict(), **saved})  # batch statistics must not move running ones
         probed.train(was_training)
     return {
         "hourglass_input": config.hourglass_input,
@@ -243,6 +264,8 @@ def probe_position(
         "norm": config.norm,
         "source": source,
         "frames": frames_kind,
+        "norm_numerics": config.norm_numerics,
+        "norm_statistics": norm_statistics,
         **result,
     }
 
@@ -270,13 +293,14 @@ def probe_grid(
 
 def format_probe_table(rows: list[dict[str, object]]) -> str:
     """A fixed-width text table of probe rows (one line per configuration)."""
-    header = f"{'input':<13} {'padding':<10} {'p':>2} {'bias':<5} {'norm':<6} {'source':<17} " \
-             f"{'R2(cx)':>7} {'R2(cy)':>7} {'R2':>7} {'spatial_std':>11}"
+    header = f"{'input':<13} {'padding':<10} {'p':>2} {'bias':<5} {'norm':<6} {'numerics':<8} {'stats':<7} " \
+             f"{'source':<17} {'R2(cx)':>7} {'R2(cy)':>7} {'R2':>7} {'spatial_std':>11}"
     lines = [header, "-" * len(header)]
     for row in rows:
         lines.append(
             f"{row['hourglass_input']!s:<13} {row['padding_mode']!s:<10} {row['padding_size']!s:>2} "
-            f"{'yes' if row['hourglass_bias'] else 'no':<5} {row['norm']!s:<6} {row['source']!s:<17} "
+            f"{'yes' if row['hourglass_bias'] else 'no':<5} {row['norm']!s:<6} {row['norm_numerics']!s:<8} "
+            f"{row['norm_statistics']!s:<7} {row['source']!s:<17} "
             f"{row['r2_cx']:>7.3f} {row['r2_cy']:>7.3f} {row['r2']:>7.3f} {row['spatial_std']:>11.3f}"
         )
     return "\n".join(lines)

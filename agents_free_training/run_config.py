@@ -50,6 +50,10 @@ class TrainConfig:
     """Evaluate every k-th window start of each test video (1 = every window, as published)."""
     eval_batch_size: int = 128
     """Windows per evaluation batch."""
+    precise_bn_batches: int = 0
+    """Before evaluating, recompute every BatchNorm's population statistics from this many training batches
+    (reset, then a cumulative average over the batches, in train mode without gradients); 0 evaluates with the
+    running statistics that training left. Recorded in results.json."""
     batch_size: int = 200
     """Training windows per step."""
     steps: int = 100_000
@@ -115,7 +119,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
 
 POSITIVE_INTS = ("train_videos", "test_videos", "frames", "t_ref", "t_pred", "eval_t_pred", "eval_window_stride",
                  "eval_batch_size", "batch_size", "steps", "threads", "log_every", "checkpoint_every")
-NON_NEGATIVE_INTS = ("warmup_steps", "data_workers", "seed")
+NON_NEGATIVE_INTS = ("warmup_steps", "data_workers", "seed", "precise_bn_batches")
 SEED_LIMIT = 2**32
 """data_seed (the scenes' seed) must lie in [0, SEED_LIMIT): the kernels' counter-based streams take 32 bits."""
 

@@ -11,7 +11,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from .errors import StudyError
-from .evaluate import evaluate_run
+from .evaluate import VERDICTS, evaluate_run
 from .model_config import HOURGLASS_INPUTS, PADDING_MODES
 from .plots import study_plot
 from .run_config import TrainConfig, resolve_config
@@ -137,15 +137,27 @@ def collect(experiment: str, out: Path, cells: list[Cell] | None = None) -> list
             row[k] = statistics.fmean(vals) if vals else None
             row[k + "_std"] = statistics.stdev(vals) if len(vals) > 1 else 0.0 if vals else None
         row["fails"] = [r["fails_to_encode_position"] for r in evals]
+        row["verdicts"] = [verdict_of(r) for r in evals]
+        row["nonfinite_grad_steps"] = [r.get("nonfinite_grad_steps", 0) for r in evals]
         rows.append(row)
     return rows
+
+
+def verdict_of(results: dict) -> str:
+    """A run's verdict; results written before verdicts existed are read by the same rule."""
+    if "verdict" in results:
+        return results["verdict"]
+    if results.get("diverged") or results.get("eval_overflow"):
+        return "eval overflow"
+    return "fails" if results["fails_to_encode_position"] else "learns"
 
 
 def _fmt(row: dict, key: str) -> str:
     if row[key] is None:
         return "–"
-    if row[key] != row[key]:  # NaN: some seed's predictions were not finite
-        return "diverged ✗"
+    overflows = row["verdicts"].count("eval overflow")
+    if overflows:
+        return f"eval overflow ✗ ({overflows}/{len(row['verdicts'])} seeds)" if len(row["verdicts"]) > 1 else "eval overflow ✗"
     fail = " ✗" if row["fails"] and all(row["fails"]) else ""
     spread = f" ± {row[key + '_std']:.1f}" if len(row["seeds"]) > 1 else ""
     return f"{row[key]:.1f}{spread}{fail}"
@@ -174,8 +186,17 @@ def write_report(experiment: str, out: Path, cells: list[Cell] | None = None) ->
              f"above 90 % of the constant (mean-centre) predictor's in every seed: it fails to encode position."]
     if consts:
         lines.append(f"Constant predictor on this test set: P1 {statistics.fmean(consts):.1f}.")
+    lines += ["", "Verdicts: " + "; ".join(f"*{k}*: {v}" for k, v in VERDICTS.items()) + "."]
     lines += ["", "## P1 (steps 1-20)", "", table_markdown(rows, "P1"), "", "## P2 (steps 21-40)", "",
               table_markdown(rows, "P2"), ""]
+    grads = [r for r in rows if any(r["nonfinite_grad_steps"])]
+    lines += ["## Training steps with non-finite gradients (zeroed), per seed", ""]
+    if grads:
+        lines += ["| cell | steps per seed |", "|---|---|"]
+        lines += [f"| {r['cell']} | {', '.join(map(str, r['nonfinite_grad_steps']))} |" for r in grads]
+    else:
+        lines += ["None: every training step of every run had finite gradients."]
+    lines += [""]
     plot = study_plot(experiment, rows, out / f"{experiment}_P1.png")
     if plot:
         lines += [f"![{experiment}]({plot.name})", ""]

@@ -286,8 +286,8 @@ def test_non_finite_predictions_count_as_failing(data_root):
             return out
 
     r = evaluate_model(Broken(), tiny(data_root), progress=False)
-    assert r["diverged"] and r["nonfinite_windows"] == 1 and r["fails_to_encode_position"]
-    assert "DIVERGED" in one_line(r)
+    assert r["eval_overflow"] and r["nonfinite_windows"] == 1 and r["fails_to_encode_position"]
+    assert r["verdict"] == "eval overflow" and "EVAL OVERFLOW" in one_line(r)
 
 
 @pytest.mark.parametrize("protocol", ["paper", "cpu", "cpu-sweep", "tiny"])

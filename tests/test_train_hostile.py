@@ -190,3 +190,56 @@ def test_a_dataset_that_does_not_fit_the_run_is_refused(tmp_path, data_root, cap
     code, _, err = run_cli(capsys, "eval", run, "--test-data", other, "--quiet")
     assert code == 2 and "does not fit the run (preset: dataset has 'simb-border', expected 'simb'; height: dataset has 96, expected 64" in err, err
     assert err.count("\n") == 1
+
+
+# --------------------------------------------------------------------------------------------------
+# Issue 9: precise BatchNorm statistics, verdicts that name the mechanism, exact numerics through the probe
+def test_precise_batchnorm_statistics_are_the_average_of_the_batches(tmp_path, data_root):
+    from agents_free_training.evaluate import recalibrate_batchnorm
+    from agents_free_training.run_dir import load_trained_model
+
+    cfg = tiny(data_root, steps=2)
+    Trainer(cfg, tmp_path / "r", progress=False).run()
+    model, cfg, _ = load_trained_model(tmp_path / "r")
+    layer = model.backbone.stem_norm
+    before = layer.running_mean.double().clone()
+    seen = []
+    hook = layer.register_forward_hook(lambda m, inputs, out: seen.append(inputs[0].double().mean((0, 2, 3))))
+    assert recalibrate_batchnorm(model, cfg, 3) > 0
+    hook.remove()
+    assert len(seen) == 3 and not model.training
+    expected = torch.stack(seen).mean(0)  # the cumulative average of the three batch means
+    # PyTorch's float32 batch means over 131k values per channel are ~1e-3 relative from float64 ones here.
+    assert torch.allclose(layer.running_mean.double(), expected, rtol=3e-3, atol=3e-4)
+    assert not torch.allclose(layer.running_mean.double(), before, rtol=3e-3, atol=3e-4)
+    assert layer.momentum == torch.nn.BatchNorm2d(1).momentum  # the training momentum is put back
+
+
+def test_eval_records_verdict_precise_bn_and_nonfinite_gradient_steps(tmp_path, data_root):
+    from agents_free_training.evaluate import evaluate_run
+
+    cfg = tiny(data_root, steps=3, log_every=1, model={"hourglass_input": "ones", "padding_mode": "replicate",
+                                                       "norm_numerics": "exact"})
+    Trainer(cfg, tmp_path / "r", progress=False).run()
+    r = evaluate_run(tmp_path / "r", progress=False, overrides={"precise_bn_batches": 2})
+    assert r["precise_bn_batches"] == 2 and r["precise_bn_layers"] > 0
+    assert r["verdict"] in ("learns", "fails", "eval overflow") and isinstance(r["nonfinite_grad_steps"], int)
+    # Exact numerics and precise statistics: the constant map's running mean is the map itself, so eval is finite.
+    assert r["verdict"] != "eval overflow", r
+
+
+@pytest.mark.parametrize("mode", ["zeros", "reflect", "replicate", "circular"])
+def test_a_constant_input_under_exact_numerics_carries_no_position(mode, capsys):
+    from agents_free_training.model_config import ModelConfig
+    from agents_free_training.probe import probe_position
+
+    # Calibrated statistics: a fresh model's running statistics (0 and 1) are not the map's, and eval mode with them
+    # passes a constant map on un-normalised, where zero padding anywhere marks the border in exact arithmetic too.
+    rows = {}
+    for numerics in ("exact", "native"):
+        config = ModelConfig(hourglass_input="ones", padding_mode=mode, norm_numerics=numerics)
+        rows[numerics] = probe_position(config, num_boxes=512, seed=0, norm_statistics="calibrated")
+    with capsys.disabled():  # the native value is whatever this CPU's rounding gives: reported, not asserted
+        print(f"\nprobe R2 on features, ones input, {mode} padding, calibrated statistics: exact "
+              f"{rows['exact']['r2']:.4f}, native {rows['native']['r2']:.4f}")
+    assert abs(rows["exact"]["r2"]) < 0.02 and rows["exact"]["spatial_std"] == 0.0
