@@ -26,6 +26,16 @@ from .run_dir import CHECKPOINT, load_trained_model, run_name
 from .study import EXPERIMENTS, run_study, write_report
 from .trainer import Trainer
 
+LIBRARY_FIELD_FLAGS = {
+    "generate": {"out_dir": "--out", "num_balls": "--balls", "chunk_size": "--chunk-size",
+                 "border_range": "--border-min/--border-max", "bar_center_range": "--bar-min/--bar-max"},
+    "show": {"root": "", "frames": "--sheet-frames", "video": "--video", "out": "--out"},
+    "verify": {"root": ""},
+    "train": {"run_dir": "--run-dir"},
+    "eval": {"run_dir": ""},
+}
+"""Library field names that are not a flag's dest, by command ("" for a positional argument: the name is dropped)."""
+
 BENCHMARKS = ("generate", "env", "train", "norm")
 
 
@@ -277,7 +287,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(a.func(a) or 0)
     except SimbError as e:
-        message = message_for_cli(str(e), flag_for_fields(commands[a.command]))
+        flags = {**flag_for_fields(commands[a.command]), **LIBRARY_FIELD_FLAGS.get(a.command, {})}
+        message = message_for_cli(str(e), flags)
         print(f"simb {a.command}: error: {message}", file=sys.stderr)
         return getattr(e, "exit_status", 2)
     except KeyboardInterrupt:

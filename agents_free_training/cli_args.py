@@ -119,8 +119,12 @@ _LEADING_FIELD = re.compile(r"^([a-z_][a-z0-9_]*)=")
 
 
 def message_for_cli(message: str, flags: dict[str, str]) -> str:
-    """`videos=0: ...` -> `--videos 0: ...` when `videos` is a flag of the command; other messages unchanged."""
+    """`videos=0: ...` -> `--videos 0: ...` when `videos` is a flag of the command (a positional's name is dropped:
+    `root='x': ...` -> `'x': ...`); `force=True` in the text -> `--force` where the command has that flag."""
     m = _LEADING_FIELD.match(message)
     if m and m.group(1) in flags:
-        return f"{flags[m.group(1)]} {message[m.end():]}"
+        flag = flags[m.group(1)]
+        message = f"{flag} {message[m.end():]}" if flag else message[m.end():]
+    if "force" in flags:
+        message = message.replace("force=True", flags["force"]).replace("with force", f"with {flags['force']}")
     return message

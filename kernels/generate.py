@@ -34,6 +34,7 @@ from tensordict import TensorDict
 from .dir_lock import LOCK_FILE, DirLock
 from .errors import SimbError
 from .scene_config import SceneConfig, split_stream
+from .simulator import BilliardSim
 
 FORMAT = "simb-dataset/1"
 META_KEY = "simb"
@@ -374,8 +375,6 @@ def _check_out_dir(root: Path) -> Path:
 # --- rendering ------------------------------------------------------------------------------------------------------
 def _placed(cfg: SceneConfig, seed: int, split: str, start: int, stop: int, frames: int, outputs: tuple[str, ...]):
     """A BilliardSim holding scenes start..stop-1 at frame 0, or SimbError when one cannot be placed."""
-    from .simulator import BilliardSim
-
     sim = BilliardSim(cfg, stop - start, frames=frames, outputs=outputs)
     sim.reset(seed, split_stream(split), torch.arange(start, stop, dtype=torch.int64))
     failed = sim.failed_scenes()

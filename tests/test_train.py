@@ -152,11 +152,11 @@ def test_resume_reaches_the_same_parameters(tmp_path, data_root, monkeypatch):
     monkeypatch.setattr(train_mod, "prediction_loss", dies_at_step_7)
     with pytest.raises(KeyboardInterrupt):
         Trainer(cfg, tmp_path / "part", progress=False).run()
-    assert torch.load(tmp_path / "part" / "checkpoint.pt", weights_only=False)["step"] == 4
+    assert torch.load(tmp_path / "part" / "checkpoint.pt", weights_only=True)["step"] == 4
     monkeypatch.setattr(train_mod, "prediction_loss", real)
     Trainer(cfg, tmp_path / "part", progress=False).run()
-    a = torch.load(tmp_path / "full" / "checkpoint.pt", weights_only=False)
-    b = torch.load(tmp_path / "part" / "checkpoint.pt", weights_only=False)
+    a = torch.load(tmp_path / "full" / "checkpoint.pt", weights_only=True)
+    b = torch.load(tmp_path / "part" / "checkpoint.pt", weights_only=True)
     assert a["model"].keys() == b["model"].keys()
     for k in a["model"]:
         assert same_value(a["model"][k], b["model"][k]), k
@@ -177,7 +177,7 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, data
     monkeypatch.setattr(train_mod, "prediction_loss", nan_at_step_6)
     with pytest.raises(StudyError, match="step=5: non-finite loss .*: stopped; the last good checkpoint \\(step 4\\)"):
         Trainer(cfg, tmp_path / "run", progress=False).run()
-    ckpt = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
+    ckpt = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
     assert ckpt["step"] == 4 and all(torch.isfinite(v).all() for v in ckpt["model"].values() if v.is_floating_point())
 
 
@@ -261,11 +261,11 @@ def test_killed_cli_run_resumes(tmp_path, data_root):
         time.sleep(0.05)
     p.send_signal(signal.SIGKILL)
     p.wait()
-    step = torch.load(ckpt, weights_only=False)["step"]
+    step = torch.load(ckpt, weights_only=True)["step"]
     assert 3 <= step < 30
     assert simb(*args, "--run-dir", tmp_path / "part").returncode == 0
-    a = torch.load(tmp_path / "full" / "checkpoint.pt", weights_only=False)["model"]
-    b = torch.load(ckpt, weights_only=False)["model"]
+    a = torch.load(tmp_path / "full" / "checkpoint.pt", weights_only=True)["model"]
+    b = torch.load(ckpt, weights_only=True)["model"]
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
