@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
 # Creates (or refreshes) the project's virtual environment in .venv with the pinned packages; idempotent.
+# Quiet: one line per step; pip's own output goes to .venv/setup.log and is shown in full only when a step fails.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
@@ -14,10 +15,20 @@ if [ ! -x .venv/bin/python ]; then
 fi
 # shellcheck disable=SC1091
 . .venv/bin/activate
+log=.venv/setup.log
+step() {  # step "what" command...: run quietly, show the log in full if it fails
+  local what=$1; shift
+  if ! "$@" >"$log" 2>&1; then
+    echo "setup: $what failed; its output:" >&2
+    cat "$log" >&2
+    exit 1
+  fi
+}
 stamp=.venv/.simb-requirements
 if [ ! -f "$stamp" ] || ! cmp -s requirements.lock "$stamp"; then
-  echo "setup: installing pinned packages (torch and torchvision come from this machine's disk)"
-  python -m pip install -q --disable-pip-version-check -r requirements.lock
+  echo "setup: installing pinned packages (torch and torchvision come from this machine's disk; log in $log)"
+  step "installing pinned packages" python -m pip install -q --disable-pip-version-check -r requirements.lock
   cp requirements.lock "$stamp"
 fi
-python -m pip install -q --disable-pip-version-check --no-deps --no-build-isolation -e . >/dev/null
+step "installing simb (editable)" python -m pip install -q --disable-pip-version-check --no-deps --no-build-isolation -e .
+echo "setup: .venv ready"
