@@ -14,7 +14,7 @@ from tqdm import tqdm
 
 from .batches import EvalWindows, TrainBatches
 from .norm_statistics import recompute_batchnorm_statistics
-from .run_config import TrainConfig
+from .run_config import TrainConfig, autocast
 from .run_dir import METRICS, RESULTS, atomic_write_text, dataset_provenance, load_trained_model, read_json
 from .seeds import random_input_seed
 from .windows import split_window
@@ -46,7 +46,8 @@ def recalibrate_batchnorm(model: torch.nn.Module, cfg: TrainConfig, num_batches:
         batches = TrainBatches(dataclasses.replace(cfg, steps=num_batches, data_workers=0), progress=False)
         for _, (pixels, boxes) in batches.iterate(0):
             window = split_window(pixels.to(device), boxes.to(device), cfg.t_ref)
-            model.encode(window.frames, window.ref_boxes)  # the backbone is where every BatchNorm is
+            with autocast(cfg):
+                model.encode(window.frames, window.ref_boxes)  # the backbone is where every BatchNorm is
         batches.close()
 
     return recompute_batchnorm_statistics(model, run_batches)
@@ -88,7 +89,8 @@ def evaluate_model(model, cfg: TrainConfig, progress: bool = True) -> dict:
     device = next(model.parameters()).device
     for pixels, boxes in windows.batches(cfg.eval_batch_size):
         window = split_window(pixels.to(device), boxes.to(device), cfg.t_ref)
-        pred = model(window.frames, window.ref_boxes, T)  # [B, T, N, 4]
+        with autocast(cfg):  # the run's precision; errors are measured in float32
+            pred = model(window.frames, window.ref_boxes, T).float()  # [B, T, N, 4]
         c, s = box_errors(pred, window.targets)
         centre.append(c.cpu())
         size.append(s.cpu())
@@ -113,6 +115,7 @@ def evaluate_model(model, cfg: TrainConfig, progress: bool = True) -> dict:
     )
     results["verdict"] = ("eval overflow" if results["eval_overflow"] else
                           "fails" if results["fails_to_encode_position"] else "learns")
+    results["precision"] = cfg.precision
     results["precise_bn_batches"] = cfg.precise_bn_batches
     results["precise_bn_layers"] = recalibrated
     results["windows"] = int(centre_err.shape[0])

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
 from dataclasses import dataclass, field
 from typing import Any
+
+import torch
 
 from kernels.scene_config import PRESETS
 
@@ -79,6 +82,11 @@ class TrainConfig:
     inside the hourglass. Zeroing those entries lets the rest of the network train (and the cell fail honestly)."""
     device: str = "cpu"
     """Torch device of the model and its batches: cpu, or cuda[:i] where a GPU is present."""
+    precision: str = "fp32"
+    """Arithmetic of training and evaluation: fp32, or bf16 (torch.autocast to bfloat16 for the convolutions and
+    matrix products, float32 master weights, optimiser state and loss; needs a CPU with AVX512-BF16 or AMX-BF16,
+    else a one-line error), or auto (bf16 where the CPU supports it, else fp32). auto is resolved when the config
+    is made, so config.json records the precision actually used."""
     threads: int = 2
     """Torch intra-op threads for the training step."""
     data_workers: int = 1
@@ -91,6 +99,8 @@ class TrainConfig:
     """The network and the study's knobs (image size and seed are set from the scenes and the run)."""
 
     def __post_init__(self) -> None:
+        if self.precision == "auto":
+            self.precision = "bf16" if bf16_support()[0] else "fp32"
         validate_train_config(self)
 
 
@@ -114,6 +124,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "preset": tuple(PRESETS),
     "source": ("dataset", "env"),
     "nonfinite_grads": ("zero", "stop"),
+    "precision": ("fp32", "bf16", "auto"),
 }
 """TrainConfig fields that take one of a few names."""
 
@@ -165,6 +176,34 @@ def validate_train_config(cfg: TrainConfig) -> None:
         raise StudyError(f"model={cfg.model!r}: must be a ModelConfig")
     if cfg.model.t_ref != cfg.t_ref:
         raise StudyError(f"t_ref={cfg.t_ref}: the model was configured for t_ref={cfg.model.t_ref}")
+    if cfg.precision == "bf16" and cfg.device == "cpu":
+        supported, why = bf16_support()
+        if not supported:
+            raise StudyError(f"precision='bf16': this CPU has no bf16 support ({why}); use --precision fp32 or auto")
+
+
+# --------------------------------------------------------------------------------------------------
+# Precision
+def bf16_support() -> tuple[bool, str]:
+    """(whether this CPU runs bf16 convolutions and matrix products natively, what was found).
+
+    oneDNN's bf16 kernels need AVX512-BF16 or AMX-BF16; without them torch still accepts bf16 but emulates it,
+    slower than float32, so that counts as no support.
+    """
+    if not torch.backends.mkldnn.is_available():
+        return False, "torch was built without oneDNN"
+    found = [name for name, check in (("AMX-BF16", torch.cpu._is_amx_tile_supported),
+                                      ("AVX512-BF16", torch.cpu._is_avx512_bf16_supported)) if check()]
+    if not found:
+        return False, "neither AVX512-BF16 nor AMX-BF16 found"
+    return True, " and ".join(found)
+
+
+def autocast(cfg: TrainConfig) -> contextlib.AbstractContextManager:
+    """The arithmetic context of a forward pass: bf16 autocast for precision bf16, else nothing."""
+    if cfg.precision == "bf16":
+        return torch.autocast(device_type=torch.device(cfg.device).type, dtype=torch.bfloat16)
+    return contextlib.nullcontext()
 
 
 # --------------------------------------------------------------------------------------------------
@@ -184,6 +223,7 @@ def from_dict(d: dict) -> TrainConfig:
     if not isinstance(d, dict) or not isinstance(d.get("model"), dict):
         raise StudyError("config: needs a dict of TrainConfig fields with a 'model' dict of ModelConfig fields")
     d = _known(TrainConfig, dict(d), "config")
+    d.setdefault("precision", "fp32")  # runs written before the field existed trained in float32
     model = ModelConfig(**_known(ModelConfig, d.pop("model"), "config model"))
     return TrainConfig(**d, model=model)
 

@@ -18,7 +18,7 @@ from .batches import TrainBatches
 from .errors import StudyError
 from .model import RPCIN, count_parameters
 from .objective import lr_at, prediction_loss, tau_at, time_weights
-from .run_config import TrainConfig, config_json, to_dict
+from .run_config import TrainConfig, autocast, config_json, to_dict
 from .run_dir import (CHECKPOINT, CONFIG, METRICS, RESULTS, atomic_torch_save, atomic_write_text, build_model,
                       load_checkpoint, read_json, run_meta)
 from .seeds import random_input_seed
@@ -52,13 +52,18 @@ class StepReport:
 
 def train_step(model: RPCIN, opt: torch.optim.Optimizer, cfg: TrainConfig, step: int, pixels: torch.Tensor,
                boxes: torch.Tensor) -> StepReport:
-    """One step of the reference's schedule on one batch: pixels uint8 [B, L, H, W, 3], boxes [B, L, N, 4] px."""
+    """One step of the reference's schedule on one batch: pixels uint8 [B, L, H, W, 3], boxes [B, L, N, 4] px.
+
+    With cfg.precision "bf16" the forward pass runs under bf16 autocast; the predictions are cast back to float32,
+    so the loss, the gradients reaching the float32 weights and Adam's state are float32.
+    """
     for g in opt.param_groups:
         g["lr"] = lr_at(cfg, step)
     device = next(model.parameters()).device
     window = split_window(pixels.to(device, non_blocking=True), boxes.to(device, non_blocking=True), cfg.t_ref)
-    pred = model(window.frames, window.ref_boxes, cfg.t_pred)  # [B, T_pred, N, 4]
-    loss = prediction_loss(pred, window.targets, time_weights(tau_at(cfg, step), cfg.t_pred).to(device))
+    with autocast(cfg):
+        pred = model(window.frames, window.ref_boxes, cfg.t_pred)  # [B, T_pred, N, 4]
+    loss = prediction_loss(pred.float(), window.targets, time_weights(tau_at(cfg, step), cfg.t_pred).to(device))
     value = loss.item()
     if not torch.isfinite(loss):
         return StepReport(value, [], stepped=False)
@@ -135,6 +140,7 @@ class Trainer:
                 if not self.force:
                     raise StudyError(f"{e}; restore it, or start over there with force") from None
                 old = None  # unreadable: with force it is replaced like any other config
+            old.setdefault("precision", "fp32")  # runs written before the field existed trained in float32
             new = json.loads(config_json(cfg))
             if old != new:
                 if not self.force:
