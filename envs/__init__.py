@@ -9,7 +9,7 @@ from .billiards_env import (
     make_parallel_env,
     resolve_scene_config,
 )
-from .errors import EnvError
+from .env_errors import EnvError
 from .window_sources import (
     WINDOW_FRAME_KEYS,
     WINDOW_KEYS,

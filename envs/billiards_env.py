@@ -14,7 +14,7 @@ from torchrl.envs import EnvBase
 from kernels import BilliardSim, SceneConfig, split_stream
 from kernels import preset as preset_config
 
-from .errors import EnvError, as_env_errors, is_int, need
+from .env_errors import EnvError, as_env_errors, is_int, need
 
 ACTION_KEY = "impulse"
 DEFAULT_MAX_IMPULSE = 6.0

@@ -11,9 +11,10 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage, ReplayBuffer, SliceSampler
 
 from kernels import SceneConfig
+from kernels.generate import read_meta
 
 from .billiards_env import BilliardsEnv, PassivePolicy
-from .errors import is_int, need
+from .env_errors import is_int, need
 
 WINDOW_KEYS = ("pixels", "boxes")
 """The sample format shared by every source: pixels uint8 [..., L, H, W, 3] and boxes float32 [..., L, N, 4]."""
@@ -77,8 +78,6 @@ class DatasetWindows(torch.utils.data.Dataset):
         self.videos, self.frames = self.data[self.keys[0]].shape[:2]
         need(L <= self.frames, f"t_ref={t_ref}, t_pred={t_pred}: t_ref + t_pred = {L} is longer than the dataset's {self.frames} frames per video")
         self.starts_per_video = self.frames - L + 1
-        from kernels.generate import read_meta
-
         self.meta = read_meta(self.root) or {}
         # Videos and frames flattened into one row axis: a window is L consecutive rows, gathered by index_select.
         self._rows = {k: self.data[k].reshape(self.videos * self.frames, *self.data[k].shape[2:]) for k in self.keys}

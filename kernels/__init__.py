@@ -1,6 +1,6 @@
 """Warp kernels that simulate and render batches of SimB, SimB-Border and SimB-Split billiard scenes."""
 
-from .errors import SimbError
+from .simb_errors import SimbError
 from .scene_config import (
     ENV_BAR,
     ENV_BORDER,

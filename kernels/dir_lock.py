@@ -10,7 +10,7 @@ import sys
 import time
 from pathlib import Path
 
-from .errors import SimbError
+from .simb_errors import SimbError
 
 LOCK_FILE = ".simb.lock"
 """Written inside the locked directory; the kernel drops the flock when its process dies (SIGKILL included)."""

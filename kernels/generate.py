@@ -32,7 +32,7 @@ import torch
 from tensordict import TensorDict
 
 from .dir_lock import LOCK_FILE, DirLock
-from .errors import SimbError
+from .simb_errors import SimbError
 from .scene_config import SceneConfig, split_stream
 from .simulator import BilliardSim
 
@@ -52,7 +52,7 @@ KEYS = ("pixels", "boxes", "position", "velocity", "ball_mask", "env_mask", "bor
 STAGING_SUFFIX = ".simb-new"
 """A forced regeneration builds `.<name>.simb-new` beside the old dataset and swaps it in once complete."""
 
-NOT_IN_FINGERPRINT = ("show.py", "dir_lock.py", "errors.py")
+NOT_IN_FINGERPRINT = ("show.py", "dir_lock.py", "simb_errors.py")
 """Source files of kernels/ that cannot change a dataset's bytes; every other one is part of the fingerprint."""
 
 _SIMB_FILES = frozenset({"meta.json", "meta.json.tmp", LOCK_FILE, *(f"{k}.memmap" for k in KEYS)})

@@ -6,7 +6,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
-from .errors import SimbError
+from .simb_errors import SimbError
 
 # Ball colours in ball order: the published scenes use red, green, blue; more balls cycle through the rest.
 DEFAULT_COLORS: tuple[tuple[float, float, float], ...] = (

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import torch
 import warp as wp
 
-from .errors import SimbError
+from .simb_errors import SimbError
 from .scene_config import GREY_U8, SceneConfig
 from .warp_kernels import scene_structs as S
 from .warp_kernels.physics_kernels import init_scenes, step_frame, write_env_masks

@@ -18,7 +18,7 @@ from envs import (
     make_window_buffer,
     sample_windows,
 )
-from envs.errors import EnvError
+from envs.env_errors import EnvError
 from kernels import BilliardSim, SceneConfig, preset, split_stream
 from kernels.generate import generate_dataset, render_videos
 

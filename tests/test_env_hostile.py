@@ -12,7 +12,7 @@ from torchrl.data import Bounded
 from torchrl.envs.utils import check_env_specs
 
 from envs import BilliardsEnv, PassivePolicy
-from envs.errors import EnvError
+from envs.env_errors import EnvError
 from kernels import SimbError
 
 B, N = 3, 3  # scenes, balls ("simb" has 3 balls)

@@ -15,7 +15,7 @@ from agents_free_training.trainer import Trainer
 from kernels.dir_lock import DirLock
 from kernels.generate import generate_dataset
 from kernels.scene_config import PRESETS
-from kernels.errors import SimbError
+from kernels.simb_errors import SimbError
 
 
 @pytest.fixture(scope="module")

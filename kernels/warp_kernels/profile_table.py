@@ -19,7 +19,7 @@ import struct
 
 import warp as wp
 
-from ..errors import SimbError
+from ..simb_errors import SimbError
 
 wp.set_module_options({"enable_backward": False})
 

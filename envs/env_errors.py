@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 from contextlib import contextmanager
 
-from kernels.errors import SimbError
+from kernels.simb_errors import SimbError
 
 
 class EnvError(SimbError):
