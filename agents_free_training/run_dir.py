@@ -11,6 +11,7 @@ from pathlib import Path
 
 import torch
 
+from kernels.atomic_files import atomic_write, atomic_write_text
 from kernels.generate import generator_fingerprint, read_meta
 
 from .errors import StudyError
@@ -72,21 +73,9 @@ def run_meta(cfg: TrainConfig, train_dataset: Path | None = None) -> dict:
             "generator_fingerprint": generator_fingerprint(), "train_dataset": dataset_provenance(train_dataset)}
 
 
-def _tmp_path(path: Path) -> Path:
-    return path.with_suffix(path.suffix + ".tmp")
-
-
 def atomic_torch_save(obj, path: Path) -> None:
-    """Write to path.tmp, then rename: a kill leaves the old file or the new one, never half of one."""
-    tmp = _tmp_path(path)
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    tmp = _tmp_path(path)
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    """torch.save through a temporary file: a kill leaves the old checkpoint or the new one, never half of one."""
+    atomic_write(path, lambda tmp: torch.save(obj, tmp))
 
 
 def read_json(path: Path, what: str) -> dict:

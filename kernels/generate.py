@@ -31,6 +31,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from .atomic_files import atomic_write_json
 from .dir_lock import LOCK_FILE, DirLock
 from .simb_errors import SimbError
 from .scene_config import SceneConfig, split_stream
@@ -52,7 +53,7 @@ KEYS = ("pixels", "boxes", "position", "velocity", "ball_mask", "env_mask", "bor
 STAGING_SUFFIX = ".simb-new"
 """A forced regeneration builds `.<name>.simb-new` beside the old dataset and swaps it in once complete."""
 
-NOT_IN_FINGERPRINT = ("show.py", "dir_lock.py", "simb_errors.py")
+NOT_IN_FINGERPRINT = ("show.py", "dir_lock.py", "simb_errors.py", "atomic_files.py")
 """Source files of kernels/ that cannot change a dataset's bytes; every other one is part of the fingerprint."""
 
 _SIMB_FILES = frozenset({"meta.json", "meta.json.tmp", LOCK_FILE, *(f"{k}.memmap" for k in KEYS)})
@@ -236,22 +237,11 @@ def dataset_mismatch(
 
 
 # --- files ----------------------------------------------------------------------------------------------------------
-def _write_json_atomic(path: Path, obj: dict) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    try:
-        tmp.write_text(json.dumps(obj, indent=1))
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        raise
-
-
 def _write_meta(root: Path, simb_meta: dict) -> None:
     path = root / "meta.json"
     td_meta = json.loads(path.read_text())
     td_meta[META_KEY] = simb_meta
-    _write_json_atomic(path, td_meta)
+    atomic_write_json(path, td_meta)
 
 
 def _pwrite_rows(path: Path, first_row: int, arr: np.ndarray) -> None:
@@ -423,7 +413,7 @@ def _generate_chunk(args: tuple[str, GenerateRequest, int]) -> tuple[int, str, i
     for k in KEYS:
         _pwrite_rows(root / f"{k}.memmap", start, out[k].contiguous().numpy())
     checksum = chunk_checksum(TensorDict(out, [stop - start]), KEYS)
-    _write_json_atomic(root / CHUNK_DIR / f"{c:06d}.json", {"chunk": c, "start": start, "stop": stop, "sha256": checksum})
+    atomic_write_json(root / CHUNK_DIR / f"{c:06d}.json", {"chunk": c, "start": start, "stop": stop, "sha256": checksum})
     return c, checksum, stop - start
 
 
