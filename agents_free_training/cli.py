@@ -9,7 +9,7 @@ import sys
 import time
 from pathlib import Path
 
-from kernels.errors import SimbError
+from kernels.simb_errors import SimbError
 from kernels.generate import generate_dataset, verify_dataset
 from kernels.scene_config import PRESETS, SPLIT_STREAMS, preset
 from kernels.show import show_video
@@ -21,8 +21,8 @@ from .evaluate import evaluate_run, one_line
 from .model_config import HOURGLASS_INPUTS, PADDING_MODES
 from .plots import feature_map_picture
 from .probe import NORM_STATISTICS, PROBE_SOURCES, format_probe_table, probe_grid, probe_position, scene_frames
-from .run_config import resolve_config
-from .run_dir import CHECKPOINT, load_trained_model, run_name
+from .run_config import config_json, resolve_config
+from .run_dir import CHECKPOINT, load_trained_model, read_json, run_name
 from .study import EXPERIMENTS, run_study, write_report
 from .trainer import Trainer
 
@@ -36,7 +36,7 @@ LIBRARY_FIELD_FLAGS = {
 }
 """Library field names that are not a flag's dest, by command ("" for a positional argument: the name is dropped)."""
 
-BENCHMARKS = ("generate", "env", "train", "norm")
+BENCHMARKS = ("generate", "env", "train", "norm", "cell")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -61,8 +61,23 @@ def cmd_show(a: argparse.Namespace) -> int:
     return 0
 
 
+def train_overrides(a: argparse.Namespace) -> dict:
+    """The flags given, on top of the config file given with --config (a run's config.json, or a bare config)."""
+    given = overrides_from_args(a)
+    if not a.config:
+        return given
+    saved = read_json(Path(a.config), "config file")
+    saved = saved.get("config", saved)
+    if not isinstance(saved.get("model"), dict):
+        raise StudyError(f"config={a.config!r}: needs a dict of TrainConfig fields with a 'model' dict")
+    return {**saved, **given, "model": {**saved["model"], **given.get("model", {})}}
+
+
 def cmd_train(a: argparse.Namespace) -> int:
-    cfg = resolve_config(overrides_from_args(a))
+    cfg = resolve_config(train_overrides(a))
+    if a.print_config:
+        print(config_json(cfg))
+        return 0
     run_dir = Path(a.run_dir) if a.run_dir else Path("runs") / run_name(cfg)
     result = Trainer(cfg, run_dir, progress=not a.quiet, force=a.force).run()
     print(f"{run_dir}: {result.steps} steps, final loss {result.final_loss:.5g}, "
@@ -215,6 +230,9 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
     t = sub.add_parser("train", help="train RPCIN on passive rollouts (resumes a killed run with the same command)")
     t.add_argument("--run-dir", metavar="DIR", help="run directory (default runs/<preset>-<knobs>-<protocol>-s<seed>)")
     t.add_argument("--force", action="store_true", help="start over in a run directory that holds another config")
+    t.add_argument("--config", metavar="FILE",
+                   help="start from this config (a run's config.json re-runs that run); flags given still override")
+    t.add_argument("--print-config", action="store_true", help="print the resolved config as JSON and run nothing")
     t.add_argument("--eval", action=argparse.BooleanOptionalAction, default=True,
                    help="evaluate the last checkpoint at the end (default: yes)")
     _add_quiet(t)
@@ -294,6 +312,8 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"simb {a.command}: interrupted; rerun the same command to resume", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # output piped into `head` and the like: nothing left to say
+        return 141
 
 
 if __name__ == "__main__":

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import importlib.metadata
 import json
 import os
 import platform
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -66,11 +68,39 @@ def dataset_provenance(root: Path | None) -> dict | None:
             "videos": meta.get("videos"), "frames": meta.get("frames")}
 
 
+PACKAGES = ("torch", "torchvision", "warp-lang", "torchrl", "tensordict", "numpy")
+"""Packages whose versions a run records."""
+
+
+def package_versions() -> dict[str, str]:
+    out = {}
+    for name in PACKAGES:
+        try:
+            out[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def machine() -> dict:
+    """The machine a run ran on: host, cores, CPU model, Python (the bf16 support the run used is in its config)."""
+    model = platform.processor() or "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"host": platform.node(), "cores": os.cpu_count(), "cpu": model, "python": platform.python_version()}
+
+
 def run_meta(cfg: TrainConfig, train_dataset: Path | None = None) -> dict:
-    """What config.json records beside the config: where and when the run started, from which code and data."""
-    return {"config": json.loads(config_json(cfg)), "git_commit": git_commit(), "torch": torch.__version__,
-            "host": platform.node(), "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
-            "generator_fingerprint": generator_fingerprint(), "train_dataset": dataset_provenance(train_dataset)}
+    """What config.json records beside the config: how, where and when the run started, from which code and data."""
+    return {"config": json.loads(config_json(cfg)), "argv": sys.argv, "git_commit": git_commit(),
+            "packages": package_versions(), "machine": machine(), "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
+            "generator_fingerprint": generator_fingerprint(), "train_dataset": dataset_provenance(train_dataset),
+            "resumes": []}
 
 
 def atomic_torch_save(obj, path: Path) -> None:

@@ -243,3 +243,23 @@ def test_a_constant_input_under_exact_numerics_carries_no_position(mode, capsys)
         print(f"\nprobe R2 on features, ones input, {mode} padding, calibrated statistics: exact "
               f"{rows['exact']['r2']:.4f}, native {rows['native']['r2']:.4f}")
     assert abs(rows["exact"]["r2"]) < 0.02 and rows["exact"]["spatial_std"] == 0.0
+
+
+# --------------------------------------------------------------------------------------------------
+# Issue 14: re-runnable configs and provenance
+def test_a_run_can_be_rerun_from_its_config_and_records_its_provenance(tmp_path, data_root, capsys):
+    run = tmp_path / "r"
+    args = ["--data-root", data_root, "--quiet", "--no-eval", "--threads", "1"]
+    assert run_cli(capsys, "train", "--protocol", "tiny", "--steps", "2", "--run-dir", run, *args)[0] == 0
+    meta = json.loads((run / "config.json").read_text())
+    assert meta["argv"] and set(meta["packages"]) == {"torch", "torchvision", "warp-lang", "torchrl", "tensordict",
+                                                      "numpy"}
+    assert meta["machine"]["cores"] >= 1 and meta["machine"]["cpu"] and meta["resumes"] == []
+    code, out, _ = run_cli(capsys, "train", "--config", run / "config.json", "--print-config")
+    assert code == 0 and json.loads(out) == meta["config"]  # the same run, resolved again
+    code, out, _ = run_cli(capsys, "train", "--config", run / "config.json", "--steps", "5", "--print-config")
+    assert code == 0 and json.loads(out) == {**meta["config"], "steps": 5}  # flags still override
+    assert not (tmp_path / "runs").exists()  # --print-config runs nothing
+    (tmp_path / "bad.json").write_text('{"steps": 3}')
+    code, _, err = run_cli(capsys, "train", "--config", tmp_path / "bad.json", "--print-config")
+    assert code == 2 and "needs a dict of TrainConfig fields with a 'model' dict" in err
