@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from kernels.errors import SimbError
+from kernels.simb_errors import SimbError
 
 
 class StudyError(SimbError):

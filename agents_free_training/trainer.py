@@ -140,7 +140,8 @@ class Trainer:
                 if not self.force:
                     raise StudyError(f"{e}; restore it, or start over there with force") from None
                 old = None  # unreadable: with force it is replaced like any other config
-            old.setdefault("precision", "fp32")  # runs written before the field existed trained in float32
+            if old is not None:
+                old.setdefault("precision", "fp32")  # runs written before the field existed trained in float32
             new = json.loads(config_json(cfg))
             if old != new:
                 if not self.force:

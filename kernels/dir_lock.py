@@ -13,13 +13,19 @@ from pathlib import Path
 from .simb_errors import SimbError
 
 LOCK_FILE = ".simb.lock"
-"""Written inside the locked directory; the kernel drops the flock when its process dies (SIGKILL included)."""
+"""Written inside the locked directory; the kernel drops the lock when its process dies (SIGKILL included)."""
+
+_HELD: set[str] = set()
+"""Lock files this process holds: POSIX locks do not conflict within one process, so this set does."""
 
 
 class DirLock:
-    """`with DirLock(path, "training"):` holds an exclusive flock on path/.simb.lock, or raises SimbError naming the
-    process that holds it. The directory must exist. Re-entrant within one process is not supported (a second
-    DirLock on the same directory in the same process also fails, as it would for another process)."""
+    """`with DirLock(path, "training"):` holds an exclusive lock on path/.simb.lock, or raises SimbError naming the
+    process that holds it. The directory must exist. A second DirLock on the same directory fails in this process
+    as in any other.
+
+    A POSIX record lock (fcntl.lockf), not flock: forked children (DataLoader or generator workers) do not inherit
+    it, so a SIGKILLed holder frees the directory at once instead of when its orphaned workers exit."""
 
     def __init__(self, directory: str | os.PathLike, purpose: str) -> None:
         self.path = Path(directory) / LOCK_FILE
@@ -27,10 +33,13 @@ class DirLock:
         self._fd: int | None = None
 
     def acquire(self) -> "DirLock":
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        key = str(self.path.resolve())
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
+            if key in _HELD:
+                raise BlockingIOError
+            fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:  # BlockingIOError, or EACCES/EAGAIN from lockf where another process holds it
             holder = _read_holder(fd)
             os.close(fd)
             raise SimbError(f"{str(self.path.parent)!r}: in use by another simb process ({holder}); wait for it to "
@@ -39,12 +48,14 @@ class DirLock:
                   "since": time.strftime("%Y-%m-%dT%H:%M:%S"), "command": " ".join(sys.argv)[:300]}
         os.ftruncate(fd, 0)
         os.pwrite(fd, json.dumps(holder).encode(), 0)
-        self._fd = fd
+        self._fd, self._key = fd, key
+        _HELD.add(key)
         return self
 
     def release(self) -> None:
         if self._fd is not None:
-            os.close(self._fd)  # closing drops the flock; the file stays (removing it would race a new holder)
+            _HELD.discard(self._key)
+            os.close(self._fd)  # closing drops the lock; the file stays (removing it would race a new holder)
             self._fd = None
 
     def __enter__(self) -> "DirLock":

@@ -121,7 +121,7 @@ def test_damaged_run_files_give_one_line_errors(tmp_path, data_root, capsys):
     assert code == 2 and "needs a dict of TrainConfig fields with a 'model' dict" in err and err.count("\n") == 1
     (run / "config.json").write_text("garbage")
     code, _, err = run_cli(capsys, *args)
-    assert code == 2 and "not a readable run config" in err and "start over there with force" in err
+    assert code == 2 and "not a readable run config" in err and "start over there with --force" in err
     assert run_cli(capsys, *args, "--force")[0] == 0  # force gets past a config it cannot read
 
 
