@@ -41,7 +41,9 @@ def run_demo(out: str | Path = "demo", steps: int | None = None, progress: bool 
         Trainer(cfg, run_dir, progress=progress).run()
         results[name] = evaluate_run(run_dir, progress=progress)
         run_dirs.append(run_dir)
-    picture = trajectory_picture(run_dirs, out / "trajectories.png")
+    titles = [f"{name}: P1 {r['P1']:.1f} ({r['verdict']}; constant predictor {r['P1_constant']:.1f})"
+              for name, r in results.items()]
+    picture = trajectory_picture(run_dirs, out / "trajectories.png", titles=titles)
     summary = {"cells": {k: {m: v[m] for m in ("P1", "P2", "P1_constant", "P2_constant", "fails_to_encode_position")}
                          for k, v in results.items()},
                "wall_time_s": round(time.time() - t0, 1), "picture": str(picture)}

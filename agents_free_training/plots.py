@@ -117,15 +117,22 @@ BALL_COLOURS = ("#ff4040", "#40ff40", "#4090ff", "#ffd000", "#00e0e0", "#ff40ff"
 
 
 @torch.no_grad()
-def trajectory_picture(run_dirs: list[Path], out: Path, window: int = 0) -> Path:
+def trajectory_picture(run_dirs: list[Path], out: Path, window: int | None = None, titles: list[str] | None = None,
+                       candidates: int = 256) -> Path:
     """One test window per panel (one panel per run): each ball's reference centres, true path and predicted path.
 
     Both paths start at the ball's centre in the last reference frame, so a reader sees where the prediction leaves
-    the truth; the frame behind them is that last reference frame, dimmed so the lines stay visible.
+    the truth; the frame behind them is that last reference frame, dimmed so the lines stay visible. `titles`
+    (one per run) head the panels; the run directory's name does otherwise. `window` None picks, among the first
+    `candidates` test windows, the one whose least-moving ball travels farthest (in most windows one ball is struck
+    and the others wait, and a ball at rest has no path to show).
     """
     models = [load_trained_model(r) for r in run_dirs]
     cfg = models[0][1]
-    pixels, boxes = next(EvalWindows(cfg, progress=False).batches(window + 1))
+    pixels, boxes = next(EvalWindows(cfg, progress=False).batches(candidates if window is None else window + 1))
+    if window is None:
+        travel = (boxes[:, 1:, :, :2] - boxes[:, :-1, :, :2]).norm(dim=-1).sum(1)  # [windows, N] px
+        window = int(travel.min(1).values.argmax())
     pixels, boxes = pixels[window : window + 1], boxes[window : window + 1]  # [1, L, H, W, 3], [1, L, N, 4]
     H, W = pixels.shape[2], pixels.shape[3]
     centres = normalise_boxes(boxes, H, W)[0, :, :, :2] * torch.tensor([W, H])  # [L, N, 2] px
@@ -133,11 +140,12 @@ def trajectory_picture(run_dirs: list[Path], out: Path, window: int = 0) -> Path
     outline = [path_effects.Stroke(linewidth=3, foreground="black"), path_effects.Normal()]
     fig = Figure(figsize=(4.4 * len(models), 4.9))
     axes = fig.subplots(1, len(models), squeeze=False)
-    for ax, run, (model, mcfg, step) in zip(axes[0], run_dirs, models):
+    for k, (ax, run, (model, mcfg, step)) in enumerate(zip(axes[0], run_dirs, models)):
         model.reseed_random_input(random_input_seed(mcfg.seed, "eval"))
         w = split_window(pixels, boxes, t_ref)
         pred = model(w.frames, w.ref_boxes, cfg.eval_t_pred)[0, :, :, :2] * torch.tensor([W, H])  # [T, N, 2] px
-        ax.imshow(pixels[0, t_ref - 1].numpy(), extent=(0, W, H, 0), alpha=0.45)
+        ax.set_facecolor("black")  # the scenes' own background, so the dimmed frame still reads as the scene
+        ax.imshow(pixels[0, t_ref - 1].numpy(), extent=(0, W, H, 0), alpha=0.6)
         for i in range(num_balls):
             colour = BALL_COLOURS[i % len(BALL_COLOURS)]
             start = centres[t_ref - 1, i][None]  # [1, 2]
@@ -149,7 +157,8 @@ def trajectory_picture(run_dirs: list[Path], out: Path, window: int = 0) -> Path
             ax.plot(start[0, 0], start[0, 1], "o", mfc="none", mec=colour, ms=9, mew=1.8)
         ax.set_xlim(0, W)
         ax.set_ylim(H, 0)
-        ax.set_title(f"{run.name}\n({step} training steps, {cfg.eval_t_pred} predicted frames)", fontsize=8)
+        title = titles[k] if titles else run.name
+        ax.set_title(f"{title}\n{step} training steps; {cfg.eval_t_pred} predicted frames", fontsize=9)
         ax.set_xticks([])
         ax.set_yticks([])
     legend = [Line2D([], [], color=BALL_COLOURS[i % len(BALL_COLOURS)], lw=3, label=f"ball {i + 1}")
@@ -158,8 +167,8 @@ def trajectory_picture(run_dirs: list[Path], out: Path, window: int = 0) -> Path
                Line2D([], [], color="grey", ls="--", label="predicted path"),
                Line2D([], [], color="grey", ls="none", marker="x", label=f"{t_ref} reference frames"),
                Line2D([], [], color="grey", ls="none", marker="o", mfc="none", label="start (last reference)")]
-    fig.legend(handles=legend, loc="lower center", ncol=len(legend), fontsize=7, frameon=False)
-    fig.tight_layout(rect=(0, 0.07, 1, 1))
+    fig.legend(handles=legend, loc="lower center", ncol=4, fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.1, 1, 1))
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120)
+    fig.savefig(out, dpi=120, bbox_inches="tight")  # two-line titles: the layout alone clips their top
     return out
