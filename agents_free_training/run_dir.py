@@ -95,9 +95,15 @@ def machine() -> dict:
     return {"host": platform.node(), "cores": os.cpu_count(), "cpu": model, "python": platform.python_version()}
 
 
+def portable_path(text: str) -> str:
+    """An absolute path inside the working directory written relative to it, so committed records name no machine."""
+    cwd = os.getcwd().rstrip("/") + "/"
+    return "./" + text[len(cwd):] if text.startswith(cwd) else text
+
+
 def run_meta(cfg: TrainConfig, train_dataset: Path | None = None) -> dict:
     """What config.json records beside the config: how, where and when the run started, from which code and data."""
-    return {"config": json.loads(config_json(cfg)), "argv": sys.argv, "git_commit": git_commit(),
+    return {"config": json.loads(config_json(cfg)), "argv": [portable_path(a) for a in sys.argv], "git_commit": git_commit(),
             "packages": package_versions(), "machine": machine(), "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
             "generator_fingerprint": generator_fingerprint(), "train_dataset": dataset_provenance(train_dataset),
             "resumes": []}

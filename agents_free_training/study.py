@@ -11,7 +11,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from .errors import StudyError
-from .evaluate import VERDICTS, evaluate_run
+from .evaluate import VERDICTS, evaluate_run, nonfinite_grad_steps
 from .model_config import HOURGLASS_INPUTS, PADDING_MODES
 from .plots import study_plot
 from .run_config import TrainConfig, resolve_config
@@ -115,7 +115,10 @@ def finished_runs(out: Path) -> list[tuple[TrainConfig, dict]]:
     runs = []
     for run_dir in sorted((out / "runs").glob("*")):
         if (run_dir / CONFIG).exists() and has_results(run_dir):
-            runs.append((read_run_config(run_dir), read_json(run_dir / RESULTS, "results file")["eval"]))
+            results = read_json(run_dir / RESULTS, "results file")["eval"]
+            # Results evaluated before they carried the count: the run's metrics log has it.
+            results.setdefault("nonfinite_grad_steps", nonfinite_grad_steps(run_dir))
+            runs.append((read_run_config(run_dir), results))
     return runs
 
 
