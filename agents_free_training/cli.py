@@ -90,8 +90,8 @@ def cmd_train(a: argparse.Namespace) -> int:
 def cmd_eval(a: argparse.Namespace) -> int:
     if not (Path(a.run_dir) / CHECKPOINT).exists():
         raise StudyError(f"run_dir={a.run_dir!r}: no {CHECKPOINT} there (not a training run directory)")
-    overrides = {k: v for k, v in dict(test_data=a.test_data, eval_window_stride=a.eval_window_stride).items()
-                 if v is not None}
+    given = dict(test_data=a.test_data, eval_window_stride=a.eval_window_stride, precise_bn_batches=a.precise_bn_batches)
+    overrides = {k: v for k, v in given.items() if v is not None}
     print(f"{a.run_dir}: " + one_line(evaluate_run(a.run_dir, progress=not a.quiet, overrides=overrides)))
     return 0
 
@@ -243,6 +243,8 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
     e.add_argument("run_dir", help="a training run directory")
     e.add_argument("--test-data", metavar="DIR", help="test dataset directory (default: the run's)")
     e.add_argument("--eval-window-stride", type=int, metavar="K", help="every k-th window start (default: the run's)")
+    e.add_argument("--precise-bn-batches", type=int, metavar="N",
+                   help="recompute BatchNorm statistics from N training batches first (default: the run's, usually 0)")
     _add_quiet(e)
     e.set_defaults(func=cmd_eval)
 
