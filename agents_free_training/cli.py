@@ -22,6 +22,7 @@ from .model_config import HOURGLASS_INPUTS, PADDING_MODES
 from .plots import feature_map_picture
 from .probe import NORM_STATISTICS, PROBE_SOURCES, format_probe_table, probe_grid, probe_position, scene_frames
 from .run_config import config_json, resolve_config
+from .run_logger import LOGGERS
 from .run_dir import CHECKPOINT, load_trained_model, read_json, run_name
 from .study import EXPERIMENTS, run_study, write_report
 from .trainer import Trainer
@@ -79,7 +80,7 @@ def cmd_train(a: argparse.Namespace) -> int:
         print(config_json(cfg))
         return 0
     run_dir = Path(a.run_dir) if a.run_dir else Path("runs") / run_name(cfg)
-    result = Trainer(cfg, run_dir, progress=not a.quiet, force=a.force).run()
+    result = Trainer(cfg, run_dir, progress=not a.quiet, force=a.force, logger=a.logger).run()
     print(f"{run_dir}: {result.steps} steps, final loss {result.final_loss:.5g}, "
           f"{result.samples_per_s:.1f} samples/s, data wait {100 * result.data_wait_fraction:.1f}% of step time")
     if a.eval:
@@ -233,6 +234,9 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
     t.add_argument("--config", metavar="FILE",
                    help="start from this config (a run's config.json re-runs that run); flags given still override")
     t.add_argument("--print-config", action="store_true", help="print the resolved config as JSON and run nothing")
+    t.add_argument("--logger", default="none", choices=LOGGERS,
+                   help="also mirror metrics.jsonl and the config into a TorchRL logger under RUN/logs (csv needs no "
+                        "extra; tensorboard, wandb, mlflow: pip install -e .[NAME]) (default none)")
     t.add_argument("--eval", action=argparse.BooleanOptionalAction, default=True,
                    help="evaluate the last checkpoint at the end (default: yes)")
     _add_quiet(t)

@@ -20,7 +20,8 @@ from .model import RPCIN, count_parameters
 from .objective import lr_at, prediction_loss, tau_at, time_weights
 from .run_config import TrainConfig, autocast, config_json, to_dict
 from .run_dir import (CHECKPOINT, CONFIG, METRICS, RESULTS, atomic_torch_save, atomic_write_text, build_model,
-                      load_checkpoint, read_json, run_meta)
+                      git_commit, load_checkpoint, read_json, run_meta)
+from .run_logger import check_logger, log_record, make_logger
 from .seeds import random_input_seed
 from .windows import split_window
 
@@ -30,6 +31,11 @@ NONFINITE_STOP_STATUS = 3
 
 def nonfinite_gradients(model: torch.nn.Module) -> list[str]:
     """Names of parameters with non-finite gradient entries; those entries are set to 0 in place."""
+    grads = [p.grad for p in model.parameters() if p.grad is not None]
+    # Almost every step is finite: one multi-tensor max-|g| (finite exactly when every entry is; NaN and inf
+    # propagate) answers that instead of an isfinite + all pair per parameter tensor.
+    if not grads or torch.isfinite(torch.nn.utils.get_total_norm(grads, float("inf"))):
+        return []
     bad = []
     for name, p in model.named_parameters():
         if p.grad is not None and not torch.isfinite(p.grad).all():
@@ -104,15 +110,18 @@ class Trainer:
     `force` starts over in a directory that holds another config, deleting only the files simb writes there.
     """
 
-    def __init__(self, cfg: TrainConfig, run_dir: str | os.PathLike, progress: bool = True, force: bool = False) -> None:
+    def __init__(self, cfg: TrainConfig, run_dir: str | os.PathLike, progress: bool = True, force: bool = False,
+                 logger: str = "none") -> None:
         self.cfg = cfg
         self.run_dir = Path(run_dir)
         self.progress = progress
         self.force = force
+        self.logger = logger  # not part of the config: where metrics are mirrored does not change what is learned
 
     def run(self) -> TrainResult:
         cfg = self.cfg
         check_device(cfg.device)
+        check_logger(self.logger)
         d = self.run_dir
         if d.exists() and not d.is_dir():
             raise StudyError(f"run_dir={str(d)!r}: exists and is not a directory")
@@ -170,6 +179,9 @@ class Trainer:
         batches = TrainBatches(cfg, progress=self.progress)  # the dataset is checked (or made) before config.json
         if not (self.run_dir / CONFIG).exists():
             atomic_write_text(self.run_dir / CONFIG, json.dumps(run_meta(cfg, batches.root), indent=1))
+        elif ckpt is not None:
+            self._record_resume(start)
+        logger = make_logger(self.logger, self.run_dir, json.loads(config_json(cfg)))
         self._truncate_metrics(start)
         if self.progress:
             print(f"RPCIN: {count_parameters(model):,} parameters; {cfg.protocol} protocol, {cfg.steps} steps of "
@@ -212,6 +224,7 @@ class Trainer:
                            "nonfinite_grad_steps": nonfinite_steps, "nonfinite_grad_params": nonfinite_params}
                     nonfinite_steps, nonfinite_params = 0, 0
                     log.write(json.dumps(rec) + "\n")
+                    log_record(logger, rec)
                     log.flush()
                     t_log, n_log, wait_log = now, 0, 0.0
                 if done % cfg.checkpoint_every == 0 or done == cfg.steps:
@@ -225,6 +238,14 @@ class Trainer:
         return self._result(last_loss, wall, wait)
 
     # ..............................................................................................
+    def _record_resume(self, step: int) -> None:
+        """config.json lists each resume: the code (commit) and time it went on from which step."""
+        path = self.run_dir / CONFIG
+        meta = read_json(path, "run config")
+        meta.setdefault("resumes", []).append({"step": step, "git_commit": git_commit(),
+                                               "time": time.strftime("%Y-%m-%dT%H:%M:%S")})
+        atomic_write_text(path, json.dumps(meta, indent=1))
+
     def _checkpoint_step(self) -> int:
         p = self.run_dir / CHECKPOINT
         return int(load_checkpoint(p)["step"]) if p.exists() else 0

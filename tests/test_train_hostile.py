@@ -263,3 +263,28 @@ def test_a_run_can_be_rerun_from_its_config_and_records_its_provenance(tmp_path,
     (tmp_path / "bad.json").write_text('{"steps": 3}')
     code, _, err = run_cli(capsys, "train", "--config", tmp_path / "bad.json", "--print-config")
     assert code == 2 and "needs a dict of TrainConfig fields with a 'model' dict" in err
+
+
+def test_a_csv_logger_mirrors_the_metrics_log_and_resumes_are_recorded(tmp_path, data_root, monkeypatch):
+    cfg = tiny(data_root, steps=6, log_every=2, checkpoint_every=2)
+    real, calls = train_mod.train_step, {"n": 0}
+
+    def dies_at_step_5(*a, **kw):
+        calls["n"] += 1
+        if calls["n"] == 5:
+            raise KeyboardInterrupt
+        return real(*a, **kw)
+
+    monkeypatch.setattr(train_mod, "train_step", dies_at_step_5)
+    with pytest.raises(KeyboardInterrupt):
+        Trainer(cfg, tmp_path / "r", progress=False, logger="csv").run()
+    monkeypatch.setattr(train_mod, "train_step", real)
+    Trainer(cfg, tmp_path / "r", progress=False, logger="csv").run()
+    meta = json.loads((tmp_path / "r" / "config.json").read_text())
+    assert [r["step"] for r in meta["resumes"]] == [4] and meta["resumes"][0]["git_commit"]
+    loss_csv = tmp_path / "r" / "logs" / "r" / "scalars" / "loss.csv"
+    logged = [int(line.split(",")[0]) for line in loss_csv.read_text().splitlines() if line]
+    assert logged == [2, 4, 6] == metric_steps(tmp_path / "r")
+    with pytest.raises(StudyError, match="logger='nope': not one of none, csv, tensorboard, wandb, mlflow"):
+        Trainer(cfg, tmp_path / "r2", progress=False, logger="nope").run()
+    assert not (tmp_path / "r2").exists()  # refused before anything was written
