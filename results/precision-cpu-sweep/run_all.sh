@@ -14,6 +14,11 @@ DATA=$REPO/data/issue10-precision
 # Threads that sleep at OpenMP barriers instead of spinning: on this shared 2-core machine spinning torch threads
 # made a 2-thread step 3-10x slower than 1 thread (bench notes in issue 10); the arithmetic is the same either way.
 export OMP_WAIT_POLICY=${OMP_WAIT_POLICY:-PASSIVE}
+# Torch threads per run. oneDNN's bf16 convolution backward waits at a spinning barrier of its own (not OpenMP's):
+# with 2 threads on this shared machine one bf16 step took 13.6 s of convolution backward instead of ~0.25 s, so the
+# runs after the first use 1 thread (the first, fp32 visual+zeros seed 0, ran with 2). Threads change only the
+# order of sums, not what is learned.
+THREADS=${THREADS:-1}
 cd "$CODE"
 for seed in 0 1; do
   for cell in "visual zeros" "fixed_random circular"; do
@@ -25,7 +30,7 @@ print(run_name(r({'protocol': 'cpu-sweep', 'seed': $seed, 'model': {'hourglass_i
       if [ -f "$dir/results.json" ]; then continue; fi
       t0=$(date +%s)
       python -m agents_free_training.cli train --protocol cpu-sweep --hourglass-input "$1" --padding-mode "$2" \
-        --precision "$prec" --seed "$seed" --data-root "$DATA" --run-dir "$dir" --quiet > "$OUT/$prec-$name.log" 2>&1
+        --precision "$prec" --seed "$seed" --threads "$THREADS" --data-root "$DATA" --run-dir "$dir" --quiet > "$OUT/$prec-$name.log" 2>&1
       rc=$?
       t1=$(date +%s)
       printf '%s\t%s\t%s\t%s\t%s\n' "$prec/$name" "$rc" "$((t1 - t0))" "$(date -Is -d @$t0)" "$(cat /proc/loadavg)" >> "$OUT/wall_times.tsv"
