@@ -10,6 +10,7 @@ smoke test, not a measurement).
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import tempfile
 import time
@@ -32,17 +33,20 @@ def main() -> None:
     p.add_argument("--hourglass-input", default="visual")
     p.add_argument("--padding-mode", default="zeros")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: the protocol's)")
     p.add_argument("--quick", action="store_true", help="the tiny protocol (smoke test, not a measurement)")
     a = p.parse_args()
     overrides = {"protocol": "tiny" if a.quick else "cpu-sweep", "seed": a.seed,
                  "model": {"hourglass_input": a.hourglass_input, "padding_mode": a.padding_mode}}
-    if a.precision is not None:
-        overrides["precision"] = a.precision
+    for name in ("precision", "threads"):
+        if getattr(a, name) is not None:
+            overrides[name] = getattr(a, name)
     with tempfile.TemporaryDirectory() as tmp:
         cfg = resolve_config({**overrides, "data_root": str(Path(tmp) / "data")})
         run_dir = Path(tmp) / "runs" / run_name(cfg)
         print(f"cell {run_name(cfg)}: {cfg.steps} steps of batch {cfg.batch_size}, precision {cfg.precision}, "
-              f"{cfg.threads} torch threads, {cfg.data_workers} data worker(s)", flush=True)
+              f"{cfg.threads} torch threads, {cfg.data_workers} data worker(s), OMP_WAIT_POLICY="
+              f"{os.environ.get('OMP_WAIT_POLICY', 'unset')}", flush=True)
         t0 = time.perf_counter()
         ensure_dataset(cfg, "train", progress=False)
         ensure_dataset(cfg, "test", progress=False)

@@ -11,6 +11,7 @@ rpcin-reference.md, not measured here: the published code is not part of this pr
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import tempfile
@@ -85,7 +86,7 @@ def main() -> None:
     for batch in (16, 64):
         if (batch, "bf16") in medians:
             print(f"batch {batch:>3}: bf16 / fp32 = {medians[batch, 'bf16'] / medians[batch, 'fp32']:.2f}")
-    print(f"default precision here: {default}")
+    print(f"default precision here: {default}; OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')}")
     print(f"samples_per_s_b64={medians[64, default]:.1f}")
 
 
