@@ -25,11 +25,16 @@ P1_STEPS = 20
 FAILS_FRACTION = 0.9
 """A cell fails to encode position when its P1 is above this fraction of the constant predictor's P1."""
 
+OVERFLOW_FACTOR = 1000.0
+"""P1 above this multiple of the constant predictor's means predicted centres many image widths away: a numerical
+blow-up (eval-mode normalisation of a constant map measured P1 ~1e34 here), not a prediction."""
+
 VERDICTS = {
     "learns": "P1 at or below 90 % of the constant predictor's: the model encodes position",
     "fails": "P1 above 90 % of the constant predictor's: predictions no better than the mean centre",
-    "eval overflow": "non-finite predictions in eval mode (normalisation amplifying a constant map's gap to its "
-                     "running mean); training itself stayed finite",
+    "eval overflow": "non-finite predictions in eval mode, or P1 over 1000 times the constant predictor's "
+                     "(normalisation amplifying a constant map's gap to its running mean); training itself stayed "
+                     "finite",
 }
 """What each verdict of a cell means (the evaluator gives one, the report prints it)."""
 
@@ -109,7 +114,8 @@ def evaluate_model(model, cfg: TrainConfig, progress: bool = True) -> dict:
     # gap between the map and the running mean by gamma / sqrt(eps) per layer) count as a failure, not as NaN < x.
     finite = torch.isfinite(centre_err).all(-1).all(-1)  # [W]
     results["nonfinite_windows"] = int((~finite).sum())
-    results["eval_overflow"] = bool(results["nonfinite_windows"] > 0)
+    results["eval_overflow"] = bool(results["nonfinite_windows"] > 0
+                                    or results["P1"] > OVERFLOW_FACTOR * results["P1_constant"])
     results["fails_to_encode_position"] = bool(
         results["eval_overflow"] or not results["P1"] <= FAILS_FRACTION * results["P1_constant"]
     )
@@ -152,7 +158,8 @@ def nonfinite_grad_steps(run_dir: Path) -> int:
 def one_line(results: dict) -> str:
     flag = {"learns": "  learns position", "fails": "  FAILS to encode position",
             "eval overflow": (f"  EVAL OVERFLOW: non-finite predictions in {results['nonfinite_windows']} of "
-                              f"{results['windows']} windows (eval-mode normalisation; counts as failing)")}[results["verdict"]]
+                              f"{results['windows']} windows or P1 over {OVERFLOW_FACTOR:g}x the constant "
+                              f"predictor's (eval-mode normalisation; counts as failing)")}[results["verdict"]]
     if results.get("nonfinite_grad_steps"):
         flag += f"; {results['nonfinite_grad_steps']} training steps had non-finite gradients (zeroed)"
     return (f"P1 {results['P1']:.2f}  P2 {results['P2']:.2f}  S1 {results['S1']:.3f}  S2 {results['S2']:.3f}  "

@@ -288,3 +288,23 @@ def test_a_csv_logger_mirrors_the_metrics_log_and_resumes_are_recorded(tmp_path,
     with pytest.raises(StudyError, match="logger='nope': not one of none, csv, tensorboard, wandb, mlflow"):
         Trainer(cfg, tmp_path / "r2", progress=False, logger="nope").run()
     assert not (tmp_path / "r2").exists()  # refused before anything was written
+
+
+def test_absurdly_large_finite_predictions_are_an_eval_overflow(data_root):
+    """A 50-step native ones+replicate run evaluated to P1 7.6e33 with every prediction finite: a blow-up, not a
+    prediction, and it used to read as an ordinary 'fails'."""
+    from agents_free_training.evaluate import evaluate_model
+
+    class FarAway(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.w = torch.nn.Parameter(torch.zeros(1))
+
+        def reseed_random_input(self, seed):
+            pass
+
+        def forward(self, frames, boxes, steps):
+            return torch.full((frames.shape[0], steps, boxes.shape[2], 4), 1e16)
+
+    r = evaluate_model(FarAway(), tiny(data_root), progress=False)
+    assert r["nonfinite_windows"] == 0 and r["verdict"] == "eval overflow" and r["fails_to_encode_position"]
