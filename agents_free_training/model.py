@@ -584,7 +584,20 @@ class FusedInteraction:
 
 
 class RPCIN(nn.Module):
-    """Region Proposal Convolutional Interaction Network: boxes choose where states are pooled from."""
+    """Region Proposal Convolutional Interaction Network: boxes choose where states are pooled from.
+
+    Args:
+        config: the network's sizes and the study's knobs (ModelConfig validates itself).
+
+    Example:
+        >>> import torch
+        >>> from agents_free_training.model_config import ModelConfig
+        >>> model = RPCIN(ModelConfig(hourglass_input="fixed_random", padding_mode="circular")).eval()
+        >>> frames = torch.rand(2, 4, 3, 64, 64)  # [B, t_ref, 3, H, W] in [0, 1]
+        >>> boxes = torch.tensor([10.0, 10.0, 14.0, 14.0]).expand(2, 4, 3, 4)  # [B, t_ref, N, 4] px
+        >>> model(frames, boxes, 20).shape  # normalised (cx, cy, w, h) for 20 predicted frames
+        torch.Size([2, 20, 3, 4])
+    """
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()

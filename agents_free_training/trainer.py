@@ -108,6 +108,21 @@ class Trainer:
 
     The run directory is locked while training (a second trainer there is refused, naming the first), and
     `force` starts over in a directory that holds another config, deleting only the files simb writes there.
+
+    Args:
+        cfg: the run's config, from ``resolve_config`` (a protocol fills every field not given).
+        run_dir: where config.json, metrics.jsonl, checkpoint.pt and results.json go.
+        progress: show a progress bar and the model's size.
+        force: start over in a directory that holds another config.
+        logger: also mirror the metrics into a TorchRL logger: none, csv, tensorboard, wandb or mlflow.
+
+    Example:
+        >>> import tempfile
+        >>> from agents_free_training.run_config import resolve_config
+        >>> tmp = tempfile.mkdtemp()
+        >>> cfg = resolve_config({"protocol": "tiny", "steps": 2, "data_root": tmp + "/data", "threads": 1})
+        >>> Trainer(cfg, tmp + "/run", progress=False).run().steps
+        2
     """
 
     def __init__(self, cfg: TrainConfig, run_dir: str | os.PathLike, progress: bool = True, force: bool = False,

@@ -547,7 +547,30 @@ def generate_dataset(
     progress: bool = True,
 ) -> Path:
     """Write (or resume) a dataset; returns its directory. Raises SimbError (one line) on bad input before writing
-    anything; force=True replaces a simb dataset there, once the new one is complete."""
+    anything; force=True replaces a simb dataset there, once the new one is complete.
+
+    Args:
+        out_dir: the dataset directory (created; a killed run resumes there with the same arguments).
+        scene_config: the scenes' parameters, e.g. ``PRESETS["simb"]``.
+        preset_name: the preset's name, recorded in the metadata.
+        split: "train", "test" or "val"; each split has its own seed stream.
+        videos: number of videos V.
+        frames: frames per video T.
+        seed: scene seed in [0, 2**32): scene k of (preset, seed, split) is a pure function of these.
+        workers: worker processes (Warp CPU kernels run on one thread each).
+        force: replace a simb dataset made with other parameters (never files simb did not write).
+        chunk_size: videos per chunk (default: about 128 MB a chunk).
+        progress: show a progress bar.
+
+    Example:
+        >>> import tempfile
+        >>> from tensordict import TensorDict
+        >>> from kernels import PRESETS
+        >>> root = generate_dataset(tempfile.mkdtemp() + "/simb", PRESETS["simb"], "simb", "test", 2, 5, 0,
+        ...                         progress=False)
+        >>> TensorDict.load_memmap(root)["pixels"].shape
+        torch.Size([2, 5, 64, 64, 3])
+    """
     _need_int("videos", videos, 1)
     _need_int("frames", frames, 1)
     _need_int("workers", workers, 1)

@@ -308,3 +308,13 @@ def test_absurdly_large_finite_predictions_are_an_eval_overflow(data_root):
 
     r = evaluate_model(FarAway(), tiny(data_root), progress=False)
     assert r["nonfinite_windows"] == 0 and r["verdict"] == "eval overflow" and r["fails_to_encode_position"]
+
+
+@pytest.mark.parametrize("module_name", ["kernels.generate", "agents_free_training.model", "agents_free_training.trainer"])
+def test_the_public_docstring_examples_run(module_name):
+    """generate_dataset, RPCIN and Trainer carry runnable examples; they must keep running."""
+    import doctest
+    import importlib
+
+    result = doctest.testmod(importlib.import_module(module_name), optionflags=doctest.NORMALIZE_WHITESPACE)
+    assert result.attempted > 0 and result.failed == 0
