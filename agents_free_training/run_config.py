@@ -218,13 +218,32 @@ def _known(cls, values: dict, where: str) -> dict:
     return values
 
 
+def _default(f: dataclasses.Field):
+    return f.default_factory() if f.default is dataclasses.MISSING else f.default
+
+
+def with_defaults(d: dict) -> dict:
+    """A config dict written before some fields existed, with those fields at their defaults.
+
+    Every field added to TrainConfig or ModelConfig defaults to what runs did before it existed (precision fp32,
+    native numerics, no precise BatchNorm, ...), so an older run's config means the same with them filled in: it
+    can be resumed, compared and re-run by newer code."""
+    out = {f.name: _default(f) for f in dataclasses.fields(TrainConfig) if f.name != "model"}
+    out.update({k: v for k, v in d.items() if k != "model"})
+    model = {f.name: _default(f) for f in dataclasses.fields(ModelConfig)}
+    model.update(d.get("model") or {})
+    out["model"] = model
+    return out
+
+
 def from_dict(d: dict) -> TrainConfig:
     """The TrainConfig a config.json's "config" entry describes (validated like any other)."""
     if not isinstance(d, dict) or not isinstance(d.get("model"), dict):
         raise StudyError("config: needs a dict of TrainConfig fields with a 'model' dict of ModelConfig fields")
-    d = _known(TrainConfig, dict(d), "config")
-    d.setdefault("precision", "fp32")  # runs written before the field existed trained in float32
-    model = ModelConfig(**_known(ModelConfig, d.pop("model"), "config model"))
+    _known(TrainConfig, d, "config")
+    _known(ModelConfig, d["model"], "config model")
+    d = with_defaults(d)
+    model = ModelConfig(**d.pop("model"))
     return TrainConfig(**d, model=model)
 
 

@@ -18,7 +18,7 @@ from .batches import TrainBatches
 from .errors import StudyError
 from .model import RPCIN, count_parameters
 from .objective import lr_at, prediction_loss, tau_at, time_weights
-from .run_config import TrainConfig, autocast, config_json, to_dict
+from .run_config import TrainConfig, autocast, config_json, to_dict, with_defaults
 from .run_dir import (CHECKPOINT, CONFIG, METRICS, RESULTS, atomic_torch_save, atomic_write_text, build_model,
                       git_commit, load_checkpoint, read_json, run_meta)
 from .run_logger import check_logger, log_record, make_logger
@@ -165,7 +165,7 @@ class Trainer:
                     raise StudyError(f"{e}; restore it, or start over there with force") from None
                 old = None  # unreadable: with force it is replaced like any other config
             if old is not None:
-                old.setdefault("precision", "fp32")  # runs written before the field existed trained in float32
+                old = with_defaults(old)  # fields added since the run started read at their defaults
             new = json.loads(config_json(cfg))
             if old != new:
                 if not self.force:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import pytest
@@ -318,3 +319,20 @@ def test_the_public_docstring_examples_run(module_name):
 
     result = doctest.testmod(importlib.import_module(module_name), optionflags=doctest.NORMALIZE_WHITESPACE)
     assert result.attempted > 0 and result.failed == 0
+
+
+def test_a_run_started_before_a_field_existed_resumes(tmp_path, data_root):
+    """Adding precise_bn_batches made every older run directory 'hold another configuration' and refuse to resume."""
+    cfg = tiny(data_root, steps=4, checkpoint_every=2)
+    real = train_mod.train_step
+    Trainer(dataclasses.replace(cfg, steps=4), tmp_path / "r", progress=False).run()
+    meta = json.loads((tmp_path / "r" / "config.json").read_text())
+    for key in ("precise_bn_batches", "precision"):
+        meta["config"].pop(key)  # as a run written before these fields existed
+    meta["config"]["model"].pop("norm_numerics")
+    (tmp_path / "r" / "config.json").write_text(json.dumps(meta))
+    (tmp_path / "r" / "results.json").unlink(missing_ok=True)
+    assert train_mod.train_step is real
+    Trainer(cfg, tmp_path / "r", progress=False).run()  # accepted: the missing fields read at their defaults
+    with pytest.raises(StudyError, match=r"another configuration \(steps: 4 -> 5\)"):
+        Trainer(dataclasses.replace(cfg, steps=5), tmp_path / "r", progress=False).run()
