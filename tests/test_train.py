@@ -40,6 +40,24 @@ def same_value(a, b) -> bool:
     return a == b
 
 
+class ConstantPredictions(torch.nn.Module):
+    """A stand-in model for the evaluator: every box predicted at `value`, optionally NaN in the first window."""
+
+    def __init__(self, value: float, nan_first_window: bool = False):
+        super().__init__()
+        self.w = torch.nn.Parameter(torch.zeros(1))
+        self.value, self.nan_first_window = value, nan_first_window
+
+    def reseed_random_input(self, seed):
+        pass
+
+    def forward(self, frames, boxes, steps):
+        out = torch.full((frames.shape[0], steps, boxes.shape[2], 4), self.value)
+        if self.nan_first_window:
+            out[0] = float("nan")  # one window diverges
+        return out
+
+
 def tiny(data_root, **kw):
     return resolve_config({"protocol": "tiny", "data_root": data_root, "threads": 1, **kw})
 
@@ -272,20 +290,7 @@ def test_killed_cli_run_resumes(tmp_path, data_root):
 def test_non_finite_predictions_count_as_failing(data_root):
     from agents_free_training.evaluate import evaluate_model, one_line
 
-    class Broken(torch.nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.w = torch.nn.Parameter(torch.zeros(1))
-
-        def reseed_random_input(self, seed):
-            pass
-
-        def forward(self, frames, boxes, steps):
-            out = torch.full((frames.shape[0], steps, boxes.shape[2], 4), 0.5)
-            out[0] = float("nan")  # one window diverges
-            return out
-
-    r = evaluate_model(Broken(), tiny(data_root), progress=False)
+    r = evaluate_model(ConstantPredictions(0.5, nan_first_window=True), tiny(data_root), progress=False)
     assert r["eval_overflow"] and r["nonfinite_windows"] == 1 and r["fails_to_encode_position"]
     assert r["verdict"] == "eval overflow" and "EVAL OVERFLOW" in one_line(r)
 

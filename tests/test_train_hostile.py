@@ -10,6 +10,7 @@ import torch
 
 import agents_free_training.trainer as train_mod
 from agents_free_training.cli import build_parser, main
+from test_train import ConstantPredictions
 from agents_free_training.errors import StudyError
 from agents_free_training.run_config import resolve_config
 from agents_free_training.trainer import Trainer
@@ -36,6 +37,20 @@ def metric_steps(run_dir) -> list[int]:
     return [json.loads(line)["step"] for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
 
 
+def kill_at_call(monkeypatch, n: int):
+    """Make the trainer's n-th train_step call raise KeyboardInterrupt (a kill mid-run); returns the real one."""
+    real, calls = train_mod.train_step, {"n": 0}
+
+    def dies(*a, **kw):
+        calls["n"] += 1
+        if calls["n"] == n:
+            raise KeyboardInterrupt
+        return real(*a, **kw)
+
+    monkeypatch.setattr(train_mod, "train_step", dies)
+    return real
+
+
 def run_cli(capsys, *args) -> tuple[int, str, str]:
     code = main([str(a) for a in args])
     out = capsys.readouterr()
@@ -59,15 +74,7 @@ def test_any_number_of_data_workers_trains_the_same_parameters(tmp_path, data_ro
 
 def test_a_kill_before_the_first_checkpoint_leaves_no_duplicate_log_lines(tmp_path, data_root, monkeypatch):
     cfg = tiny(data_root, steps=8, log_every=1, checkpoint_every=100)
-    real, calls = train_mod.train_step, {"n": 0}
-
-    def dies_at_step_5(*a, **kw):
-        calls["n"] += 1
-        if calls["n"] == 5:
-            raise KeyboardInterrupt
-        return real(*a, **kw)
-
-    monkeypatch.setattr(train_mod, "train_step", dies_at_step_5)
+    real = kill_at_call(monkeypatch, 5)
     with pytest.raises(KeyboardInterrupt):
         Trainer(cfg, tmp_path / "run", progress=False).run()
     assert metric_steps(tmp_path / "run") == [1, 2, 3, 4] and not (tmp_path / "run" / "checkpoint.pt").exists()
@@ -268,15 +275,7 @@ def test_a_run_can_be_rerun_from_its_config_and_records_its_provenance(tmp_path,
 
 def test_a_csv_logger_mirrors_the_metrics_log_and_resumes_are_recorded(tmp_path, data_root, monkeypatch):
     cfg = tiny(data_root, steps=6, log_every=2, checkpoint_every=2)
-    real, calls = train_mod.train_step, {"n": 0}
-
-    def dies_at_step_5(*a, **kw):
-        calls["n"] += 1
-        if calls["n"] == 5:
-            raise KeyboardInterrupt
-        return real(*a, **kw)
-
-    monkeypatch.setattr(train_mod, "train_step", dies_at_step_5)
+    real = kill_at_call(monkeypatch, 5)
     with pytest.raises(KeyboardInterrupt):
         Trainer(cfg, tmp_path / "r", progress=False, logger="csv").run()
     monkeypatch.setattr(train_mod, "train_step", real)
@@ -296,18 +295,7 @@ def test_absurdly_large_finite_predictions_are_an_eval_overflow(data_root):
     prediction, and it used to read as an ordinary 'fails'."""
     from agents_free_training.evaluate import evaluate_model
 
-    class FarAway(torch.nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.w = torch.nn.Parameter(torch.zeros(1))
-
-        def reseed_random_input(self, seed):
-            pass
-
-        def forward(self, frames, boxes, steps):
-            return torch.full((frames.shape[0], steps, boxes.shape[2], 4), 1e16)
-
-    r = evaluate_model(FarAway(), tiny(data_root), progress=False)
+    r = evaluate_model(ConstantPredictions(1e16), tiny(data_root), progress=False)
     assert r["nonfinite_windows"] == 0 and r["verdict"] == "eval overflow" and r["fails_to_encode_position"]
 
 
