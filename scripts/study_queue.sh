@@ -1,0 +1,45 @@
+#!/usr/bin/env bash
+# Runs study cells one by one in the background and commits each finished cell's files, so an interruption loses at
+# most the cell in progress (`simb study` resumes a killed cell from its last checkpoint and skips finished ones).
+#
+#   bash scripts/study_queue.sh E1:0 E2:0 E1:1 ...        # EXPERIMENT:SEED items, run in this order
+#   STUDY_FLAGS="--norm-numerics exact" STUDY_OUT=results/E1-exact-cpu-sweep bash scripts/study_queue.sh E1:0
+#
+# Each item runs every cell of the experiment at that seed with the cpu-sweep protocol, one torch thread (the other
+# core stays free for other work), into results/<EXPERIMENT>-cpu-sweep/ unless STUDY_OUT says otherwise.
+# STUDY_CELLS limits the cells (names as in the report). Commits touch only the study directory (git commit --
+# PATH), so other work in the same checkout is left alone; SIMB_STUDY_NO_COMMIT=1 skips committing.
+set -uo pipefail
+cd "$(dirname "$0")/.."
+SIMB=${SIMB:-.venv/bin/simb}
+PY=${PY:-.venv/bin/python}
+THREADS=${STUDY_THREADS:-1}
+
+commit() {  # commit PATH MESSAGE: retried while another git process holds the index
+  [ "${SIMB_STUDY_NO_COMMIT:-0}" = 1 ] && return 0
+  for _ in 1 2 3 4 5 6 7 8 9 10; do
+    if git add -- "$1" 2>/dev/null && git commit -q -m "$2" -- "$1" 2>/dev/null; then return 0; fi
+    git diff --cached --quiet -- "$1" && git diff --quiet -- "$1" && [ -z "$(git ls-files -o --exclude-standard -- "$1")" ] && return 0
+    sleep 5
+  done
+  echo "study_queue: could not commit $1 (left uncommitted)" >&2
+}
+
+for item in "$@"; do
+  exp=${item%%:*}; seed=${item##*:}
+  out=${STUDY_OUT:-results/${exp}-cpu-sweep}
+  mkdir -p "$out/logs"
+  if [ -n "${STUDY_CELLS:-}" ]; then cells=$STUDY_CELLS; else
+    cells=$("$PY" -c "from agents_free_training.study import experiment_cells; print(' '.join(c.name for c in experiment_cells('$exp')))")
+  fi
+  for cell in $cells; do
+    log="$out/logs/$cell-s$seed.log"
+    start=$(date +%s)
+    # shellcheck disable=SC2086
+    "$SIMB" study --experiment "$exp" --cells "$cell" --seeds "$seed" --out "$out" --protocol cpu-sweep \
+        --threads "$THREADS" --data-root data --quiet ${STUDY_FLAGS:-} >"$log" 2>&1
+    rc=$?
+    echo "$(date '+%F %T') $exp $cell seed $seed: exit $rc, $(( $(date +%s) - start )) s" | tee -a "$out/logs/queue.log"
+    commit "$out" "study $exp${STUDY_FLAGS:+ ($STUDY_FLAGS)}: $cell seed $seed (exit $rc, $(( $(date +%s) - start )) s)"
+  done
+done
