@@ -4,18 +4,20 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 from kernels.simb_errors import SimbError
-from kernels.generate import generate_dataset, verify_dataset
+from kernels.generate import EXECUTORS, chunk_status, generate_dataset, parse_shard, verify_dataset
 from kernels.scene_config import PRESETS, SPLIT_STREAMS, preset
 from kernels.show import show_video
 
 from .cli_args import add_config_arguments, add_model_arguments, flag_for_fields, message_for_cli, overrides_from_args
 from .demo import format_side_by_side, run_demo
+from .distributed import World, check_processes, launch, torchrun_world_size, worker_argv
 from .errors import StudyError
 from .evaluate import evaluate_run, one_line
 from .model_config import HOURGLASS_INPUTS, PADDING_MODES
@@ -24,7 +26,8 @@ from .probe import NORM_STATISTICS, PROBE_SOURCES, format_probe_table, probe_gri
 from .run_config import config_json, resolve_config
 from .run_logger import LOGGERS
 from .run_dir import CHECKPOINT, load_trained_model, read_json, run_name
-from .study import EXPERIMENTS, run_study, write_report
+from .study import EXPERIMENTS, run_study_jobs, write_report
+from .study_executors import EXECUTORS, make_executor
 from .trainer import Trainer
 
 LIBRARY_FIELD_FLAGS = {
@@ -43,11 +46,22 @@ BENCHMARKS = ("generate", "env", "train", "norm", "cell")
 # --------------------------------------------------------------------------------------------------
 # Commands: each turns parsed flags into one library call and prints what it did.
 def cmd_generate(a: argparse.Namespace) -> int:
+    shard = parse_shard(a.shard) if a.shard is not None else None
     cfg = scene_config_from_args(a)
     root = generate_dataset(a.out, cfg, a.preset, a.split, a.videos, a.frames, a.seed, workers=a.workers,
-                            force=a.force, chunk_size=a.chunk_size, progress=not a.quiet)
-    if not a.quiet:
+                            force=a.force, chunk_size=a.chunk_size, progress=not a.quiet, shard=shard,
+                            executor=a.executor)
+    if a.quiet:
+        return 0
+    if shard is None:
         print(f"wrote {root}")
+        return 0
+    done, total, complete = chunk_status(root)
+    if complete:
+        print(f"wrote shard {a.shard} of {root}; the dataset is complete ({total} chunk(s))")
+    else:
+        print(f"wrote shard {a.shard} of {root}; {done} of {total} chunk(s) finished: the dataset is complete once "
+              f"every shard has run")
     return 0
 
 
@@ -76,11 +90,26 @@ def train_overrides(a: argparse.Namespace) -> dict:
 
 def cmd_train(a: argparse.Namespace) -> int:
     cfg = resolve_config(train_overrides(a))
+    processes = check_processes(cfg, a.nproc)  # 1, --nproc K, or torchrun's WORLD_SIZE (checked against the config)
     if a.print_config:
         print(config_json(cfg))
         return 0
     run_dir = Path(a.run_dir) if a.run_dir else Path("runs") / run_name(cfg)
-    result = Trainer(cfg, run_dir, progress=not a.quiet, force=a.force, logger=a.logger).run()
+    if processes > 1 and torchrun_world_size() is None:  # --nproc K: launch K copies of this command
+        return launch(processes, ["train", *worker_argv(build_parser()[1]["train"], a, drop=("nproc",))], cfg.threads)
+    if processes > 1:  # one of K processes started by torchrun
+        with World(cfg) as world:
+            try:
+                result = Trainer(cfg, run_dir, progress=world.is_main and not a.quiet, force=a.force,
+                                 logger=a.logger, world=world).run()
+            except SimbError as e:
+                if world.is_main:
+                    raise
+                return getattr(e, "exit_status", 2)  # rank 0 prints the one line
+        if not world.is_main:
+            return 0
+    else:
+        result = Trainer(cfg, run_dir, progress=not a.quiet, force=a.force, logger=a.logger).run()
     print(f"{run_dir}: {result.steps} steps, final loss {result.final_loss:.5g}, "
           f"{result.samples_per_s:.1f} samples/s, data wait {100 * result.data_wait_fraction:.1f}% of step time")
     if a.eval:
@@ -105,13 +134,21 @@ def cmd_study(a: argparse.Namespace) -> int:
                                   protocol=base.get("protocol", "cpu-sweep"), model_overrides=base.get("model"))
         print(f"wrote {pic}")
         return 0
+    executor = make_executor(a.executor, a.address, a.cpus_per_task, a.gpus_per_task, a.max_retries)
     if a.report_only:
-        report = write_report(a.experiment, out)
+        report, summary = write_report(a.experiment, out), None
     else:
-        report = run_study(a.experiment, out, a.seeds, base, progress=not a.quiet, cells=a.cells)
+        summary = run_study_jobs(a.experiment, out, a.seeds, base, progress=not a.quiet, cells=a.cells,
+                                 executor=executor)
+        report = summary.report
     print(report.read_text())
     print(f"wrote {report}")
-    return 0
+    if summary is None:
+        return 0
+    print(summary.line())
+    for line in summary.details():
+        print(f"simb study: {line}", file=sys.stderr if line.startswith("failed") else sys.stdout)
+    return summary.exit_status
 
 
 def cmd_probe(a: argparse.Namespace) -> int:
@@ -210,11 +247,20 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
     g.add_argument("--seed", type=int, default=0, metavar="INT",
                    help="scene seed, in [0, 2**32): what `simb train --data-seed` calls it (default 0)")
     g.add_argument("--out", required=True, metavar="DIR", help="output directory")
-    g.add_argument("--workers", type=int, default=1, metavar="N",
-                   help="worker processes (Warp CPU kernels are single-threaded; default 1)")
+    g.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="worker processes (Warp CPU kernels are single-threaded; default 1); with --executor ray, "
+                        "chunk tasks in flight (default: as many as Ray schedules)")
     g.add_argument("--chunk-size", type=int, default=None, metavar="N", help="videos per chunk (default: ~128 MB a chunk)")
     g.add_argument("--force", action="store_true", help="replace an existing simb dataset made with other parameters")
+    g.add_argument("--shard", metavar="I/N",
+                   help="write only shard I of N of the chunks (run all N, at once or not, on machines sharing the "
+                        "directory, with the same other flags; the last to finish marks the dataset complete)")
+    g.add_argument("--executor", default="process", choices=EXECUTORS,
+                   help="run chunks in local worker processes or as Ray tasks (ray: pip install -e .[cluster]; "
+                        "connects to RAY_ADDRESS if set, else starts a local Ray) (default process)")
     _add_quiet(g)
+    # `--shard -1/2` is a (bad) value, not an unknown flag: let argparse take -N/M as a value, so it is named.
+    g._negative_number_matcher = re.compile(r"^-\d+(/\d*)?$|^-\d*\.\d+$")
     g.set_defaults(func=cmd_generate)
 
     v = sub.add_parser("verify", help="recompute a dataset's checksums (read-only)")
@@ -239,6 +285,10 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
                         "extra; tensorboard, wandb, mlflow: pip install -e .[NAME]) (default none)")
     t.add_argument("--eval", action=argparse.BooleanOptionalAction, default=True,
                    help="evaluate the last checkpoint at the end (default: yes)")
+    t.add_argument("--nproc", type=int, metavar="K",
+                   help="train on K processes (DDP, BatchNorm statistics of the whole batch; K must divide the batch "
+                        "size): K CPU processes with --device cpu, one per GPU with --device cuda; the same as "
+                        "`torchrun --nproc-per-node K -m agents_free_training.cli train ...` (default 1)")
     _add_quiet(t)
     add_config_arguments(t)
     t.set_defaults(func=cmd_train)
@@ -259,6 +309,17 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
     st.add_argument("--out", metavar="DIR", help="study directory (default studies/<experiment>)")
     st.add_argument("--runs", metavar="DIR", help="maps: a study's runs/ directory to take trained models from")
     st.add_argument("--report-only", action="store_true", help="rebuild the report from finished runs")
+    st.add_argument("--executor", default="local", choices=EXECUTORS,
+                    help="local: one run after another here (default); ray: one Ray task per run (pip install -e "
+                         ".[cluster]); runs another study process is on are skipped, failed runs reported")
+    st.add_argument("--address", metavar="ADDR",
+                    help="ray: join this Ray cluster (host:port, or auto); default: start a local Ray instance")
+    st.add_argument("--cpus-per-task", type=float, metavar="N",
+                    help="ray: CPUs each run asks for; its torch threads follow (default: --threads if given, else 1)")
+    st.add_argument("--gpus-per-task", type=float, metavar="N",
+                    help="ray: GPUs each run asks for, a fraction shares one (default 0; >0 needs --device cuda)")
+    st.add_argument("--max-retries", type=int, metavar="N",
+                    help="ray: reruns of a run whose worker died; it resumes from its checkpoint (default 3)")
     _add_quiet(st)
     add_config_arguments(st)
     st.set_defaults(func=cmd_study)

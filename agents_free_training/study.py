@@ -8,15 +8,13 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from tqdm import tqdm
-
 from .errors import StudyError
-from .evaluate import VERDICTS, evaluate_run, nonfinite_grad_steps
+from .evaluate import VERDICTS, nonfinite_grad_steps
 from .model_config import HOURGLASS_INPUTS, PADDING_MODES
 from .plots import study_plot
 from .run_config import TrainConfig, resolve_config
 from .run_dir import CONFIG, RESULTS, read_json, read_run_config, run_name
-from .trainer import Trainer
+from .study_executors import JOBS_DIR, STATUSES, TASK_LOG, Job, LocalExecutor, Outcome, ensure_datasets, has_results
 
 CONTEXT_PRESETS = ("simb-border", "simb-split")
 EXPERIMENTS = ("E1", "E2", "E3", "E4", "E5")
@@ -88,26 +86,87 @@ def select_cells(experiment: str, names: list[str] | None) -> list[Cell]:
     return cells
 
 
-def has_results(run_dir: Path) -> bool:
-    return (run_dir / RESULTS).exists() and "eval" in read_json(run_dir / RESULTS, "results file")
+@dataclass
+class StudySummary:
+    """What one `run_study` call did: the report it wrote and each run's outcome."""
+
+    experiment: str
+    report: Path
+    executor: str
+    outcomes: list[Outcome]
+    wall_s: float
+
+    def count(self, status: str) -> int:
+        return sum(o.status == status for o in self.outcomes)
+
+    @property
+    def failed(self) -> list[Outcome]:
+        return [o for o in self.outcomes if o.status == "failed"]
+
+    @property
+    def exit_status(self) -> int:
+        """0 when no run failed, else the first failure's (2 bad input, 3 a non-finite stop, 1 anything else)."""
+        return (self.failed[0].exit_status or 1) if self.failed else 0
+
+    def line(self) -> str:
+        """One line: how many runs were trained, found done, left to another process, failed."""
+        counts = ", ".join(f"{self.count(s)} {s}" for s in STATUSES)
+        text = f"study {self.experiment} ({self.executor}): {len(self.outcomes)} runs in {self.wall_s:.0f} s: {counts}"
+        if self.count("running elsewhere"):
+            text += " (those join the report once they finish: rerun, or --report-only)"
+        return text
+
+    def details(self) -> list[str]:
+        """One line per run that is running elsewhere or failed, with what its job said."""
+        jobs = self.report.parent / JOBS_DIR
+        return [f"{o.status}: {o.run}: {o.message} (log: {jobs / o.run / TASK_LOG})" for o in self.outcomes
+                if o.status in ("running elsewhere", "failed")]
+
+
+def study_jobs(experiment: str, out: str | Path, seeds: list[int], base_overrides: dict,
+               cells: list[str] | None = None) -> tuple[list[Cell], list[Job]]:
+    """The study's cells and one job per (cell, seed), every config checked before any run."""
+    out = Path(out)
+    todo = select_cells(experiment, cells)
+    jobs = []
+    for c in todo:
+        for s in seeds:
+            cfg = c.config(base_overrides, s)
+            jobs.append(Job(cfg, out / "runs" / run_name(cfg), out / JOBS_DIR / run_name(cfg)))
+    names = [j.name for j in jobs]
+    if len(set(names)) != len(names):
+        dup = next(n for n in names if names.count(n) > 1)
+        raise StudyError(f"seeds={seeds}: run {dup} comes twice (give each seed once)")
+    return todo, jobs
+
+
+def run_study_jobs(experiment: str, out: str | Path, seeds: list[int], base_overrides: dict, progress: bool = True,
+                   cells: list[str] | None = None, executor=None) -> StudySummary:
+    """Train and evaluate every (cell, seed) that has no results yet with the executor (default: one after another
+    in this process), then write the report. A run another process is working on is skipped, a failed run reported;
+    neither stops the others."""
+    t0 = time.perf_counter()
+    executor = executor or LocalExecutor()
+    out = Path(out)
+    todo, jobs = study_jobs(experiment, out, seeds, executor.config_overrides(base_overrides), cells)
+    executor.check([j.cfg for j in jobs])
+    out.mkdir(parents=True, exist_ok=True)
+    done = [Outcome(j.name, "done before") for j in jobs if has_results(j.run_dir)]
+    left = [j for j in jobs if j.name not in {o.run for o in done}]
+    if left:
+        ensure_datasets([j.cfg for j in left], progress)
+    ran = {o.run: o for o in [*done, *executor.run(left, progress, f"study {experiment}")]}
+    report = write_report(experiment, out, cells=todo)
+    return StudySummary(experiment, report, executor.name, [ran[j.name] for j in jobs], time.perf_counter() - t0)
 
 
 def run_study(experiment: str, out: str | Path, seeds: list[int], base_overrides: dict, progress: bool = True,
-              cells: list[str] | None = None) -> Path:
-    """Train and evaluate every (cell, seed) that has no results yet, then write the report. Returns the report."""
-    out = Path(out)
-    todo = select_cells(experiment, cells)
-    jobs = [(c, c.config(base_overrides, s)) for c in todo for s in seeds]  # every config checked before any run
-    out.mkdir(parents=True, exist_ok=True)
-    bar = tqdm(jobs, desc=f"study {experiment}", unit="run", disable=not progress)
-    for cell, cfg in bar:
-        run_dir = out / "runs" / run_name(cfg)
-        if has_results(run_dir):
-            continue
-        bar.set_postfix_str(run_dir.name)
-        Trainer(cfg, run_dir, progress=False).run()
-        evaluate_run(run_dir, progress=False)
-    return write_report(experiment, out, cells=todo)
+              cells: list[str] | None = None, executor=None) -> Path:
+    """run_study_jobs, returning the report; raises StudyError (after writing the report) when a run failed."""
+    summary = run_study_jobs(experiment, out, seeds, base_overrides, progress, cells, executor)
+    if summary.failed:
+        raise StudyError(f"{summary.line()}; {'; '.join(summary.details())}", exit_status=summary.exit_status)
+    return summary.report
 
 
 def finished_runs(out: Path) -> list[tuple[TrainConfig, dict]]:
