@@ -6,6 +6,7 @@ import contextlib
 import dataclasses
 import json
 import math
+import os
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -227,9 +228,10 @@ def with_defaults(d: dict) -> dict:
 
     Every field added to TrainConfig or ModelConfig defaults to what runs did before it existed (precision fp32,
     native numerics, no precise BatchNorm, ...), so an older run's config means the same with them filled in: it
-    can be resumed, compared and re-run by newer code."""
+    can be resumed, compared and re-run by newer code. Data locations are read in config_json's portable form."""
     out = {f.name: _default(f) for f in dataclasses.fields(TrainConfig) if f.name != "model"}
     out.update({k: v for k, v in d.items() if k != "model"})
+    _portable_locations(out)  # runs recorded before locations were made portable compare in today's form
     model = {f.name: _default(f) for f in dataclasses.fields(ModelConfig)}
     model.update(d.get("model") or {})
     out["model"] = model
@@ -265,5 +267,34 @@ def resolve_config(overrides: dict) -> TrainConfig:
     return TrainConfig(**values, model=ModelConfig(**model_kw))
 
 
+LOCATION_FIELDS = ("data_root", "train_data", "test_data")
+"""TrainConfig fields that say where data lies on this machine, not what the run is."""
+
+
+def portable_path(text: str) -> str:
+    """An absolute path inside the working directory written relative to it, so committed records name no machine."""
+    cwd = os.getcwd().rstrip("/") + "/"
+    return "./" + text[len(cwd):] if text.startswith(cwd) else text
+
+
+def portable_location(text: str) -> str:
+    """A data location as config.json records it: relative to the working directory when it lies inside it (however
+    it was spelled), else as given."""
+    if not os.path.isabs(text):
+        return os.path.normpath(text)
+    rel = os.path.relpath(text, os.getcwd())
+    return text if rel == ".." or rel.startswith("../") else rel
+
+
+def _portable_locations(d: dict) -> dict:
+    for k in LOCATION_FIELDS:
+        if isinstance(d.get(k), str):
+            d[k] = portable_location(d[k])
+    return d
+
+
 def config_json(cfg: TrainConfig) -> str:
-    return json.dumps(to_dict(cfg), indent=1, sort_keys=True)
+    """The config as recorded in config.json and compared on resume: data locations inside the working directory are
+    written relative to it, so a committed run names no machine path and an absolute and a relative spelling of one
+    location are the same run."""
+    return json.dumps(_portable_locations(to_dict(cfg)), indent=1, sort_keys=True)

@@ -19,7 +19,7 @@ from kernels.generate import generator_fingerprint, read_meta
 from .errors import StudyError
 from .model import RPCIN
 from .model_config import ModelConfig
-from .run_config import TrainConfig, config_json, from_dict
+from .run_config import TrainConfig, bf16_support, config_json, from_dict, portable_path
 
 CHECKPOINT = "checkpoint.pt"
 CONFIG = "config.json"
@@ -83,7 +83,8 @@ def package_versions() -> dict[str, str]:
 
 
 def machine() -> dict:
-    """The machine a run ran on: host, cores, CPU model, Python (the bf16 support the run used is in its config)."""
+    """The machine a run ran on: host, cores, CPU model, Python and its bf16 support (whether the run used bf16 is its
+    config's precision, resolved when the config was made)."""
     model = platform.processor() or "unknown"
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -92,13 +93,9 @@ def machine() -> dict:
                 break
     except OSError:
         pass
-    return {"host": platform.node(), "cores": os.cpu_count(), "cpu": model, "python": platform.python_version()}
-
-
-def portable_path(text: str) -> str:
-    """An absolute path inside the working directory written relative to it, so committed records name no machine."""
-    cwd = os.getcwd().rstrip("/") + "/"
-    return "./" + text[len(cwd):] if text.startswith(cwd) else text
+    bf16, found = bf16_support()
+    return {"host": platform.node(), "cores": os.cpu_count(), "cpu": model, "python": platform.python_version(),
+            "bf16_support": bf16, "bf16_found": found}
 
 
 def run_meta(cfg: TrainConfig, train_dataset: Path | None = None) -> dict:

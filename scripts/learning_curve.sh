@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# The study's learning curve (issue 12.3): random x circular against visual x circular, cpu-sweep protocol at longer
+# schedules (one seed; evaluation as in cpu-sweep), each run committed when it finishes. The 400-step points are the
+# E1 cells of the same seed (results/E1-cpu-sweep). Each run has its own full schedule (warm-up, cosine decay and the
+# tau ramp all follow --steps), so a point is "trained for S steps", not an intermediate checkpoint of a longer run.
+#
+#   bash scripts/learning_curve.sh [STEPS...]          # default 1400 4000
+set -uo pipefail
+cd "$(dirname "$0")/.."
+SIMB=${SIMB:-.venv/bin/simb}
+OUT=${CURVE_OUT:-results/curve-cpu-sweep}
+SEED=${CURVE_SEED:-0}
+steps_list=${*:-1400 4000}
+mkdir -p "$OUT/logs"
+for steps in $steps_list; do
+  for input in random visual; do
+    name="simb-$input-circular-p1-bias-steps$steps-s$SEED"
+    start=$(date +%s)
+    "$SIMB" train --protocol cpu-sweep --hourglass-input "$input" --padding-mode circular --steps "$steps" \
+        --seed "$SEED" --threads 1 --data-root data --run-dir "$OUT/runs/$name" --eval --quiet >"$OUT/logs/$name.log" 2>&1
+    rc=$?
+    echo "$(date '+%F %T') $name: exit $rc, $(( $(date +%s) - start )) s" | tee -a "$OUT/logs/curve.log"
+    if [ "${SIMB_STUDY_NO_COMMIT:-0}" != 1 ]; then
+      for _ in 1 2 3 4 5 6 7 8 9 10; do
+        git add -- "$OUT" 2>/dev/null && git commit -q -m "learning curve: $name (exit $rc, $(( $(date +%s) - start )) s)" -- "$OUT" 2>/dev/null && break
+        sleep 5
+      done
+    fi
+  done
+done
