@@ -7,7 +7,9 @@
 #   bash scripts/learning_curve.sh [STEPS...]          # default 1400 4000
 set -uo pipefail
 cd "$(dirname "$0")/.."
-SIMB=${SIMB:-.venv/bin/simb}
+PY=${PY:-.venv/bin/python}
+if [ -n "${SIMB_CODE:-}" ]; then export PYTHONPATH=$SIMB_CODE${PYTHONPATH:+:$PYTHONPATH}; fi
+SIMB=("$PY" -m agents_free_training.cli)
 OUT=${CURVE_OUT:-results/curve-cpu-sweep}
 SEED=${CURVE_SEED:-0}
 steps_list=${*:-1400 4000}
@@ -16,7 +18,7 @@ for steps in $steps_list; do
   for input in random visual; do
     name="simb-$input-circular-p1-bias-steps$steps-s$SEED"
     start=$(date +%s)
-    "$SIMB" train --protocol cpu-sweep --hourglass-input "$input" --padding-mode circular --steps "$steps" \
+    "${SIMB[@]}" train --protocol cpu-sweep --hourglass-input "$input" --padding-mode circular --steps "$steps" \
         --seed "$SEED" --threads 1 --data-root data --run-dir "$OUT/runs/$name" --eval --quiet >"$OUT/logs/$name.log" 2>&1
     rc=$?
     echo "$(date '+%F %T') $name: exit $rc, $(( $(date +%s) - start )) s" | tee -a "$OUT/logs/curve.log"

@@ -9,10 +9,13 @@
 # core stays free for other work), into results/<EXPERIMENT>-cpu-sweep/ unless STUDY_OUT says otherwise.
 # STUDY_CELLS limits the cells (names as in the report). Commits touch only the study directory (git commit --
 # PATH), so other work in the same checkout is left alone; SIMB_STUDY_NO_COMMIT=1 skips committing.
+# SIMB_CODE=DIR runs the code of another checkout (e.g. `git worktree add --detach DIR COMMIT`), so a long study
+# keeps one code version (each run's config.json records that commit) while this checkout is being edited.
 set -uo pipefail
 cd "$(dirname "$0")/.."
-SIMB=${SIMB:-.venv/bin/simb}
 PY=${PY:-.venv/bin/python}
+if [ -n "${SIMB_CODE:-}" ]; then export PYTHONPATH=$SIMB_CODE${PYTHONPATH:+:$PYTHONPATH}; fi
+SIMB=("$PY" -m agents_free_training.cli)
 THREADS=${STUDY_THREADS:-1}
 
 commit() {  # commit PATH MESSAGE: retried while another git process holds the index
@@ -36,7 +39,7 @@ for item in "$@"; do
     log="$out/logs/$cell-s$seed.log"
     start=$(date +%s)
     # shellcheck disable=SC2086
-    "$SIMB" study --experiment "$exp" --cells "$cell" --seeds "$seed" --out "$out" --protocol cpu-sweep \
+    "${SIMB[@]}" study --experiment "$exp" --cells "$cell" --seeds "$seed" --out "$out" --protocol cpu-sweep \
         --threads "$THREADS" --data-root data --quiet ${STUDY_FLAGS:-} >"$log" 2>&1
     rc=$?
     echo "$(date '+%F %T') $exp $cell seed $seed: exit $rc, $(( $(date +%s) - start )) s" | tee -a "$out/logs/queue.log"
