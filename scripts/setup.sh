@@ -1,7 +1,16 @@
 #!/usr/bin/env bash
 # Creates (or refreshes) the project's virtual environment in .venv with the pinned packages; idempotent.
 # Quiet: one line per step; pip's own output goes to .venv/setup.log and is shown in full only when a step fails.
+#   bash scripts/setup.sh             the core packages (requirements.lock)
+#   bash scripts/setup.sh --cluster   also the optional cluster extra, Ray (requirements-cluster.lock; tests use it)
 set -euo pipefail
+cluster=0
+for arg in "$@"; do
+  case $arg in
+    --cluster) cluster=1 ;;
+    *) echo "setup: unknown argument '$arg' (allowed: --cluster)" >&2; exit 2 ;;
+  esac
+done
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
 if ! "$PY" -c 'import sys; sys.exit(0 if sys.version_info[:2] == (3, 11) else 1)' 2>/dev/null; then
@@ -29,6 +38,12 @@ if [ ! -f "$stamp" ] || ! cmp -s requirements.lock "$stamp"; then
   echo "setup: installing pinned packages (torch and torchvision come from this machine's disk; log in $log)"
   step "installing pinned packages" python -m pip install -q --disable-pip-version-check -r requirements.lock
   cp requirements.lock "$stamp"
+fi
+cluster_stamp=.venv/.simb-requirements-cluster
+if [ "$cluster" = 1 ] && { [ ! -f "$cluster_stamp" ] || ! cmp -s requirements-cluster.lock "$cluster_stamp"; }; then
+  echo "setup: installing the cluster extra (Ray, about 80 MB download, 250 MB installed; log in $log)"
+  step "installing the cluster extra" python -m pip install -q --disable-pip-version-check -r requirements-cluster.lock
+  cp requirements-cluster.lock "$cluster_stamp"
 fi
 step "installing simb (editable)" python -m pip install -q --disable-pip-version-check --no-deps --no-build-isolation -e .
 echo "setup: .venv ready"

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# Sets everything up from zero (venv, pinned packages) and runs the default test suite on both cores.
+# Sets everything up from zero (venv, pinned packages, and the cluster extra so the Ray executor's tests run) and runs
+# the default test suite on both cores.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash scripts/setup.sh
+bash scripts/setup.sh --cluster
 . .venv/bin/activate
 exec python -m pytest -n 2 -q "$@"
