@@ -82,23 +82,34 @@ class StepBatches(IterableDataset):
 
     In a DataLoader with k workers, worker w makes steps start + w, start + w + k, ...: the loader takes one item
     from each worker in turn, so steps arrive in order and each is made exactly once.
+
+    shard (rank, K): yield only windows [rank B/K, (rank+1) B/K) of each step's B (one process of K; distributed.py).
     """
 
-    def __init__(self, cfg: TrainConfig, root: Path | None, start: int) -> None:
-        self.cfg, self.root, self.start = cfg, root, start
+    def __init__(self, cfg: TrainConfig, root: Path | None, start: int, shard: tuple[int, int] | None = None) -> None:
+        self.cfg, self.root, self.start, self.shard = cfg, root, start, shard
+
+    def _part(self, x):
+        """This shard's contiguous share of a step's windows (dim 0), or all of them."""
+        if self.shard is None:
+            return x
+        rank, size = self.shard
+        share = self.cfg.batch_size // size
+        return x[rank * share:(rank + 1) * share]
 
     def _maker(self):
         cfg = self.cfg
         if cfg.source == "dataset":
             windows = DatasetWindows(self.root, cfg.t_ref, cfg.t_pred)
-            return lambda step: windows.get_batch(window_indices(cfg.seed, step, cfg.batch_size, len(windows)))
+            return lambda step: windows.get_batch(self._part(window_indices(cfg.seed, step, cfg.batch_size,
+                                                                            len(windows))))
         # Live scenes: the batch of step k is episode k of the run's scenes, whichever process makes it.
         env_windows = EnvWindows(cfg.preset, cfg.batch_size, cfg.t_ref, cfg.t_pred, seed=cfg.data_seed,
                                  max_start=cfg.frames - cfg.t_ref - cfg.t_pred, start_batch=self.start)
 
         def make(step: int):
             env_windows.start_batch = step
-            return next(iter(env_windows))
+            return self._part(next(iter(env_windows)))  # every shard simulates the step's whole batch
 
         return make
 
@@ -111,22 +122,25 @@ class StepBatches(IterableDataset):
             td = make(step)
             pixels, boxes = td["pixels"], td["boxes"]
             if cfg.flips:
-                pixels, boxes = flip_windows(pixels, boxes, *flip_masks(cfg.seed, step, cfg.batch_size))
+                pixels, boxes = flip_windows(pixels, boxes,
+                                             *map(self._part, flip_masks(cfg.seed, step, cfg.batch_size)))
             yield step, pixels.contiguous(), boxes.contiguous()
 
 
 class TrainBatches:
-    """The training batches of a run from step `start` on, prepared `data_workers` processes ahead."""
+    """The training batches of a run from step `start` on, prepared `data_workers` processes ahead (shard: see
+    StepBatches)."""
 
-    def __init__(self, cfg: TrainConfig, progress: bool = True) -> None:
+    def __init__(self, cfg: TrainConfig, progress: bool = True, shard: tuple[int, int] | None = None) -> None:
         self.cfg = cfg
+        self.shard = shard
         self.root = ensure_dataset(cfg, "train", progress=progress) if cfg.source == "dataset" else None
         self.last_wait_s = 0.0
         self._loader = None
 
     def iterate(self, start: int) -> Iterator[tuple[int, tuple[Tensor, Tensor]]]:
         cfg = self.cfg
-        ds = StepBatches(cfg, self.root, start)
+        ds = StepBatches(cfg, self.root, start, self.shard)
         if cfg.data_workers > 0:
             # Its own generator: a loader otherwise draws its base seed from torch's global RNG (seeds.py: loader).
             self._loader = DataLoader(ds, batch_size=None, num_workers=cfg.data_workers, prefetch_factor=4,

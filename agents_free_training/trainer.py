@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import time
@@ -15,6 +16,7 @@ from tqdm import tqdm
 from kernels.dir_lock import LOCK_FILE, DirLock
 
 from .batches import TrainBatches
+from .distributed import World
 from .errors import StudyError
 from .model import RPCIN, count_parameters
 from .objective import lr_at, prediction_loss, tau_at, time_weights
@@ -57,11 +59,14 @@ class StepReport:
 
 
 def train_step(model: RPCIN, opt: torch.optim.Optimizer, cfg: TrainConfig, step: int, pixels: torch.Tensor,
-               boxes: torch.Tensor) -> StepReport:
+               boxes: torch.Tensor, loss_mean=None) -> StepReport:
     """One step of the reference's schedule on one batch: pixels uint8 [B, L, H, W, 3], boxes [B, L, N, 4] px.
 
     With cfg.precision "bf16" the forward pass runs under bf16 autocast; the predictions are cast back to float32,
     so the loss, the gradients reaching the float32 weights and Adam's state are float32.
+
+    loss_mean: on one of K processes (distributed.World.mean_loss), the loss tensor -> the global batch's loss, so
+    every rank reports, and stops on, the same value.
     """
     for g in opt.param_groups:
         g["lr"] = lr_at(cfg, step)
@@ -70,8 +75,8 @@ def train_step(model: RPCIN, opt: torch.optim.Optimizer, cfg: TrainConfig, step:
     with autocast(cfg):
         pred = model(window.frames, window.ref_boxes, cfg.t_pred)  # [B, T_pred, N, 4]
     loss = prediction_loss(pred.float(), window.targets, time_weights(tau_at(cfg, step), cfg.t_pred).to(device))
-    value = loss.item()
-    if not torch.isfinite(loss):
+    value = loss.item() if loss_mean is None else loss_mean(loss)
+    if not math.isfinite(value):
         return StepReport(value, [], stepped=False)
     opt.zero_grad(set_to_none=True)
     loss.backward()
@@ -115,6 +120,8 @@ class Trainer:
         progress: show a progress bar and the model's size.
         force: start over in a directory that holds another config.
         logger: also mirror the metrics into a TorchRL logger: none, csv, tensorboard, wandb or mlflow.
+        world: this process's place in a run on several processes (distributed.World), or None for one process.
+            Rank 0 owns the run directory (lock, config, metrics, checkpoints); the others only train.
 
     Example:
         >>> import tempfile
@@ -126,17 +133,21 @@ class Trainer:
     """
 
     def __init__(self, cfg: TrainConfig, run_dir: str | os.PathLike, progress: bool = True, force: bool = False,
-                 logger: str = "none") -> None:
+                 logger: str = "none", world: World | None = None) -> None:
         self.cfg = cfg
         self.run_dir = Path(run_dir)
         self.progress = progress
         self.force = force
         self.logger = logger  # not part of the config: where metrics are mirrored does not change what is learned
+        self.world = world
+        self.main = world is None or world.is_main  # writes the run directory
 
     def run(self) -> TrainResult:
         cfg = self.cfg
         check_device(cfg.device)
         check_logger(self.logger)
+        if not self.main:
+            return self._run_locked()  # rank 0 holds the lock and owns the directory
         d = self.run_dir
         if d.exists() and not d.is_dir():
             raise StudyError(f"run_dir={str(d)!r}: exists and is not a directory")
@@ -148,7 +159,9 @@ class Trainer:
         try:
             with DirLock(d, "training"):
                 return self._run_locked()
-        except BaseException:
+        except BaseException as e:
+            if self.world is not None:
+                self.world.announce_failure(e)  # the other ranks wait for rank 0's verdict: they stop too
             if created and {p.name for p in d.iterdir()} <= {LOCK_FILE}:
                 shutil.rmtree(d)  # only the lock file this call made: a refused run leaves nothing behind
             raise
@@ -178,10 +191,13 @@ class Trainer:
         return load_checkpoint(d / CHECKPOINT) if (d / CHECKPOINT).exists() else None
 
     def _run_locked(self) -> TrainResult:
-        cfg = self.cfg
-        ckpt = self._check_dir()
+        cfg, world = self.cfg, self.world
+        ckpt = self._check_dir() if self.main else world.receive_setup()
         torch.set_num_threads(cfg.threads)
-        model = build_model(cfg).to(torch.device(cfg.device))
+        if world is None:
+            model = build_model(cfg).to(torch.device(cfg.device))
+        else:
+            model = world.prepare(build_model(cfg)).to(world.device)
         opt = make_optimizer(model, cfg)
         start, wall, wait = 0, 0.0, 0.0
         model.reseed_random_input(random_input_seed(cfg.seed, "train"))
@@ -190,19 +206,30 @@ class Trainer:
             opt.load_state_dict(ckpt["optimizer"])
             start, wall, wait = ckpt["step"], ckpt["train_time_s"], ckpt["data_wait_s"]
         if start >= cfg.steps:
+            if world is not None and self.main:
+                world.announce_setup(ckpt)
             return self._result(ckpt.get("last_loss", float("nan")), wall, wait)
-        batches = TrainBatches(cfg, progress=self.progress)  # the dataset is checked (or made) before config.json
-        if not (self.run_dir / CONFIG).exists():
-            atomic_write_text(self.run_dir / CONFIG, json.dumps(run_meta(cfg, batches.root), indent=1))
-        elif ckpt is not None:
-            self._record_resume(start)
-        logger = make_logger(self.logger, self.run_dir, json.loads(config_json(cfg)))
-        self._truncate_metrics(start)
+        # The dataset is checked (or made) before config.json; by rank 0 before the other ranks look at it.
+        batches = TrainBatches(cfg, progress=self.progress, shard=None if world is None else world.shard)
+        if self.main:
+            if not (self.run_dir / CONFIG).exists():
+                meta = run_meta(cfg, batches.root)
+                if world is not None:
+                    meta["processes"] = world.size
+                atomic_write_text(self.run_dir / CONFIG, json.dumps(meta, indent=1))
+            elif ckpt is not None:
+                self._record_resume(start)
+            if world is not None:
+                world.announce_setup(ckpt)
+        logger = make_logger(self.logger, self.run_dir, json.loads(config_json(cfg))) if self.main else None
+        if self.main:
+            self._truncate_metrics(start)
         if self.progress:
             print(f"RPCIN: {count_parameters(model):,} parameters; {cfg.protocol} protocol, {cfg.steps} steps of "
                   f"batch {cfg.batch_size}, T_pred {cfg.t_pred}, source {cfg.source}")
         model.train()
-        log = open(self.run_dir / METRICS, "a")
+        step_model, step_kw = (model, {}) if world is None else (world.wrap(model), {"loss_mean": world.mean_loss})
+        log = open(self.run_dir / METRICS, "a") if self.main else open(os.devnull, "w")
         bar = tqdm(total=cfg.steps, initial=start, desc=f"train {self.run_dir.name}", unit="step",
                    disable=not self.progress, dynamic_ncols=True)
         last_loss = float("nan")
@@ -212,7 +239,7 @@ class Trainer:
             for step, (pixels, boxes) in batches.iterate(start):
                 t0 = time.perf_counter()
                 wait_step = batches.last_wait_s
-                report = train_step(model, opt, cfg, step, pixels, boxes)
+                report = train_step(step_model, opt, cfg, step, pixels, boxes, **step_kw)
                 if not report.stepped:
                     what = (f"non-finite loss ({report.loss})" if report.nonfinite_grad_params == [] else
                             f"non-finite gradients in {len(report.nonfinite_grad_params)} parameter tensors "
@@ -242,7 +269,7 @@ class Trainer:
                     log_record(logger, rec)
                     log.flush()
                     t_log, n_log, wait_log = now, 0, 0.0
-                if done % cfg.checkpoint_every == 0 or done == cfg.steps:
+                if self.main and (done % cfg.checkpoint_every == 0 or done == cfg.steps):
                     self._save(model, opt, done, wall, wait, last_loss)
                 bar.set_postfix(loss=f"{last_loss:.4g}", refresh=False)
                 bar.update(1)
@@ -250,6 +277,8 @@ class Trainer:
             bar.close()
             log.close()
             batches.close()
+        if world is not None:
+            world.check_replicas(model)
         return self._result(last_loss, wall, wait)
 
     # ..............................................................................................
@@ -257,8 +286,10 @@ class Trainer:
         """config.json lists each resume: the code (commit) and time it went on from which step."""
         path = self.run_dir / CONFIG
         meta = read_json(path, "run config")
-        meta.setdefault("resumes", []).append({"step": step, "git_commit": git_commit(),
-                                               "time": time.strftime("%Y-%m-%dT%H:%M:%S")})
+        entry = {"step": step, "git_commit": git_commit(), "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
+        if self.world is not None:
+            entry["processes"] = self.world.size
+        meta.setdefault("resumes", []).append(entry)
         atomic_write_text(path, json.dumps(meta, indent=1))
 
     def _checkpoint_step(self) -> int:
