@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 from kernels.simb_errors import SimbError
-from kernels.generate import EXECUTORS, chunk_status, generate_dataset, parse_shard, verify_dataset
+from kernels.generate import EXECUTORS as GENERATE_EXECUTORS, chunk_status, generate_dataset, parse_shard, verify_dataset
 from kernels.scene_config import PRESETS, SPLIT_STREAMS, preset
 from kernels.show import show_video
 
@@ -255,9 +255,9 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
     g.add_argument("--shard", metavar="I/N",
                    help="write only shard I of N of the chunks (run all N, at once or not, on machines sharing the "
                         "directory, with the same other flags; the last to finish marks the dataset complete)")
-    g.add_argument("--executor", default="process", choices=EXECUTORS,
+    g.add_argument("--executor", default="local", choices=GENERATE_EXECUTORS,
                    help="run chunks in local worker processes or as Ray tasks (ray: pip install -e .[cluster]; "
-                        "connects to RAY_ADDRESS if set, else starts a local Ray) (default process)")
+                        "connects to RAY_ADDRESS if set, else starts a local Ray) (default local)")
     _add_quiet(g)
     # `--shard -1/2` is a (bad) value, not an unknown flag: let argparse take -N/M as a value, so it is named.
     g._negative_number_matcher = re.compile(r"^-\d+(/\d*)?$|^-\d*\.\d+$")

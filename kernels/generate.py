@@ -5,6 +5,13 @@ written; nothing simb did not write is ever deleted; a dataset is replaced (forc
 complete, by building the new one beside it (`.<name>.simb-new`) and swapping the two; a directory being generated
 is locked (kernels.dir_lock). Chunks are written with pwrite, so a full disk is an OSError (turned into one
 SimbError line), not a SIGBUS. verify and the readers here only read.
+
+Shards (`shard=(i, n)`): n processes, on one machine or on several that share the file system, each write their
+share of the chunks of one dataset at the same time. They hold the directory's lock shared (a plain run holds it
+exclusively, so plain runs and shards exclude each other); the first to arrive creates the files and metadata in a
+short exclusive section, the others wait for it and check theirs match; the one that finds every chunk finished
+completes the metadata. Until then the dataset is incomplete: verify says so, training refuses it. Chunks are pure
+functions of (request, chunk index), so any split gives the bytes of one process.
 """
 
 from __future__ import annotations
@@ -32,7 +39,7 @@ import torch
 from tensordict import TensorDict
 
 from .atomic_files import atomic_write_json
-from .dir_lock import LOCK_FILE, DirLock
+from .dir_lock import LOCK_FILE, DirLock, SharedDirLock
 from .simb_errors import SimbError
 from .scene_config import SceneConfig, split_stream
 from .simulator import BilliardSim
@@ -55,6 +62,9 @@ STAGING_SUFFIX = ".simb-new"
 
 NOT_IN_FINGERPRINT = ("show.py", "dir_lock.py", "simb_errors.py", "atomic_files.py")
 """Source files of kernels/ that cannot change a dataset's bytes; every other one is part of the fingerprint."""
+
+EXECUTORS = ("local", "ray")
+"""How chunks are mapped to workers: local worker processes, or Ray tasks (the `cluster` extra)."""
 
 _SIMB_FILES = frozenset({"meta.json", "meta.json.tmp", LOCK_FILE, *(f"{k}.memmap" for k in KEYS)})
 _MARKER = re.compile(r"\d{6}\.json(\.tmp)?")
@@ -289,8 +299,9 @@ def _names(names: list[str], most: int = 5) -> str:
     return ", ".join(names[:most]) + more
 
 
-def _remove_simb_files(d: Path, rmdir: bool) -> None:
-    """Delete what simb wrote in d (and d itself when rmdir and nothing else is left); anything else stays."""
+def _remove_simb_files(d: Path, rmdir: bool, keep_lock: bool = False) -> None:
+    """Delete what simb wrote in d (and d itself when rmdir and nothing else is left); anything else stays, and the
+    lock file with keep_lock (deleting a lock file others hold locks on would let a newcomer lock a new one)."""
     chunks = d / CHUNK_DIR
     if chunks.is_dir() and not chunks.is_symlink():
         for q in chunks.iterdir():
@@ -300,6 +311,8 @@ def _remove_simb_files(d: Path, rmdir: bool) -> None:
             chunks.rmdir()
     for name in _SIMB_FILES:
         p = d / name
+        if keep_lock and name == LOCK_FILE:
+            continue
         if p.is_file() and not p.is_symlink():
             p.unlink()
     if rmdir:
@@ -428,6 +441,55 @@ def _need_int(name: str, value, low: int) -> None:
         raise SimbError(f"{name}={value!r}: must be an integer >= {low}")
 
 
+_SHARD_RULE = "must be I/N, shard I of N, with whole numbers 1 <= I <= N (like 1/4 ... 4/4)"
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    """'I/N' (as `simb generate --shard` takes it) -> (I, N); SimbError naming the text otherwise."""
+    parts = str(text).strip().split("/")
+    if len(parts) == 2 and all(p.strip().isdigit() for p in parts):
+        i, n = int(parts[0]), int(parts[1])
+        if 1 <= i <= n:
+            return i, n
+    raise SimbError(f"shard={str(text)!r}: {_SHARD_RULE}")
+
+
+def _check_shard(shard) -> tuple[int, int]:
+    ok = isinstance(shard, tuple) and len(shard) == 2 and all(isinstance(v, int) and not isinstance(v, bool)
+                                                              for v in shard)
+    if not ok or not 1 <= shard[0] <= shard[1]:
+        raise SimbError(f"shard={shard!r}: {_SHARD_RULE}")
+    return shard
+
+
+def shard_chunks(num_chunks: int, shard: tuple[int, int]) -> range:
+    """The chunks shard (i, n) writes: the i-th of n contiguous, nearly equal runs of 0..num_chunks-1 (empty where
+    n > num_chunks leaves shard i none). Every chunk belongs to exactly one shard."""
+    i, n = shard
+    return range((i - 1) * num_chunks // n, i * num_chunks // n)
+
+
+def _ranges(chunks: Sequence[int], most: int = 4) -> str:
+    """[0, 1, 2, 5, 7, 8] -> '0-2, 5, 7-8'."""
+    runs: list[list[int]] = []
+    for c in chunks:
+        if runs and c == runs[-1][1] + 1:
+            runs[-1][1] = c
+        else:
+            runs.append([c, c])
+    text = [f"{a}" if a == b else f"{a}-{b}" for a, b in runs]
+    return ", ".join(text[:most]) + (f" and {len(text) - most} more runs" if len(text) > most else "")
+
+
+def _import_ray():
+    """Ray, imported only when asked for (it is an optional extra)."""
+    try:
+        import ray
+    except ImportError:
+        raise SimbError("executor='ray': Ray is not installed; install the cluster extra: pip install -e .[cluster]") from None
+    return ray
+
+
 def _done_chunks(root: Path) -> set[int]:
     return {int(p.name[:6]) for p in (root / CHUNK_DIR).glob("*.json") if _MARKER.fullmatch(p.name)}
 
@@ -438,14 +500,15 @@ class _Target:
     def __init__(self, root: Path, where: str, req: GenerateRequest, identity: dict) -> None:
         self.root, self.where, self.req, self.identity = root, where, req, identity
 
-    def pending(self) -> Sequence[int]:
+    def pending(self, share: Sequence[int] | None = None) -> Sequence[int]:
+        """The chunks (of share, default all) without a marker."""
         done = _done_chunks(self.root) if (self.root / CHUNK_DIR).is_dir() else set()
-        every = range(self.req.num_chunks)  # a range, not a list: a huge request is refused at once
+        every = range(self.req.num_chunks) if share is None else share  # a range, not a list: a huge request is refused at once
         return [c for c in every if c not in done] if done else every
 
     def videos(self, chunks: Sequence[int]) -> int:
-        if isinstance(chunks, range) and len(chunks) == self.req.num_chunks:
-            return self.req.videos
+        if isinstance(chunks, range) and chunks.step == 1:
+            return self.req.chunk_range(chunks[-1])[1] - self.req.chunk_range(chunks[0])[0] if chunks else 0
         return sum(self.req.chunk_range(c)[1] - self.req.chunk_range(c)[0] for c in chunks)
 
     def preflight(self, pending: Sequence[int], space_at: Path, workers: int, kept: int = 0) -> None:
@@ -475,8 +538,9 @@ class _Target:
             raise SimbError(f"{self.where}: not enough free space: the dataset needs {_size(needed)} and the file "
                             f"system at {str(space_at)!r} has {_size(free)} free{also}")
 
-    def create(self) -> None:
-        """The empty dataset: sparse memmap files, tensordict's meta.json, our metadata. On failure nothing stays."""
+    def create(self, keep_lock: bool = False) -> None:
+        """The empty dataset: sparse memmap files, tensordict's meta.json, our metadata. On failure nothing stays
+        (but the lock file with keep_lock: other shards hold locks on it)."""
         req = self.req
         try:
             fields = dataset_fields(req.scene_config, req.videos, req.frames)
@@ -487,19 +551,26 @@ class _Target:
             _write_meta(self.root, {**self.identity, "complete": False, "simb_version": simb_version(),
                                     "generator_fingerprint": generator_fingerprint(), "chunks": {}})
         except OSError as e:
-            _remove_simb_files(self.root, rmdir=False)
+            _remove_simb_files(self.root, rmdir=False, keep_lock=keep_lock)
             raise SimbError(f"{self.where}: cannot create the dataset's files ({e.strerror or e}); nothing was kept") from None
 
-    def fill(self, pending: Sequence[int], workers: int, progress: bool) -> None:
+    def fill(self, pending: Sequence[int], workers: int | None, progress: bool, executor: str = "local") -> None:
         """Generate the pending chunks, then mark the dataset complete."""
-        req, root = self.req, self.root
         t0 = time.time()
+        self.render(pending, range(self.req.num_chunks), workers, progress, executor)
+        self.finish(t0)
+
+    def render(self, pending: Sequence[int], share: Sequence[int], workers: int | None, progress: bool,
+               executor: str, desc: str = "") -> None:
+        """Generate the pending chunks (of `share`, which the progress bar counts)."""
+        req, root = self.req, self.root
         from tqdm import tqdm
 
-        bar = tqdm(total=req.videos, initial=req.videos - self.videos(pending), unit="video", desc=f"generate {req.preset}/{req.split}",
-                   disable=not progress)
+        total = self.videos(share)
+        bar = tqdm(total=total, initial=total - self.videos(pending), unit="video",
+                   desc=f"generate {req.preset}/{req.split}{desc}", disable=not progress)
         try:
-            _run_chunks([(str(root), req, c) for c in pending], workers, bar)
+            _run_chunks([(str(root), req, c) for c in pending], workers, bar, executor)
         except (OSError, BrokenProcessPool) as e:
             done = len(_done_chunks(root))
             cause = ("a worker process died (killed by a signal, out of memory, or failed to start)" if isinstance(e, BrokenProcessPool)
@@ -508,6 +579,14 @@ class _Target:
                             f"rerun the same command to resume") from None
         finally:
             bar.close()
+
+    def all_done(self) -> bool:
+        return len(_done_chunks(self.root)) >= self.req.num_chunks if (self.root / CHUNK_DIR).is_dir() else False
+
+    def finish(self, t0: float) -> None:
+        """Mark the dataset complete, with every chunk's checksum (from its marker). Every way of generating a
+        dataset (one process, shards in any order) ends here, so their metadata is the same."""
+        req, root = self.req, self.root
         checksums = {}
         for c in range(req.num_chunks):
             checksums[str(c)] = json.loads((root / CHUNK_DIR / f"{c:06d}.json").read_text())["sha256"]
@@ -518,7 +597,10 @@ class _Target:
         _write_meta(root, meta)
 
 
-def _run_chunks(jobs: list, workers: int, bar) -> None:
+def _run_chunks(jobs: list, workers: int | None, bar, executor: str = "local") -> None:
+    if executor == "ray":
+        return _run_chunks_ray(jobs, workers, bar)
+    workers = workers or 1
     if workers == 1 or len(jobs) <= 1:
         for job in jobs:
             bar.update(_generate_chunk(job)[2])
@@ -533,6 +615,49 @@ def _run_chunks(jobs: list, workers: int, bar) -> None:
         pool.shutdown(wait=True, cancel_futures=True)
 
 
+def _ray_chunk(job: tuple[str, GenerateRequest, int]) -> tuple[int, str, int]:
+    """A Ray task's body: one chunk, in a worker that keeps torch to one thread like a process worker."""
+    _worker_init()
+    return _generate_chunk(job)
+
+
+def _run_chunks_ray(jobs: list, workers: int | None, bar) -> None:
+    """Each chunk a Ray task (on the cluster named by RAY_ADDRESS, or a local Ray started here and stopped after);
+    at most `workers` in flight (None: as many as Ray schedules). Every node must see out_dir at the same path."""
+    if not jobs:
+        return
+    ray = _import_ray()
+    started = False
+    if not ray.is_initialized():
+        local = not os.environ.get("RAY_ADDRESS")
+        kwargs = dict(num_cpus=workers, object_store_memory=100 << 20) if local else {}
+        ray.init(include_dashboard=False, logging_level="ERROR", log_to_driver=False, **kwargs)
+        started = True
+    task = ray.remote(num_cpus=1)(_ray_chunk)
+    cap = workers or len(jobs)
+    queue, running = list(jobs), []
+    try:
+        while queue or running:
+            while queue and len(running) < cap:
+                running.append(task.remote(queue.pop(0)))
+            ready, running = ray.wait(running, num_returns=1)
+            try:
+                bar.update(ray.get(ready[0])[2])
+            except ray.exceptions.RayTaskError as e:
+                cause = getattr(e, "cause", None)
+                if isinstance(cause, (OSError, SimbError)):
+                    raise cause from None
+                raise
+            except (ray.exceptions.WorkerCrashedError, ray.exceptions.NodeDiedError) as e:
+                raise BrokenProcessPool(str(e)) from None
+    finally:
+        for ref in running:
+            with contextlib.suppress(Exception):
+                ray.cancel(ref, force=True)
+        if started:
+            ray.shutdown()
+
+
 def generate_dataset(
     out_dir: str | os.PathLike,
     scene_config: SceneConfig,
@@ -541,10 +666,12 @@ def generate_dataset(
     videos: int,
     frames: int,
     seed: int,
-    workers: int = 1,
+    workers: int | None = 1,
     force: bool = False,
     chunk_size: int | None = None,
     progress: bool = True,
+    shard: tuple[int, int] | None = None,
+    executor: str = "local",
 ) -> Path:
     """Write (or resume) a dataset; returns its directory. Raises SimbError (one line) on bad input before writing
     anything; force=True replaces a simb dataset there, once the new one is complete.
@@ -557,10 +684,16 @@ def generate_dataset(
         videos: number of videos V.
         frames: frames per video T.
         seed: scene seed in [0, 2**32): scene k of (preset, seed, split) is a pure function of these.
-        workers: worker processes (Warp CPU kernels run on one thread each).
+        workers: worker processes (Warp CPU kernels run on one thread each); with executor="ray", Ray tasks in
+            flight at once. None: 1 worker process, or as many Ray tasks as Ray schedules.
         force: replace a simb dataset made with other parameters (never files simb did not write).
         chunk_size: videos per chunk (default: about 128 MB a chunk).
         progress: show a progress bar.
+        shard: (i, n) writes only the i-th of n shares of the chunks (1 <= i <= n): run n such calls, at the same
+            time or not, on one machine or several sharing the file system, with otherwise equal arguments; the
+            one that finds every chunk finished marks the dataset complete. Any split gives the same bytes.
+        executor: "local" (worker processes on this machine) or "ray" (each chunk a Ray task: the `cluster` extra; on the
+            cluster RAY_ADDRESS names, else on a local Ray started for this call).
 
     Example:
         >>> import tempfile
@@ -573,7 +706,15 @@ def generate_dataset(
     """
     _need_int("videos", videos, 1)
     _need_int("frames", frames, 1)
-    _need_int("workers", workers, 1)
+    if workers is not None:
+        _need_int("workers", workers, 1)
+    if executor not in EXECUTORS:
+        raise SimbError(f"executor={executor!r}: unknown; choose one of {', '.join(EXECUTORS)}")
+    if shard is not None:
+        i, n = _check_shard(shard)
+        if force:
+            raise SimbError(f"shard={i}/{n}: cannot be combined with force=True (shards fill one dataset together; "
+                            f"replace it first with one unsharded run with force=True, or use another directory)")
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**32:
         raise SimbError(f"seed={seed!r}: must be an integer in [0, 2**32)")
     split_stream(split)
@@ -581,6 +722,8 @@ def generate_dataset(
         raise SimbError(f"scene_config={scene_config!r}: must be a SceneConfig")
     if chunk_size is not None:
         _need_int("chunk_size", chunk_size, 1)
+    if executor == "ray":
+        _import_ray()
     root = Path(out_dir)
     where = f"out_dir={str(root)!r}"
     space_at = _check_out_dir(root)
@@ -589,6 +732,13 @@ def generate_dataset(
         if foreign:
             raise SimbError(f"{where}: not empty and not a simb dataset (holds {_names(foreign)}); simb writes only "
                             f"into a new or empty directory and never deletes files it did not write")
+    if shard is not None:
+        try:
+            return _generate_shard(root, where, space_at, scene_config, preset_name, split, videos, frames, seed,
+                                   workers, chunk_size, progress, shard, executor)
+        except OSError as e:
+            raise SimbError(f"{where}: {e.strerror or e} ({e.filename}); finished chunks are kept: rerun the same "
+                            f"command to resume") from None
 
     created = []  # directories made here, removed again if nothing is generated
     for d in reversed([root, *root.parents]):
@@ -609,7 +759,7 @@ def generate_dataset(
         raise
     try:
         return _generate_locked(root, where, space_at, scene_config, preset_name, split, videos, frames, seed,
-                                workers, force, chunk_size, progress, created)
+                                workers, force, chunk_size, progress, created, executor)
     except OSError as e:  # what the steps above do not turn into their own message (the metadata's last write)
         raise SimbError(f"{where}: {e.strerror or e} ({e.filename}); finished chunks are kept: rerun the same "
                         f"command to resume") from None
@@ -617,8 +767,13 @@ def generate_dataset(
         lock.release()
 
 
+def _memory_workers(workers: int | None, executor: str) -> int:
+    """How many chunks may be rendered at once on this machine (for the memory check)."""
+    return workers or (1 if executor == "local" else os.cpu_count() or 1)
+
+
 def _generate_locked(root, where, space_at, cfg, preset_name, split, videos, frames, seed, workers, force, chunk_size,
-                     progress, created) -> Path:
+                     progress, created, executor="local") -> Path:
     req = GenerateRequest(cfg, preset_name, split, videos, frames, seed, chunk_size or default_chunk_size(cfg, frames))
     existing = read_meta(root)
     if existing is not None and existing.get("format") == FORMAT and not force:
@@ -640,8 +795,8 @@ def _generate_locked(root, where, space_at, cfg, preset_name, split, videos, fra
             return root
         target = _Target(root, where, req, req.identity())
         pending = target.pending()
-        target.preflight(pending, space_at, workers)
-        target.fill(pending, workers, progress)
+        target.preflight(pending, space_at, _memory_workers(workers, executor))
+        target.fill(pending, workers, progress, executor)
         return root
 
     if _entries(root):  # a simb dataset (or what is left of one) to replace
@@ -652,12 +807,12 @@ def _generate_locked(root, where, space_at, cfg, preset_name, split, videos, fra
         if not force:
             raise SimbError(f"{where}: holds an unfinished dataset without simb metadata (its creation was "
                             f"interrupted); pass force=True to replace it")
-        return _replace(root, where, space_at, req, workers, progress)
+        return _replace(root, where, space_at, req, workers, progress, executor)
 
     target = _Target(root, where, req, req.identity())
     try:
         pending = target.pending()
-        target.preflight(pending, space_at, workers)
+        target.preflight(pending, space_at, _memory_workers(workers, executor))
         target.create()
     except BaseException:
         _remove_simb_files(root, rmdir=False)
@@ -665,11 +820,83 @@ def _generate_locked(root, where, space_at, cfg, preset_name, split, videos, fra
             with contextlib.suppress(OSError):
                 d.rmdir()
         raise
-    target.fill(pending, workers, progress)
+    target.fill(pending, workers, progress, executor)
     return root
 
 
-def _replace(root: Path, where: str, space_at: Path, req: GenerateRequest, workers: int, progress: bool) -> Path:
+def _shard_request(root: Path, cfg, preset_name, split, videos, frames, seed, chunk_size):
+    """The dataset's metadata there now (None where there is none yet) and the request; a resume, or a shard that
+    arrives after another created the dataset, keeps the chunk layout recorded there unless chunk_size is given."""
+    existing = read_meta(root) if root.is_dir() else None
+    if chunk_size is None and existing is not None and isinstance(existing.get("chunk_size"), int):
+        chunk_size = existing["chunk_size"]
+    return existing, GenerateRequest(cfg, preset_name, split, videos, frames, seed,
+                                     chunk_size or default_chunk_size(cfg, frames))
+
+
+def _check_same(existing: dict, req: GenerateRequest, where: str) -> None:
+    """A shard joins a dataset only where it was made with the same parameters by the same generator code."""
+    hint = "every shard needs the same arguments; to replace the dataset, run one unsharded generate with force=True"
+    diffs = _differences(_flat(existing), _flat(req.identity()))
+    if diffs:
+        raise SimbError(f"{where}: holds a dataset made with other parameters ({'; '.join(diffs)}); {hint}")
+    have, now = existing.get("generator_fingerprint"), generator_fingerprint()
+    if have != now:
+        raise SimbError(f"{where}: stale: made by another version of the generator (fingerprint {_short(have)}, this "
+                        f"code {_short(now)}), so its bytes may differ from what this code writes; {hint}")
+
+
+def _generate_shard(root: Path, where: str, space_at: Path, cfg, preset_name, split, videos, frames, seed, workers,
+                    chunk_size, progress, shard: tuple[int, int], executor: str) -> Path:
+    """Shard (i, n) of a dataset, beside any other shards running now (see the module's docstring)."""
+    i, n = shard
+    existing, req = _shard_request(root, cfg, preset_name, split, videos, frames, seed, chunk_size)
+    if existing is not None:
+        _check_same(existing, req, where)
+    target = _Target(root, where, req, req.identity())
+    share = shard_chunks(req.num_chunks, shard)
+    # Everything that can fail on the request itself fails here, before a directory is made.
+    target.preflight(target.pending(share), space_at, _memory_workers(workers, executor))
+    for d in reversed([root, *root.parents]):
+        try:
+            d.mkdir()
+        except FileExistsError:  # there already, or another shard made it a moment ago
+            pass
+        except OSError as e:
+            raise SimbError(f"{where}: cannot create directory {str(d)!r} ({e.strerror})") from None
+    lock = SharedDirLock(root, f"generating shard {i}/{n} of a dataset")
+    lock.acquire()
+    try:
+        with lock.section():  # the first shard creates the files; the others wait here, then check them
+            existing, req = _shard_request(root, cfg, preset_name, split, videos, frames, seed, chunk_size)
+            target = _Target(root, where, req, req.identity())
+            if existing is None:
+                foreign = _foreign_entries(root)
+                if foreign:
+                    raise SimbError(f"{where}: not empty and not a simb dataset (holds {_names(foreign)}); simb "
+                                    f"writes only into a new or empty directory and never deletes files it did not write")
+                # Files without metadata are what a creator killed in this section left: no one else is creating.
+                _remove_simb_files(root, rmdir=False, keep_lock=True)
+                target.create(keep_lock=True)
+            else:
+                _check_same(existing, req, where)
+        share = shard_chunks(req.num_chunks, shard)
+        pending = target.pending(share)
+        if pending:
+            target.preflight(pending, space_at, _memory_workers(workers, executor))
+        t0 = time.time()
+        target.render(pending, share, workers, progress, executor, desc=f" shard {i}/{n}")
+        with lock.section():  # the shard that finds every chunk finished completes the metadata, once
+            meta = read_meta(root) or {}
+            if not meta.get("complete") and target.all_done():
+                target.finish(t0)
+        return root
+    finally:
+        lock.release()
+
+
+def _replace(root: Path, where: str, space_at: Path, req: GenerateRequest, workers: int | None, progress: bool,
+             executor: str = "local") -> Path:
     """Build the new dataset beside the old one, resuming an interrupted build, then swap and delete the old one."""
     staging = root.parent / f".{root.name}{STAGING_SUFFIX}"
     identity = req.identity()
@@ -686,7 +913,7 @@ def _replace(root: Path, where: str, space_at: Path, req: GenerateRequest, worke
             _remove_simb_files(staging, rmdir=False)
     fresh = not staging.exists() or not _entries(staging)
     pending = target.pending() if not fresh else range(req.num_chunks)
-    target.preflight(pending, space_at, workers, kept=_disk_bytes(root))
+    target.preflight(pending, space_at, _memory_workers(workers, executor), kept=_disk_bytes(root))
     staging.mkdir(exist_ok=True)
     with DirLock(staging, "generating a dataset"):
         if fresh:
@@ -695,7 +922,7 @@ def _replace(root: Path, where: str, space_at: Path, req: GenerateRequest, worke
             except BaseException:
                 _remove_simb_files(staging, rmdir=True)
                 raise
-        target.fill(pending, workers, progress)
+        target.fill(pending, workers, progress, executor)
         _exchange(root, staging)
         _remove_simb_files(staging, rmdir=True)  # the old dataset, now under the staging name
     return root
@@ -781,6 +1008,13 @@ def read_video(root: str | os.PathLike, video: int, keys=("pixels", "boxes")) ->
         raise SimbError(f"root={str(root)!r}: cannot read video {video} ({e.strerror or e})") from None
 
 
+def chunk_status(root: str | os.PathLike) -> tuple[int, int, bool]:
+    """(finished chunks, chunks, complete) of a dataset, from its metadata and chunk markers (nothing recomputed)."""
+    root = Path(root)
+    meta = _dataset_meta(root)
+    return len(_finished_chunks(root, meta)), -(-meta["videos"] // meta["chunk_size"]), bool(meta.get("complete"))
+
+
 @dataclass
 class VerifyReport:
     ok: bool
@@ -818,8 +1052,14 @@ def verify_dataset(root: str | os.PathLike) -> VerifyReport:
     missing = n_chunks - len(recorded)
     if bad:
         msg = f"{root}: checksum mismatch in chunk(s) {bad} of {n_chunks}: the data was modified or corrupted"
+    elif not complete and missing == 0:
+        msg = (f"{root}: incomplete: all {n_chunks} chunk(s) are finished but the dataset was not marked complete (its "
+               f"last shard stopped before its final step); rerun the same generate command (any one shard's) to "
+               f"complete it")
     elif not complete:
-        msg = f"{root}: incomplete, {missing} of {n_chunks} chunk(s) not generated yet (rerun the same generate command)"
+        absent = [c for c in range(n_chunks) if c not in recorded]
+        msg = (f"{root}: incomplete, {missing} of {n_chunks} chunk(s) not generated yet (chunks {_ranges(absent)}); "
+               f"rerun the same generate command, or the shards that did not finish")
     else:
         msg = f"{root}: OK, {n_chunks} chunk(s), {V} videos x {meta['frames']} frames"
     return VerifyReport(not bad and complete, complete, bad, msg)
@@ -834,5 +1074,9 @@ __all__ = [
     "dataset_mismatch",
     "generator_fingerprint",
     "dataset_fields",
+    "parse_shard",
+    "shard_chunks",
+    "chunk_status",
+    "EXECUTORS",
     "VerifyReport",
 ]
