@@ -5,4 +5,5 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh --cluster
 . .venv/bin/activate
-exec python -m pytest -n 2 -q "$@"
+# loadgroup: tests marked xdist_group (the Ray tests, which share one Ray instance) stay on one worker; the rest as before.
+exec python -m pytest -n 2 --dist loadgroup -q "$@"
