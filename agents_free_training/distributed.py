@@ -315,12 +315,14 @@ class World:
         return synchronize_model(model, self.group, self.size, self.rank, self.device)
 
     def wrap(self, model: nn.Module) -> DistributedDataParallel:
-        """The DDP wrapper that averages gradients (made once). Synthetic hourglass inputs leave the stem unused;
+        """The DDP wrapper that averages gradients (made once). Buffers are not re-broadcast before each forward: the
+        running statistics come from all-reduced batch statistics, the same on every rank (check_replicas checks).
+        Synthetic hourglass inputs leave the stem unused;
         DDP then leaves those gradients None, as one process does."""
         if self._ddp is None:
             unused = getattr(getattr(model, "config", None), "hourglass_input", "visual") != "visual"
             self._ddp = DistributedDataParallel(model, device_ids=[self.local_rank] if self.cuda else None,
-                                                broadcast_buffers=False, find_unused_parameters=unused)
+                                                forward_sync_buffers=False, find_unused_parameters=unused)
         return self._ddp
 
     def mean_loss(self, loss: Tensor) -> float:
