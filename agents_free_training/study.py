@@ -153,9 +153,10 @@ def run_study_jobs(experiment: str, out: str | Path, seeds: list[int], base_over
     out.mkdir(parents=True, exist_ok=True)
     done = [Outcome(j.name, "done before") for j in jobs if has_results(j.run_dir)]
     left = [j for j in jobs if j.name not in {o.run for o in done}]
-    if left:
+    if left:  # nothing to run starts nothing (no Ray instance, no dataset check)
         ensure_datasets([j.cfg for j in left], progress)
-    ran = {o.run: o for o in [*done, *executor.run(left, progress, f"study {experiment}")]}
+        done += executor.run(left, progress, f"study {experiment}")
+    ran = {o.run: o for o in done}
     report = write_report(experiment, out, cells=todo)
     return StudySummary(experiment, report, executor.name, [ran[j.name] for j in jobs], time.perf_counter() - t0)
 

@@ -158,3 +158,18 @@ def test_ray_option_values_are_checked_before_anything_runs():
         run_study_jobs("E3", "/nonexistent/E3", [0], {"protocol": "tiny"}, cells=CELLS[:1],
                        executor=make_executor("ray", gpus_per_task=1))
     assert not Path("/nonexistent").exists()
+
+
+def test_a_study_with_every_run_done_starts_no_ray(tmp_path, data_root, monkeypatch):
+    """A finished study rerun with --executor ray used to start (and stop) a local Ray instance for nothing: 19 s."""
+    ray = pytest.importorskip("ray", reason="ray not installed (pip install -e .[cluster]); scripts/test.sh installs it")
+    out = tmp_path / "E3"
+    run_study_jobs("E3", out, [0], base(data_root, steps=1), progress=False, cells=CELLS[:1])
+
+    def no_start(*a, **kw):
+        raise AssertionError("Ray started with no run left to do")
+
+    monkeypatch.setattr(ray, "init", no_start)
+    summary = run_study_jobs("E3", out, [0], base(data_root, steps=1), progress=False, cells=CELLS[:1],
+                             executor=make_executor("ray", cpus_per_task=1))
+    assert [o.status for o in summary.outcomes] == ["done before"]
