@@ -8,8 +8,13 @@
 set -uo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
-if [ -n "${SIMB_CODE:-}" ]; then export PYTHONPATH=$SIMB_CODE${PYTHONPATH:+:$PYTHONPATH}; fi
-SIMB=("$PY" -m agents_free_training.cli)
+PYX=("$PY")
+if [ -n "${SIMB_CODE:-}" ]; then
+  # -P: `python -m` would otherwise put this checkout first on sys.path, ahead of the pinned one.
+  export PYTHONPATH=$(cd "$SIMB_CODE" && pwd)${PYTHONPATH:+:$PYTHONPATH}
+  PYX=("$PY" -P)
+fi
+SIMB=("${PYX[@]}" -m agents_free_training.cli)
 OUT=${CURVE_OUT:-results/curve-cpu-sweep}
 SEED=${CURVE_SEED:-0}
 steps_list=${*:-1400 4000}

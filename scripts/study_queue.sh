@@ -14,8 +14,13 @@
 set -uo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
-if [ -n "${SIMB_CODE:-}" ]; then export PYTHONPATH=$SIMB_CODE${PYTHONPATH:+:$PYTHONPATH}; fi
-SIMB=("$PY" -m agents_free_training.cli)
+PYX=("$PY")
+if [ -n "${SIMB_CODE:-}" ]; then
+  # -P: `python -m` would otherwise put this checkout first on sys.path, ahead of the pinned one.
+  export PYTHONPATH=$(cd "$SIMB_CODE" && pwd)${PYTHONPATH:+:$PYTHONPATH}
+  PYX=("$PY" -P)
+fi
+SIMB=("${PYX[@]}" -m agents_free_training.cli)
 THREADS=${STUDY_THREADS:-1}
 
 commit() {  # commit PATH MESSAGE: retried while another git process holds the index
@@ -33,7 +38,7 @@ for item in "$@"; do
   out=${STUDY_OUT:-results/${exp}-cpu-sweep}
   mkdir -p "$out/logs"
   if [ -n "${STUDY_CELLS:-}" ]; then cells=$STUDY_CELLS; else
-    cells=$("$PY" -c "from agents_free_training.study import experiment_cells; print(' '.join(c.name for c in experiment_cells('$exp')))")
+    cells=$("${PYX[@]}" -c "from agents_free_training.study import experiment_cells; print(' '.join(c.name for c in experiment_cells('$exp')))")
   fi
   for cell in $cells; do
     log="$out/logs/$cell-s$seed.log"
