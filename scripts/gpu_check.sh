@@ -57,6 +57,10 @@ if [ "$FETCH" = 1 ]; then
     --platform manylinux2014_x86_64 --platform manylinux1_x86_64 --platform any -d .whl $wheels || exit 1
   echo "gpu_check: wheels in .whl/ ($(du -sh .whl | cut -f1)): $(cd .whl && ls | tr '\n' ' ')"
   echo "gpu_check: carry .whl to the device machine and run scripts/gpu_check.sh there"
+  if [ "$(du -sm .whl | cut -f1)" -gt 64 ]; then
+    # warp-lang's wheel alone is ~149 MB (its warp.so ~299 MB): more than a transfer limited to 64 MiB can carry.
+    echo "gpu_check: note: .whl/ is over 64 MiB; where the tree that travels to the GPU machine is limited to that, warp-lang must reach it another way"
+  fi
   exit 0
 fi
 
