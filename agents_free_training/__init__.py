@@ -10,6 +10,7 @@ Layout, lowest layer first (each module imports only from modules above it in th
 - distributed: one run on K processes (torchrun): global-batch BatchNorm, sharded random maps, the --nproc launcher.
 - trainer (train_step, Trainer), evaluate (P1/P2), probe (ridge read-out of position).
 - study_executors: one job per (cell, seed) under a lock, run in this process or as Ray tasks (optional extra).
-- plots: every figure.   study: E1-E5 cells and reports.   demo: the README's quick job.
+- plots: every figure.   study: E1-E5 cells and reports.   learning_curve: P1 against training steps.
+- demo: the README's quick job.
 - cli_args (flags from the config dataclasses), cli (parses, then calls one of the above).
 """

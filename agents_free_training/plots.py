@@ -172,3 +172,32 @@ def trajectory_picture(run_dirs: list[Path], out: Path, window: int | None = Non
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=120, bbox_inches="tight")  # two-line titles: the layout alone clips their top
     return out
+
+
+def learning_curve_plot(curves: dict[str, list[tuple[int, float]]], constant_p1: float, path: Path,
+                        title: str, batch_size: int) -> Path:
+    """P1 against training steps, one line per cell, with the constant predictor's P1 and the fails line (0.9 of it).
+
+    curves: label -> [(steps, P1)], each point a run trained for that many steps (its own full schedule)."""
+    fig = Figure(figsize=(6, 4))
+    ax = fig.subplots()
+    for label, pts in curves.items():
+        pts = sorted(pts)
+        ax.plot([s for s, _ in pts], [p for _, p in pts], marker="o", label=label)
+        for s, p in pts:
+            ax.annotate(f"{p:.1f}", (s, p), textcoords="offset points", xytext=(4, 4), fontsize=7)
+    ax.axhline(constant_p1, color="k", ls="--", lw=1, label=f"constant predictor ({constant_p1:.1f})")
+    ax.axhline(0.9 * constant_p1, color=FAIL_COLOUR, ls=":", lw=1, label="fails above this line (0.9 x constant)")
+    ax.set_xscale("log")
+    steps = sorted({s for pts in curves.values() for s, _ in pts})
+    ax.set_xticks(steps, [f"{s:,}" for s in steps])
+    ax.minorticks_off()
+    ax.set_xlabel(f"training steps of batch {batch_size} (each point: its own run and schedule)")
+    ax.set_ylabel("P1 (lower is better)")
+    ax.set_ylim(bottom=0)
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    return path
