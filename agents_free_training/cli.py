@@ -26,7 +26,7 @@ from .probe import NORM_STATISTICS, PROBE_SOURCES, format_probe_table, probe_gri
 from .run_config import config_json, resolve_config
 from .run_logger import LOGGERS
 from .run_dir import CHECKPOINT, load_trained_model, read_json, run_name
-from .study import EXPERIMENTS, run_study_jobs, write_report
+from .study import EXPERIMENTS, run_study_jobs, select_cells, write_report
 from .study_executors import EXECUTORS, make_executor
 from .trainer import Trainer
 
@@ -136,7 +136,8 @@ def cmd_study(a: argparse.Namespace) -> int:
         return 0
     executor = make_executor(a.executor, a.address, a.cpus_per_task, a.gpus_per_task, a.max_retries)
     if a.report_only:
-        report, summary = write_report(a.experiment, out), None
+        only = select_cells(a.experiment, a.cells) if a.cells else None  # --cells limits the report too
+        report, summary = write_report(a.experiment, out, only), None
     else:
         summary = run_study_jobs(a.experiment, out, a.seeds, base, progress=not a.quiet, cells=a.cells,
                                  executor=executor)
