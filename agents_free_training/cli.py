@@ -20,6 +20,7 @@ from .demo import format_side_by_side, run_demo
 from .distributed import World, check_processes, launch, torchrun_world_size, worker_argv
 from .errors import StudyError
 from .evaluate import evaluate_run, one_line
+from .learning_curve import CURVE_CELLS, learning_curve_report
 from .model_config import HOURGLASS_INPUTS, PADDING_MODES
 from .plots import feature_map_picture
 from .probe import NORM_STATISTICS, PROBE_SOURCES, format_probe_table, probe_grid, probe_position, scene_frames
@@ -133,6 +134,14 @@ def cmd_study(a: argparse.Namespace) -> int:
         pic = feature_map_picture(out / "feature_maps.png", preset=base.get("preset", "simb"), runs_dir=a.runs,
                                   protocol=base.get("protocol", "cpu-sweep"), model_overrides=base.get("model"))
         print(f"wrote {pic}")
+        return 0
+    if a.experiment == "curve":
+        if len(a.seeds) != 1:
+            raise StudyError(f"seeds={a.seeds}: the curve is drawn for one seed; give one, e.g. --seeds 0")
+        runs = [out / "runs"] + ([Path(a.runs)] if a.runs else [])
+        report = learning_curve_report(out, runs, CURVE_CELLS, seed=a.seeds[0], protocol=base.get("protocol", "cpu-sweep"))
+        print(report.read_text())
+        print(f"wrote {report}")
         return 0
     executor = make_executor(a.executor, a.address, a.cpus_per_task, a.gpus_per_task, a.max_retries)
     if a.report_only:
@@ -304,11 +313,14 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
     e.set_defaults(func=cmd_eval)
 
     st = sub.add_parser("study", help="run an experiment of the study (E1..E5) or draw feature maps (maps)")
-    st.add_argument("--experiment", required=True, choices=(*EXPERIMENTS, "maps"), help="the experiment, or maps")
+    st.add_argument("--experiment", required=True, choices=(*EXPERIMENTS, "maps", "curve"),
+                    help="the experiment; maps (feature-map pictures); curve (the learning-curve report of the runs "
+                         "in OUT/runs and --runs, trained by scripts/learning_curve.sh)")
     st.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], metavar="SEED", help="run seeds (default 0 1 2)")
     st.add_argument("--cells", nargs="+", metavar="CELL", help="only these cells (names as in the report)")
     st.add_argument("--out", metavar="DIR", help="study directory (default studies/<experiment>)")
-    st.add_argument("--runs", metavar="DIR", help="maps: a study's runs/ directory to take trained models from")
+    st.add_argument("--runs", metavar="DIR", help="maps: a study's runs/ directory to take trained models from; curve: another runs/ "
+                    "directory with shorter runs of the curve's cells (e.g. E1's)")
     st.add_argument("--report-only", action="store_true", help="rebuild the report from finished runs")
     st.add_argument("--executor", default="local", choices=EXECUTORS,
                     help="local: one run after another here (default); ray: one Ray task per run (pip install -e "

@@ -12,6 +12,9 @@ from .plots import learning_curve_plot
 from .run_config import TrainConfig
 from .run_dir import CONFIG, RESULTS, read_json, read_run_config
 
+CURVE_CELLS = [("random", "circular"), ("visual", "circular")]
+"""(hourglass_input, padding_mode) of the curve: the row that trains slowly at cpu-sweep, and its visual baseline."""
+
 
 def curve_runs(run_dirs: list[Path]) -> list[tuple[TrainConfig, dict]]:
     """(config, eval results) of every evaluated run directly under the given runs/ directories."""

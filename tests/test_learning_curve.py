@@ -37,3 +37,14 @@ def test_curve_from_runs_of_several_lengths(tmp_path):
         learning_curve_report(tmp_path / "curve2", [runs], [("ones", "reflect")], protocol="tiny")
     with pytest.raises(StudyError, match="not a directory"):
         learning_curve_report(tmp_path / "curve2", [tmp_path / "nope"], [("ones", "reflect")], protocol="tiny")
+
+
+def test_curve_command_refuses_several_seeds_and_missing_runs(tmp_path):
+    import subprocess
+    import sys
+    base = [sys.executable, "-m", "agents_free_training.cli", "study", "--experiment", "curve", "--out", str(tmp_path)]
+    r = subprocess.run(base + ["--seeds", "0", "1"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "--seeds [0, 1]: the curve is drawn for one seed" in r.stderr
+    (tmp_path / "runs").mkdir()
+    r = subprocess.run(base + ["--seeds", "0"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and "no evaluated runs of the curve's cells" in r.stderr, r.stderr
