@@ -100,8 +100,9 @@ def feature_map_picture(out: str | Path, preset: str = "simb", runs_dir: str | P
                     ax.add_patch(Rectangle((x1 - 0.5, y1 - 0.5), x2 - x1, y2 - y1, fill=False, ec="r", lw=0.8))
                 ax.set_xticks([])
                 ax.set_yticks([])
-                if c == 0:
-                    ax.set_title(f"{mode}", fontsize=8)
+                if c == 0:  # which model drew this cell: a map at initialisation and a trained one look different
+                    src = sources[(hin, mode)].replace("trained ", "").replace("initialisation", "init")
+                    ax.set_title(f"{mode} ({src})", fontsize=8)
             axes[i, 0].set_ylabel(hin, fontsize=8)
     kinds = sorted(set(sources.values()))
     fig.suptitle(f"Hourglass output on {preset} ({', '.join(kinds)}); {channels} most varying channels per cell "
