@@ -47,6 +47,8 @@ for item in "$@"; do
     "${SIMB[@]}" study --experiment "$exp" --cells "$cell" --seeds "$seed" --out "$out" --protocol cpu-sweep \
         --threads "$THREADS" --data-root data --quiet ${STUDY_FLAGS:-} >"$log" 2>&1
     rc=$?
+    # A --cells run reports only its own cell: rebuild the experiment's whole report from every finished run.
+    "${SIMB[@]}" study --experiment "$exp" --out "$out" --report-only >/dev/null 2>>"$log"
     echo "$(date '+%F %T') $exp $cell seed $seed: exit $rc, $(( $(date +%s) - start )) s" | tee -a "$out/logs/queue.log"
     commit "$out" "study $exp${STUDY_FLAGS:+ ($STUDY_FLAGS)}: $cell seed $seed (exit $rc, $(( $(date +%s) - start )) s)"
   done
