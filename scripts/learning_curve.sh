@@ -7,14 +7,8 @@
 #   bash scripts/learning_curve.sh [STEPS...]          # default 1400 4000
 set -uo pipefail
 cd "$(dirname "$0")/.."
-PY=${PY:-.venv/bin/python}
-PYX=("$PY")
-if [ -n "${SIMB_CODE:-}" ]; then
-  # -P: `python -m` would otherwise put this checkout first on sys.path, ahead of the pinned one.
-  export PYTHONPATH=$(cd "$SIMB_CODE" && pwd)${PYTHONPATH:+:$PYTHONPATH}
-  PYX=("$PY" -P)
-fi
-SIMB=("${PYX[@]}" -m agents_free_training.cli)
+# shellcheck source=scripts/study_lib.sh
+. scripts/study_lib.sh
 OUT=${CURVE_OUT:-results/curve-cpu-sweep}
 SEED=${CURVE_SEED:-0}
 steps_list=${*:-1400 4000}
@@ -27,11 +21,6 @@ for steps in $steps_list; do
         --seed "$SEED" --threads 1 --data-root data --run-dir "$OUT/runs/$name" --eval --quiet >"$OUT/logs/$name.log" 2>&1
     rc=$?
     echo "$(date '+%F %T') $name: exit $rc, $(( $(date +%s) - start )) s" | tee -a "$OUT/logs/curve.log"
-    if [ "${SIMB_STUDY_NO_COMMIT:-0}" != 1 ]; then
-      for _ in 1 2 3 4 5 6 7 8 9 10; do
-        git add -- "$OUT" 2>/dev/null && git commit -q -m "learning curve: $name (exit $rc, $(( $(date +%s) - start )) s)" -- "$OUT" 2>/dev/null && break
-        sleep 5
-      done
-    fi
+    commit "$OUT" "learning curve: $name (exit $rc, $(( $(date +%s) - start )) s)"
   done
 done

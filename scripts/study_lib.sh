@@ -1,0 +1,20 @@
+# Sourced by study_queue.sh and learning_curve.sh: how they run simb (this checkout, or the pinned SIMB_CODE one)
+# and how they commit a results folder. Not meant to be run on its own.
+PY=${PY:-.venv/bin/python}
+PYX=("$PY")
+if [ -n "${SIMB_CODE:-}" ]; then
+  # -P: `python -m` would otherwise put this checkout first on sys.path, ahead of the pinned one.
+  export PYTHONPATH=$(cd "$SIMB_CODE" && pwd)${PYTHONPATH:+:$PYTHONPATH}
+  PYX=("$PY" -P)
+fi
+SIMB=("${PYX[@]}" -m agents_free_training.cli)
+
+commit() {  # commit PATH MESSAGE: retried while another git process holds the index
+  [ "${SIMB_STUDY_NO_COMMIT:-0}" = 1 ] && return 0
+  for _ in 1 2 3 4 5 6 7 8 9 10; do
+    if git add -- "$1" 2>/dev/null && git commit -q -m "$2" -- "$1" 2>/dev/null; then return 0; fi
+    git diff --cached --quiet -- "$1" && git diff --quiet -- "$1" && [ -z "$(git ls-files -o --exclude-standard -- "$1")" ] && return 0
+    sleep 5
+  done
+  echo "study: could not commit $1 (left uncommitted)" >&2
+}
