@@ -10,26 +10,16 @@ import sys
 import time
 from pathlib import Path
 
-from kernels.simb_errors import SimbError
-from kernels.generate import EXECUTORS as GENERATE_EXECUTORS, chunk_status, generate_dataset, parse_shard, verify_dataset
+from kernels.choices import GENERATE_EXECUTORS
 from kernels.scene_config import PRESETS, SPLIT_STREAMS, preset
-from kernels.show import show_video
+from kernels.simb_errors import SimbError
 
+# Only import-light modules here (no torch, warp, torchrl, matplotlib): `simb --help` and a mistyped flag answer
+# at once. Each command imports the library it hands over to.
+from .choices import EXPERIMENTS, LOGGERS, NORM_STATISTICS, PROBE_SOURCES, STUDY_EXECUTORS
 from .cli_args import add_config_arguments, add_model_arguments, flag_for_fields, message_for_cli, overrides_from_args
-from .demo import format_side_by_side, run_demo
-from .distributed import World, check_processes, launch, torchrun_world_size, worker_argv
 from .errors import StudyError
-from .evaluate import evaluate_run, one_line
-from .learning_curve import CURVE_CELLS, learning_curve_report
 from .model_config import HOURGLASS_INPUTS, PADDING_MODES
-from .plots import feature_map_picture
-from .probe import NORM_STATISTICS, PROBE_SOURCES, format_probe_table, probe_grid, probe_position, scene_frames
-from .run_config import config_json, resolve_config
-from .run_logger import LOGGERS
-from .run_dir import CHECKPOINT, load_trained_model, read_json, run_name
-from .study import EXPERIMENTS, run_study_jobs, select_cells, write_report
-from .study_executors import EXECUTORS, make_executor
-from .trainer import Trainer
 
 LIBRARY_FIELD_FLAGS = {
     "generate": {"out_dir": "--out", "num_balls": "--balls", "chunk_size": "--chunk-size",
@@ -41,12 +31,14 @@ LIBRARY_FIELD_FLAGS = {
 }
 """Library field names that are not a flag's dest, by command ("" for a positional argument: the name is dropped)."""
 
-BENCHMARKS = ("generate", "env", "train", "norm", "cell")
+BENCHMARKS = ("generate", "env", "train", "norm", "cell", "compile")
 
 
 # --------------------------------------------------------------------------------------------------
 # Commands: each turns parsed flags into one library call and prints what it did.
 def cmd_generate(a: argparse.Namespace) -> int:
+    from kernels.generate import chunk_status, generate_dataset, parse_shard
+
     shard = parse_shard(a.shard) if a.shard is not None else None
     cfg = scene_config_from_args(a)
     root = generate_dataset(a.out, cfg, a.preset, a.split, a.videos, a.frames, a.seed, workers=a.workers,
@@ -67,18 +59,24 @@ def cmd_generate(a: argparse.Namespace) -> int:
 
 
 def cmd_verify(a: argparse.Namespace) -> int:
+    from kernels.generate import verify_dataset
+
     report = verify_dataset(a.dir)
     print(report.message)
     return 0 if report.ok else 1
 
 
 def cmd_show(a: argparse.Namespace) -> int:
+    from kernels.show import show_video
+
     print(f"wrote {show_video(a.dir, a.video, a.out, frames=a.sheet_frames)}")
     return 0
 
 
 def train_overrides(a: argparse.Namespace) -> dict:
     """The flags given, on top of the config file given with --config (a run's config.json, or a bare config)."""
+    from .run_dir import read_json
+
     given = overrides_from_args(a)
     if not a.config:
         return given
@@ -90,6 +88,12 @@ def train_overrides(a: argparse.Namespace) -> dict:
 
 
 def cmd_train(a: argparse.Namespace) -> int:
+    from .distributed import World, check_processes, launch, torchrun_world_size, worker_argv
+    from .evaluate import evaluate_run, one_line
+    from .run_config import config_json, resolve_config
+    from .run_dir import run_name
+    from .trainer import Trainer
+
     cfg = resolve_config(train_overrides(a))
     processes = check_processes(cfg, a.nproc)  # 1, --nproc K, or torchrun's WORLD_SIZE (checked against the config)
     if a.print_config:
@@ -119,6 +123,9 @@ def cmd_train(a: argparse.Namespace) -> int:
 
 
 def cmd_eval(a: argparse.Namespace) -> int:
+    from .evaluate import evaluate_run, one_line
+    from .run_dir import CHECKPOINT
+
     if not (Path(a.run_dir) / CHECKPOINT).exists():
         raise StudyError(f"run_dir={a.run_dir!r}: no {CHECKPOINT} there (not a training run directory)")
     given = dict(test_data=a.test_data, eval_window_stride=a.eval_window_stride, precise_bn_batches=a.precise_bn_batches)
@@ -128,6 +135,11 @@ def cmd_eval(a: argparse.Namespace) -> int:
 
 
 def cmd_study(a: argparse.Namespace) -> int:
+    from .learning_curve import CURVE_CELLS, learning_curve_report
+    from .plots import feature_map_picture
+    from .study import run_study_jobs, select_cells, write_report
+    from .study_executors import make_executor
+
     out = Path(a.out) if a.out else Path("studies") / a.experiment
     base = overrides_from_args(a)
     if a.experiment == "maps":
@@ -162,6 +174,10 @@ def cmd_study(a: argparse.Namespace) -> int:
 
 
 def cmd_probe(a: argparse.Namespace) -> int:
+    from .probe import format_probe_table, probe_grid, probe_position, scene_frames
+    from .run_config import resolve_config
+    from .run_dir import load_trained_model
+
     t0 = time.perf_counter()
     kw = dict(num_boxes=a.num_boxes, seed=a.seed, source=a.source, norm_statistics=a.norm_statistics)
     if a.run:
@@ -184,6 +200,8 @@ def cmd_probe(a: argparse.Namespace) -> int:
 
 
 def cmd_demo(a: argparse.Namespace) -> int:
+    from .demo import format_side_by_side, run_demo
+
     extra = {k: v for k, v in dict(train_videos=a.train_videos, test_videos=a.test_videos).items() if v is not None}
     summary = run_demo(a.out, steps=a.steps, progress=not a.quiet, extra=extra)
     print(format_side_by_side(summary))
@@ -322,7 +340,7 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
     st.add_argument("--runs", metavar="DIR", help="maps: a study's runs/ directory to take trained models from; curve: another runs/ "
                     "directory with shorter runs of the curve's cells (e.g. E1's)")
     st.add_argument("--report-only", action="store_true", help="rebuild the report from finished runs")
-    st.add_argument("--executor", default="local", choices=EXECUTORS,
+    st.add_argument("--executor", default="local", choices=STUDY_EXECUTORS,
                     help="local: one run after another here (default); ray: one Ray task per run (pip install -e "
                          ".[cluster]); runs another study process is on are skipped, failed runs reported")
     st.add_argument("--address", metavar="ADDR",

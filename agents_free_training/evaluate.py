@@ -34,8 +34,9 @@ VERDICTS = {
     "learns": "P1 at or below 90 % of the constant predictor's: the model encodes position",
     "fails": "P1 above 90 % of the constant predictor's: predictions no better than the mean centre",
     "eval overflow": "non-finite predictions in eval mode, or P1 over 1000 times the constant predictor's "
-                     "(normalisation amplifying a constant map's gap to its running mean); training itself stayed "
-                     "finite",
+                     "(normalisation amplifying a constant map's gap to its running mean); the training loss stayed "
+                     "finite (a non-finite loss stops a run), though gradients may not have: the report counts "
+                     "the steps whose non-finite gradients were zeroed",
 }
 """What each verdict of a cell means (the evaluator gives one, the report prints it)."""
 

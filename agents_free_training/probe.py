@@ -24,6 +24,7 @@ from torchvision.ops import roi_align
 from kernels.generate import render_videos
 from kernels.scene_config import PRESETS
 
+from .choices import NORM_STATISTICS, PROBE_SOURCES
 from .errors import StudyError
 from .model import RPCIN
 from .model_config import ModelConfig
@@ -37,8 +38,6 @@ FeatureFn = Callable[[int, torch.Generator], Tensor]
 FramesFn = Callable[[int, torch.Generator], Tensor]
 """(batch, generator) -> float32 frames [batch, 3, H, W] in [0, 1]."""
 
-PROBE_SOURCES = ("features", "hourglass_output", "hourglass_input")
-NORM_STATISTICS = ("calibrated", "running")
 CALIBRATION_BATCHES = 4
 """Probe batches whose statistics become a fresh model's BatchNorm statistics (norm_statistics="calibrated")."""
 BALL_RADIUS = 2.0  # SimB ball radius in pixels: boxes are 2r = 4 px wide

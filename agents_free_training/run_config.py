@@ -10,8 +10,6 @@ import os
 from dataclasses import dataclass, field
 from typing import Any
 
-import torch
-
 from kernels.scene_config import PRESETS
 
 from .errors import StudyError
@@ -191,6 +189,8 @@ def bf16_support() -> tuple[bool, str]:
     oneDNN's bf16 kernels need AVX512-BF16 or AMX-BF16; without them torch still accepts bf16 but emulates it,
     slower than float32, so that counts as no support.
     """
+    import torch  # here, not at the top: the `simb` parser reads this module's dataclasses and must start fast
+
     if not torch.backends.mkldnn.is_available():
         return False, "torch was built without oneDNN"
     found = [name for name, check in (("AMX-BF16", torch.cpu._is_amx_tile_supported),
@@ -203,6 +203,8 @@ def bf16_support() -> tuple[bool, str]:
 def autocast(cfg: TrainConfig) -> contextlib.AbstractContextManager:
     """The arithmetic context of a forward pass: bf16 autocast for precision bf16, else nothing."""
     if cfg.precision == "bf16":
+        import torch
+
         return torch.autocast(device_type=torch.device(cfg.device).type, dtype=torch.bfloat16)
     return contextlib.nullcontext()
 

@@ -7,10 +7,9 @@ from pathlib import Path
 
 from torchrl.record.loggers import Logger, get_logger
 
+from .choices import LOGGERS
 from .errors import StudyError
 
-LOGGERS = ("none", "csv", "tensorboard", "wandb", "mlflow")
-"""What `--logger` accepts; csv needs nothing beyond simb's own packages."""
 
 EXTRA_PACKAGE = {"tensorboard": "tensorboard", "wandb": "wandb", "mlflow": "mlflow"}
 """The package each heavy backend needs (the `simb[<name>]` extra installs it)."""

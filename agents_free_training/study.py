@@ -8,6 +8,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from .choices import EXPERIMENTS
 from .errors import StudyError
 from .evaluate import VERDICTS, nonfinite_grad_steps
 from .model_config import HOURGLASS_INPUTS, PADDING_MODES
@@ -17,7 +18,6 @@ from .run_dir import CONFIG, RESULTS, read_json, read_run_config, run_name
 from .study_executors import JOBS_DIR, STATUSES, TASK_LOG, Job, LocalExecutor, Outcome, ensure_datasets, has_results
 
 CONTEXT_PRESETS = ("simb-border", "simb-split")
-EXPERIMENTS = ("E1", "E2", "E3", "E4", "E5")
 
 
 @dataclass(frozen=True)

@@ -27,14 +27,14 @@ from kernels.dir_lock import DirLock
 from kernels.simb_errors import SimbError
 
 from .batches import dataset_dir, ensure_dataset
+from .choices import STUDY_EXECUTORS
 from .errors import StudyError
 from .evaluate import evaluate_run, one_line
 from .run_config import TrainConfig
 from .run_dir import RESULTS, read_json
 from .trainer import Trainer
 
-EXECUTORS = ("local", "ray")
-"""local: one run after another in this process (the default); ray: one Ray task per run."""
+EXECUTORS = STUDY_EXECUTORS
 JOBS_DIR = "jobs"
 """out/jobs/<run name>/ holds a job's lock (.simb.lock) and its output (task.log)."""
 TASK_LOG = "task.log"
@@ -230,8 +230,8 @@ class RayExecutor:
 
     def __init__(self, address: str | None = None, cpus_per_task: float | None = None,
                  gpus_per_task: float | None = None, max_retries: int | None = None) -> None:
-        if address is not None and (not isinstance(address, str) or not address.strip()):
-            raise StudyError(f"address={address!r}: must be a Ray cluster address (host:port, or auto)")
+        if address is not None:
+            check_ray_address(address)
         self.address = address
         self.cpus_per_task = None if cpus_per_task is None else _positive_number("cpus_per_task", cpus_per_task)
         self.gpus_per_task = 0.0 if gpus_per_task is None else _positive_number("gpus_per_task", gpus_per_task, True)
@@ -324,6 +324,28 @@ class RayExecutor:
             if started:
                 ray.shutdown()
         return [outcomes[job.name] for job in jobs]
+
+
+def check_ray_address(address: object, timeout_s: float = 5.0) -> None:
+    """Refuse, in one line, a Ray address that is malformed or where nothing listens, before Ray is asked to join
+    it: ray.init would keep retrying an unreachable head for minutes. "auto" (RAY_ADDRESS, or this machine's
+    running cluster) is left to Ray, which answers at once."""
+    if not isinstance(address, str) or not address.strip():
+        raise StudyError(f"address={address!r}: must be a Ray cluster address (host:port, ray://host:port, or auto)")
+    if address == "auto":
+        return
+    hostport = address[len("ray://"):] if address.startswith("ray://") else address
+    host, _, port = hostport.rpartition(":")
+    host = host.strip("[]")  # [::1]:6379
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise StudyError(f"address={address!r}: not host:port (e.g. 10.0.0.5:6379, the head node's `ray start "
+                         f"--head` address), ray://host:port, or auto")
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout_s).close()
+    except OSError as e:
+        reason = e.strerror or type(e).__name__
+        raise StudyError(f"address={address!r}: nothing answers there ({reason}); start the cluster's head with "
+                         f"`ray start --head` and give the address it prints") from None
 
 
 def make_executor(name: str = "local", address: str | None = None, cpus_per_task: float | None = None,

@@ -229,7 +229,6 @@ class Trainer:
                   f"batch {cfg.batch_size}, T_pred {cfg.t_pred}, source {cfg.source}")
         model.train()
         step_model, step_kw = (model, {}) if world is None else (world.wrap(model), {"loss_mean": world.mean_loss})
-        log = open(self.run_dir / METRICS, "a") if self.main else open(os.devnull, "w")
         bar = tqdm(total=cfg.steps, initial=start, desc=f"train {self.run_dir.name}", unit="step",
                    disable=not self.progress, dynamic_ncols=True)
         last_loss = float("nan")
@@ -265,9 +264,9 @@ class Trainer:
                            "data_wait_fraction": wait_log / elapsed, "wall_time_s": round(wall, 3),
                            "nonfinite_grad_steps": nonfinite_steps, "nonfinite_grad_params": nonfinite_params}
                     nonfinite_steps, nonfinite_params = 0, 0
-                    log.write(json.dumps(rec) + "\n")
+                    if self.main:
+                        self._append_metrics(rec)
                     log_record(logger, rec)
-                    log.flush()
                     t_log, n_log, wait_log = now, 0, 0.0
                 if self.main and (done % cfg.checkpoint_every == 0 or done == cfg.steps):
                     self._save(model, opt, done, wall, wait, last_loss)
@@ -275,7 +274,6 @@ class Trainer:
                 bar.update(1)
         finally:
             bar.close()
-            log.close()
             batches.close()
         if world is not None:
             world.check_replicas(model)
@@ -302,6 +300,13 @@ class Trainer:
              "data_wait_s": wait, "last_loss": last_loss, "config": to_dict(self.cfg)},
             self.run_dir / CHECKPOINT,
         )
+
+    def _append_metrics(self, rec: dict) -> None:
+        """One line of metrics.jsonl, opened by name each time: a handle kept for the whole run would go on writing
+        into the old file if anything replaced it by rename (a `git stash` or checkout of a committed run did), and
+        every later line would be lost."""
+        with open(self.run_dir / METRICS, "a") as log:
+            log.write(json.dumps(rec) + "\n")
 
     def _truncate_metrics(self, step: int) -> None:
         """Drop log lines written after the checkpoint we resume from (all of them when there is none), so the

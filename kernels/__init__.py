@@ -11,7 +11,19 @@ from .scene_config import (
     preset,
     split_stream,
 )
-from .simulator import OUTPUTS, BilliardSim, FrameBuffers, init_warp
+
+_SIMULATOR_NAMES = ("BilliardSim", "FrameBuffers", "init_warp", "OUTPUTS")
+"""Loaded from .simulator on first use: importing warp and torch takes seconds, and `kernels.scene_config` (which
+the `simb` parser reads) must not pay for them."""
+
+
+def __getattr__(name: str):
+    if name in _SIMULATOR_NAMES:
+        from . import simulator
+
+        return getattr(simulator, name)
+    raise AttributeError(f"module 'kernels' has no attribute {name!r}")
+
 
 __all__ = [
     "SceneConfig",

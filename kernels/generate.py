@@ -39,6 +39,7 @@ import torch
 from tensordict import TensorDict
 
 from .atomic_files import atomic_write_json
+from .choices import GENERATE_EXECUTORS
 from .dir_lock import LOCK_FILE, DirLock, SharedDirLock
 from .simb_errors import SimbError
 from .scene_config import SceneConfig, split_stream
@@ -63,8 +64,7 @@ STAGING_SUFFIX = ".simb-new"
 NOT_IN_FINGERPRINT = ("show.py", "dir_lock.py", "simb_errors.py", "atomic_files.py")
 """Source files of kernels/ that cannot change a dataset's bytes; every other one is part of the fingerprint."""
 
-EXECUTORS = ("local", "ray")
-"""How chunks are mapped to workers: local worker processes, or Ray tasks (the `cluster` extra)."""
+EXECUTORS = GENERATE_EXECUTORS
 
 _SIMB_FILES = frozenset({"meta.json", "meta.json.tmp", LOCK_FILE, *(f"{k}.memmap" for k in KEYS)})
 _MARKER = re.compile(r"\d{6}\.json(\.tmp)?")

@@ -101,6 +101,7 @@ def test_shards_as_concurrent_processes_give_the_bytes_of_one_process(tmp_path, 
     import multiprocessing as mp
 
     import agents_free_training.cli  # noqa: F401 - imported once here, not in each forked shard
+    import kernels.generate  # noqa: F401 - the CLI imports it lazily, in the command
 
     ctx = mp.get_context("fork")
     root = tmp_path / "new" / "d"

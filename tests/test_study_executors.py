@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -15,7 +16,7 @@ import pytest
 from agents_free_training.cli import main
 from agents_free_training.errors import StudyError
 from agents_free_training.study import run_study, run_study_jobs, study_jobs
-from agents_free_training.study_executors import make_executor
+from agents_free_training.study_executors import check_ray_address, make_executor
 
 ROOT = Path(__file__).resolve().parents[1]
 CELLS = ["simb-fixed_random-zeros-p1-bias", "simb-fixed_random-zeros-p2-bias"]
@@ -173,3 +174,38 @@ def test_a_study_with_every_run_done_starts_no_ray(tmp_path, data_root, monkeypa
     summary = run_study_jobs("E3", out, [0], base(data_root, steps=1), progress=False, cells=CELLS[:1],
                              executor=make_executor("ray", cpus_per_task=1))
     assert [o.status for o in summary.outcomes] == ["done before"]
+
+
+def closed_port() -> int:
+    """A localhost port nothing listens on (bound, then released)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.parametrize("address, message", [
+    ("", "must be a Ray cluster address"), (5, "must be a Ray cluster address"),
+    ("headnode", "not host:port"), ("headnode:", "not host:port"), (":6379", "not host:port"),
+    ("headnode:70000", "not host:port"), ("ray://headnode", "not host:port"),
+])
+def test_a_malformed_ray_address_is_refused_in_one_line(address, message):
+    with pytest.raises(StudyError, match=re.escape(f"address={address!r}: ") + ".*" + re.escape(message)):
+        check_ray_address(address)
+
+
+def test_a_ray_address_where_nothing_listens_is_refused_at_once(capsys):
+    """ray.init would retry an unreachable head for minutes; the command says so in one line before it starts."""
+    port = closed_port()
+    with pytest.raises(StudyError, match=rf"address='ray://127.0.0.1:{port}': nothing answers there"):
+        check_ray_address(f"ray://127.0.0.1:{port}")
+    check_ray_address("auto")  # left to Ray, which looks up RAY_ADDRESS or this machine's cluster itself
+    with socket.socket() as listening:
+        listening.bind(("127.0.0.1", 0))
+        listening.listen()
+        check_ray_address(f"127.0.0.1:{listening.getsockname()[1]}")
+    code = main(["study", "--experiment", "E3", "--protocol", "tiny", "--executor", "ray", "--address",
+                 f"127.0.0.1:{port}", "--out", "/nonexistent/E3"])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1, err
+    assert err.startswith(f"simb study: error: --address '127.0.0.1:{port}': nothing answers there"), err
+    assert not Path("/nonexistent").exists()

@@ -324,3 +324,23 @@ def test_a_run_started_before_a_field_existed_resumes(tmp_path, data_root):
     Trainer(cfg, tmp_path / "r", progress=False).run()  # accepted: the missing fields read at their defaults
     with pytest.raises(StudyError, match=r"another configuration \(steps: 4 -> 5\)"):
         Trainer(dataclasses.replace(cfg, steps=5), tmp_path / "r", progress=False).run()
+
+
+def test_metrics_lines_after_the_log_file_is_replaced_land_in_the_new_file(tmp_path, data_root, monkeypatch):
+    """A `git stash`/checkout of a committed run replaces metrics.jsonl by rename while it trains; the lines
+    written after that must go to the file now under that name, not to the replaced one (they were lost)."""
+    cfg = tiny(data_root, steps=4, log_every=1, checkpoint_every=100)
+    run = tmp_path / "r"
+    real, calls = train_mod.train_step, {"n": 0}
+
+    def replaces_the_log(*a, **kw):
+        calls["n"] += 1
+        if calls["n"] == 3:  # after steps 1 and 2 are logged: swap the file for a copy, as git does
+            log = run / "metrics.jsonl"
+            (run / "copy").write_text(log.read_text())
+            (run / "copy").replace(log)
+        return real(*a, **kw)
+
+    monkeypatch.setattr(train_mod, "train_step", replaces_the_log)
+    Trainer(cfg, run, progress=False).run()
+    assert metric_steps(run) == [1, 2, 3, 4]

@@ -1,0 +1,61 @@
+"""`simb --help` and a mistyped flag must answer without loading torch, warp or the rest of the heavy stack."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+HEAVY = ("torch", "warp", "torchrl", "tensordict", "numpy", "matplotlib", "ray", "torchvision", "tqdm")
+
+PROBE = """
+import sys
+from agents_free_training.cli import main
+code = main(sys.argv[1:])
+heavy = sorted(m for m in {heavy!r} if m in sys.modules)
+print("HEAVY=" + ",".join(heavy))
+sys.exit(code)
+"""
+
+
+def run_cli(*argv: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", PROBE.format(heavy=HEAVY), *argv], cwd=ROOT, capture_output=True,
+                          text=True, timeout=120)
+
+
+@pytest.mark.parametrize("argv, named", [
+    (["--help"], None), (["train", "--help"], None), (["study", "--help"], None), (["generate", "--help"], None),
+    (["probe", "--help"], None), (["train", "--no-such-flag"], "--no-such-flag"),
+    (["study", "--experiment", "E9"], "E9"), (["generate", "--preset", "pool", "--out", "x"], "pool"),
+])
+def test_help_and_flag_errors_load_nothing_heavy(argv, named):
+    r = run_cli(*argv)
+    assert "HEAVY=\n" in r.stdout, f"{argv}: imported {r.stdout.split('HEAVY=')[-1].strip()}"
+    if named is None:
+        assert r.returncode == 0 and "usage: simb" in r.stdout, r.stderr
+    else:  # one line on stderr that names the bad value
+        assert r.returncode == 2 and r.stderr.count("\n") == 1 and named in r.stderr, r.stderr
+
+
+def test_choice_lists_are_the_ones_the_library_checks():
+    """The parser's lists (import-light modules) are the very objects the acting modules validate against."""
+    from agents_free_training import choices, probe, run_logger, study, study_executors
+    from kernels import choices as kernel_choices, generate
+
+    assert study.EXPERIMENTS is choices.EXPERIMENTS
+    assert study_executors.EXECUTORS is choices.STUDY_EXECUTORS
+    assert run_logger.LOGGERS is choices.LOGGERS
+    assert probe.PROBE_SOURCES is choices.PROBE_SOURCES and probe.NORM_STATISTICS is choices.NORM_STATISTICS
+    assert generate.EXECUTORS is kernel_choices.GENERATE_EXECUTORS
+
+
+def test_kernels_package_still_exports_the_simulator():
+    import kernels
+    from kernels import BilliardSim, simulator
+
+    assert BilliardSim is simulator.BilliardSim and kernels.OUTPUTS is simulator.OUTPUTS
+    with pytest.raises(AttributeError, match="no_such_name"):
+        kernels.no_such_name  # noqa: B018
