@@ -24,7 +24,7 @@ from torchvision.ops import roi_align
 from kernels.generate import render_videos
 from kernels.scene_config import PRESETS
 
-from .choices import NORM_STATISTICS, PROBE_SOURCES
+from .cli_choices import NORM_STATISTICS, PROBE_SOURCES
 from .errors import StudyError
 from .model import RPCIN
 from .model_config import ModelConfig

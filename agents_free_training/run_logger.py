@@ -7,7 +7,7 @@ from pathlib import Path
 
 from torchrl.record.loggers import Logger, get_logger
 
-from .choices import LOGGERS
+from .cli_choices import LOGGERS
 from .errors import StudyError
 
 

@@ -8,7 +8,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .choices import EXPERIMENTS
+from .cli_choices import EXPERIMENTS
 from .errors import StudyError
 from .evaluate import VERDICTS, nonfinite_grad_steps
 from .model_config import HOURGLASS_INPUTS, PADDING_MODES

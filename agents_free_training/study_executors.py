@@ -27,7 +27,7 @@ from kernels.dir_lock import DirLock
 from kernels.simb_errors import SimbError
 
 from .batches import dataset_dir, ensure_dataset
-from .choices import STUDY_EXECUTORS
+from .cli_choices import STUDY_EXECUTORS
 from .errors import StudyError
 from .evaluate import evaluate_run, one_line
 from .run_config import TrainConfig

@@ -19,7 +19,7 @@ the `simb` parser reads) must not pay for them."""
 
 def __getattr__(name: str):
     if name in _SIMULATOR_NAMES:
-        from . import simulator
+        from . import simulator  # on first use: warp and torch take seconds to import
 
         return getattr(simulator, name)
     raise AttributeError(f"module 'kernels' has no attribute {name!r}")

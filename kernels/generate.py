@@ -39,7 +39,7 @@ import torch
 from tensordict import TensorDict
 
 from .atomic_files import atomic_write_json
-from .choices import GENERATE_EXECUTORS
+from .generate_options import GENERATE_EXECUTORS
 from .dir_lock import LOCK_FILE, DirLock, SharedDirLock
 from .simb_errors import SimbError
 from .scene_config import SceneConfig, split_stream

@@ -42,8 +42,8 @@ def test_help_and_flag_errors_load_nothing_heavy(argv, named):
 
 def test_choice_lists_are_the_ones_the_library_checks():
     """The parser's lists (import-light modules) are the very objects the acting modules validate against."""
-    from agents_free_training import choices, probe, run_logger, study, study_executors
-    from kernels import choices as kernel_choices, generate
+    from agents_free_training import cli_choices as choices, probe, run_logger, study, study_executors
+    from kernels import generate, generate_options as kernel_choices
 
     assert study.EXPERIMENTS is choices.EXPERIMENTS
     assert study_executors.EXECUTORS is choices.STUDY_EXECUTORS

@@ -1,0 +1,208 @@
+"""What each `simb` subcommand does: turns its parsed flags into one library call and prints what it did.
+
+Split from cli.py (the parser) so that `simb --help` and a mistyped flag never import this module's library
+(torch, warp, torchrl, matplotlib); cli.main imports it once a command runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from kernels.generate import chunk_status, generate_dataset, parse_shard, verify_dataset
+from kernels.scene_config import PRESETS, preset
+from kernels.show import show_video
+from kernels.simb_errors import SimbError
+
+from .cli_args import overrides_from_args
+from .demo import format_side_by_side, run_demo
+from .distributed import World, check_processes, launch, torchrun_world_size, worker_argv
+from .errors import StudyError
+from .evaluate import evaluate_run, one_line
+from .learning_curve import CURVE_CELLS, learning_curve_report
+from .plots import feature_map_picture
+from .probe import format_probe_table, probe_grid, probe_position, scene_frames
+from .run_config import config_json, resolve_config
+from .run_dir import CHECKPOINT, load_trained_model, read_json, run_name
+from .study import run_study_jobs, select_cells, write_report
+from .study_executors import make_executor
+from .trainer import Trainer
+
+def scene_config_from_args(a: argparse.Namespace):
+    over = dict(height=a.height, width=a.width, num_balls=a.balls, radius=a.radius)
+    base = PRESETS[a.preset]
+    if a.border_min is not None or a.border_max is not None:
+        lo = a.border_min if a.border_min is not None else base.border_range[0]
+        hi = a.border_max if a.border_max is not None else base.border_range[1]
+        over["border_range"] = (lo, hi)
+    if a.bar_min is not None or a.bar_max is not None:
+        if base.bar_center_range is None and (a.bar_min is None or a.bar_max is None):
+            raise SimbError("bar_center_range: a preset without a bar needs both --bar-min and --bar-max")
+        lo = a.bar_min if a.bar_min is not None else base.bar_center_range[0]
+        hi = a.bar_max if a.bar_max is not None else base.bar_center_range[1]
+        over["bar_center_range"] = (lo, hi)
+    return preset(a.preset, **over)
+
+
+
+def cmd_generate(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    shard = parse_shard(a.shard) if a.shard is not None else None
+    cfg = scene_config_from_args(a)
+    root = generate_dataset(a.out, cfg, a.preset, a.split, a.videos, a.frames, a.seed, workers=a.workers,
+                            force=a.force, chunk_size=a.chunk_size, progress=not a.quiet, shard=shard,
+                            executor=a.executor)
+    if a.quiet:
+        return 0
+    if shard is None:
+        print(f"wrote {root}")
+        return 0
+    done, total, complete = chunk_status(root)
+    if complete:
+        print(f"wrote shard {a.shard} of {root}; the dataset is complete ({total} chunk(s))")
+    else:
+        print(f"wrote shard {a.shard} of {root}; {done} of {total} chunk(s) finished: the dataset is complete once "
+              f"every shard has run")
+    return 0
+
+
+def cmd_verify(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    report = verify_dataset(a.dir)
+    print(report.message)
+    return 0 if report.ok else 1
+
+
+def cmd_show(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    print(f"wrote {show_video(a.dir, a.video, a.out, frames=a.sheet_frames)}")
+    return 0
+
+
+def train_overrides(a: argparse.Namespace) -> dict:
+    """The flags given, on top of the config file given with --config (a run's config.json, or a bare config)."""
+    given = overrides_from_args(a)
+    if not a.config:
+        return given
+    saved = read_json(Path(a.config), "config file")
+    saved = saved.get("config", saved)
+    if not isinstance(saved.get("model"), dict):
+        raise StudyError(f"config={a.config!r}: needs a dict of TrainConfig fields with a 'model' dict")
+    return {**saved, **given, "model": {**saved["model"], **given.get("model", {})}}
+
+
+def cmd_train(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    cfg = resolve_config(train_overrides(a))
+    processes = check_processes(cfg, a.nproc)  # 1, --nproc K, or torchrun's WORLD_SIZE (checked against the config)
+    if a.print_config:
+        print(config_json(cfg))
+        return 0
+    run_dir = Path(a.run_dir) if a.run_dir else Path("runs") / run_name(cfg)
+    if processes > 1 and torchrun_world_size() is None:  # --nproc K: launch K copies of this command
+        return launch(processes, ["train", *worker_argv(parser, a, drop=("nproc",))], cfg.threads)
+    if processes > 1:  # one of K processes started by torchrun
+        with World(cfg) as world:
+            try:
+                result = Trainer(cfg, run_dir, progress=world.is_main and not a.quiet, force=a.force,
+                                 logger=a.logger, world=world).run()
+            except SimbError as e:
+                if world.is_main:
+                    raise
+                return getattr(e, "exit_status", 2)  # rank 0 prints the one line
+        if not world.is_main:
+            return 0
+    else:
+        result = Trainer(cfg, run_dir, progress=not a.quiet, force=a.force, logger=a.logger).run()
+    print(f"{run_dir}: {result.steps} steps, final loss {result.final_loss:.5g}, "
+          f"{result.samples_per_s:.1f} samples/s, data wait {100 * result.data_wait_fraction:.1f}% of step time")
+    if a.eval:
+        print(f"{run_dir}: " + one_line(evaluate_run(run_dir, progress=not a.quiet)))
+    return 0
+
+
+def cmd_eval(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    if not (Path(a.run_dir) / CHECKPOINT).exists():
+        raise StudyError(f"run_dir={a.run_dir!r}: no {CHECKPOINT} there (not a training run directory)")
+    given = dict(test_data=a.test_data, eval_window_stride=a.eval_window_stride, precise_bn_batches=a.precise_bn_batches)
+    overrides = {k: v for k, v in given.items() if v is not None}
+    print(f"{a.run_dir}: " + one_line(evaluate_run(a.run_dir, progress=not a.quiet, overrides=overrides)))
+    return 0
+
+
+def cmd_study(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    out = Path(a.out) if a.out else Path("studies") / a.experiment
+    base = overrides_from_args(a)
+    if a.experiment == "maps":
+        pic = feature_map_picture(out / "feature_maps.png", preset=base.get("preset", "simb"), runs_dir=a.runs,
+                                  protocol=base.get("protocol", "cpu-sweep"), model_overrides=base.get("model"))
+        print(f"wrote {pic}")
+        return 0
+    if a.experiment == "curve":
+        if len(a.seeds) != 1:
+            raise StudyError(f"seeds={a.seeds}: the curve is drawn for one seed; give one, e.g. --seeds 0")
+        runs = [out / "runs"] + ([Path(a.runs)] if a.runs else [])
+        report = learning_curve_report(out, runs, CURVE_CELLS, seed=a.seeds[0], protocol=base.get("protocol", "cpu-sweep"))
+        print(report.read_text())
+        print(f"wrote {report}")
+        return 0
+    executor = make_executor(a.executor, a.address, a.cpus_per_task, a.gpus_per_task, a.max_retries)
+    if a.report_only:
+        only = select_cells(a.experiment, a.cells) if a.cells else None  # --cells limits the report too
+        report, summary = write_report(a.experiment, out, only), None
+    else:
+        summary = run_study_jobs(a.experiment, out, a.seeds, base, progress=not a.quiet, cells=a.cells,
+                                 executor=executor)
+        report = summary.report
+    print(report.read_text())
+    print(f"wrote {report}")
+    if summary is None:
+        return 0
+    print(summary.line())
+    for line in summary.details():
+        print(f"simb study: {line}", file=sys.stderr if line.startswith("failed") else sys.stdout)
+    return summary.exit_status
+
+
+def cmd_probe(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    t0 = time.perf_counter()
+    kw = dict(num_boxes=a.num_boxes, seed=a.seed, source=a.source, norm_statistics=a.norm_statistics)
+    if a.run:
+        model, cfg, _ = load_trained_model(a.run)
+        frames = scene_frames(cfg.preset) if a.visual_frames == "scenes" else None
+        rows = [probe_position(cfg.model, model=model, frames_fn=frames, **kw)]
+    else:
+        overrides = overrides_from_args(a)
+        cfg = resolve_config({"preset": a.preset, "seed": a.seed, "model": overrides.get("model", {})})
+        biases = {"both": [True, False], "with": [True], "without": [False]}[a.biases]
+        frames = scene_frames(a.preset) if a.visual_frames == "scenes" else None
+        rows = probe_grid(cfg.model, a.inputs, a.padding_modes, biases, frames_fn=frames, **kw)
+    print(format_probe_table(rows))
+    print(f"({len(rows)} configuration(s), {a.num_boxes} boxes each, held-out R2 of a ridge fit box features -> "
+          f"centres; {time.perf_counter() - t0:.1f} s)")
+    if a.out:
+        Path(a.out).write_text(json.dumps(rows, indent=1))
+        print(f"wrote {a.out}")
+    return 0
+
+
+def cmd_demo(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    extra = {k: v for k, v in dict(train_videos=a.train_videos, test_videos=a.test_videos).items() if v is not None}
+    summary = run_demo(a.out, steps=a.steps, progress=not a.quiet, extra=extra)
+    print(format_side_by_side(summary))
+    print(f"picture of predicted against true trajectories: {summary['picture']}  "
+          f"(whole demo {summary['wall_time_s']:.0f} s)")
+    return 0
+
+
+def cmd_bench(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / f"bench_{a.which}.py"
+    if not script.exists():
+        raise StudyError(f"which={a.which!r}: {script} not found (benchmarks run from a source checkout)")
+    return subprocess.call([sys.executable, str(script), *(["--quick"] if a.quick else [])])
+
+
+COMMANDS = {"generate": cmd_generate, "verify": cmd_verify, "show": cmd_show, "train": cmd_train, "eval": cmd_eval,
+            "study": cmd_study, "probe": cmd_probe, "demo": cmd_demo, "bench": cmd_bench}
+"""Subcommand name -> its function, called with the parsed flags and the subcommand's own parser (train re-emits
+its flags from it for the processes of --nproc)."""
