@@ -164,7 +164,7 @@ def test_ctrl_c_cancels_the_tasks_and_stops_the_local_ray_instance(tmp_path, dat
         raylet = int(Path(f"/proc/{worker}/stat").read_text().split(")")[-1].split()[1])  # the worker's parent
         assert "raylet" in Path(f"/proc/{raylet}/cmdline").read_text()
         p.send_signal(signal.SIGINT)
-        code = p.wait(timeout=120)
+        code = p.wait(timeout=300)  # a bound, not a timing: at machine load 6-7 this wait once ran past 120 s
     finally:
         p.kill()
     _, err = p.communicate()
