@@ -25,11 +25,11 @@ for item in "$@"; do
     cells=$("${PYX[@]}" -c "from agents_free_training.study import experiment_cells; print(' '.join(c.name for c in experiment_cells('$exp')))")
   fi
   for cell in $cells; do
-    log="$out/logs/$cell-s$seed.log"
+    log="$out/logs/$cell-s$seed.log"  # appended to: a later pass over a finished cell must not erase its training pass
     start=$(date +%s)
     # shellcheck disable=SC2086
     "${SIMB[@]}" study --experiment "$exp" --cells "$cell" --seeds "$seed" --out "$out" --protocol cpu-sweep \
-        --threads "$THREADS" --data-root data --quiet ${STUDY_FLAGS:-} >"$log" 2>&1
+        --threads "$THREADS" --data-root data --quiet ${STUDY_FLAGS:-} >>"$log" 2>&1
     rc=$?
     # A --cells run reports only its own cell: rebuild the experiment's whole report from every finished run.
     "${SIMB[@]}" study --experiment "$exp" --out "$out" --report-only >/dev/null 2>>"$log"

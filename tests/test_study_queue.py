@@ -1,0 +1,28 @@
+"""scripts/study_queue.sh, the background study runner, on one tiny cell run twice (no commits)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+CELL = "simb-fixed_random-zeros-p1-bias"
+
+
+def test_a_second_pass_keeps_the_first_pass_log_and_skips_the_finished_cell(tmp_path):
+    """Several streams pass over one cell list; a later pass over a finished cell used to overwrite the log of the
+    pass that trained it."""
+    out = tmp_path / "E3"
+    env = {**os.environ, "PY": sys.executable, "SIMB_STUDY_NO_COMMIT": "1", "STUDY_CELLS": CELL,
+           "STUDY_OUT": str(out), "STUDY_FLAGS": f"--protocol tiny --steps 2 --data-root {tmp_path / 'data'}"}
+    for _ in range(2):
+        r = subprocess.run(["bash", str(ROOT / "scripts" / "study_queue.sh"), "E3:0"], cwd=tmp_path, env=env,
+                           capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, r.stderr
+    log = (out / "logs" / f"{CELL}-s0.log").read_text()
+    assert "1 trained, 0 done before" in log and "0 trained, 1 done before" in log, log
+    queue = (out / "logs" / "queue.log").read_text().splitlines()
+    assert len(queue) == 2 and all(f"E3 {CELL} seed 0: exit 0" in line for line in queue), queue
+    assert (out / "report.md").exists()
