@@ -13,7 +13,7 @@ import sys
 import time
 from pathlib import Path
 
-from kernels.generate import chunk_status, generate_dataset, parse_shard, verify_dataset
+from kernels.generate import generate_dataset, parse_shard, verify_dataset
 from kernels.scene_config import PRESETS, preset
 from kernels.show import show_video
 from kernels.simb_errors import SimbError
@@ -52,17 +52,21 @@ def scene_config_from_args(a: argparse.Namespace):
 def cmd_generate(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     shard = parse_shard(a.shard) if a.shard is not None else None
     cfg = scene_config_from_args(a)
+    seen = []  # (finished chunks, chunks, completed by this shard), recorded under the lock: asking again after it
+    #            is released could find the dataset completed by another shard a moment later, and claim it here
     root = generate_dataset(a.out, cfg, a.preset, a.split, a.videos, a.frames, a.seed, workers=a.workers,
                             force=a.force, chunk_size=a.chunk_size, progress=not a.quiet, shard=shard,
-                            executor=a.executor)
+                            executor=a.executor, on_shard_end=lambda *outcome: seen.append(outcome))
     if a.quiet:
         return 0
     if shard is None:
         print(f"wrote {root}")
         return 0
-    done, total, complete = chunk_status(root)
-    if complete:
+    done, total, completed_here = seen[0]
+    if completed_here:
         print(f"wrote shard {a.shard} of {root}; the dataset is complete ({total} chunk(s))")
+    elif done >= total:
+        print(f"wrote shard {a.shard} of {root}; another shard had already completed the dataset ({total} chunk(s))")
     else:
         print(f"wrote shard {a.shard} of {root}; {done} of {total} chunk(s) finished: the dataset is complete once "
               f"every shard has run")

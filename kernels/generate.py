@@ -29,7 +29,7 @@ import shutil
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -672,6 +672,7 @@ def generate_dataset(
     progress: bool = True,
     shard: tuple[int, int] | None = None,
     executor: str = "local",
+    on_shard_end: Callable[[int, int, bool], None] | None = None,
 ) -> Path:
     """Write (or resume) a dataset; returns its directory. Raises SimbError (one line) on bad input before writing
     anything; force=True replaces a simb dataset there, once the new one is complete.
@@ -694,6 +695,9 @@ def generate_dataset(
             one that finds every chunk finished marks the dataset complete. Any split gives the same bytes.
         executor: "local" (worker processes on this machine) or "ray" (each chunk a Ray task: the `cluster` extra; on the
             cluster RAY_ADDRESS names, else on a local Ray started for this call).
+        on_shard_end: with shard, called once inside the shard's last locked section with (finished chunks, chunks,
+            whether this call marked the dataset complete): what the shard saw before other shards move on, so a
+            report of it cannot be overtaken by another shard completing the dataset a moment later.
 
     Example:
         >>> import tempfile
@@ -735,7 +739,7 @@ def generate_dataset(
     if shard is not None:
         try:
             return _generate_shard(root, where, space_at, scene_config, preset_name, split, videos, frames, seed,
-                                   workers, chunk_size, progress, shard, executor)
+                                   workers, chunk_size, progress, shard, executor, on_shard_end)
         except OSError as e:
             raise SimbError(f"{where}: {e.strerror or e} ({e.filename}); finished chunks are kept: rerun the same "
                             f"command to resume") from None
@@ -847,7 +851,8 @@ def _check_same(existing: dict, req: GenerateRequest, where: str) -> None:
 
 
 def _generate_shard(root: Path, where: str, space_at: Path, cfg, preset_name, split, videos, frames, seed, workers,
-                    chunk_size, progress, shard: tuple[int, int], executor: str) -> Path:
+                    chunk_size, progress, shard: tuple[int, int], executor: str,
+                    on_shard_end: Callable[[int, int, bool], None] | None = None) -> Path:
     """Shard (i, n) of a dataset, beside any other shards running now (see the module's docstring)."""
     i, n = shard
     existing, req = _shard_request(root, cfg, preset_name, split, videos, frames, seed, chunk_size)
@@ -888,8 +893,11 @@ def _generate_shard(root: Path, where: str, space_at: Path, cfg, preset_name, sp
         target.render(pending, share, workers, progress, executor, desc=f" shard {i}/{n}")
         with lock.section():  # the shard that finds every chunk finished completes the metadata, once
             meta = read_meta(root) or {}
-            if not meta.get("complete") and target.all_done():
+            completed_here = not meta.get("complete") and target.all_done()
+            if completed_here:
                 target.finish(t0)
+            if on_shard_end is not None:
+                on_shard_end(len(_done_chunks(root)), req.num_chunks, completed_here)
         return root
     finally:
         lock.release()

@@ -115,9 +115,34 @@ def test_shards_as_concurrent_processes_give_the_bytes_of_one_process(tmp_path, 
     assert [p.exitcode for p in procs] == [0] * n
     said = [(tmp_path / f"out{i}").read_text() for i in range(1, n + 1)]
     assert sum("the dataset is complete (5 chunk(s))" in t for t in said) == 1, said
-    assert sum("finished: the dataset is complete once every shard has run" in t for t in said) == n - 1, said
+    # The others finished before every chunk was (or after the dataset was completed, if they reached the last
+    # locked section later): what each says is what it saw under the lock, not what the directory shows afterwards.
+    assert sum("finished: the dataset is complete once every shard has run" in t
+               or "another shard had already completed the dataset" in t for t in said) == n - 1, said
     assert tree(root) == reference
     assert gen.verify_dataset(root).ok
+
+
+def test_a_shard_reports_what_it_saw_not_what_another_shard_did_after(tmp_path, monkeypatch, capsys):
+    """The CI defect: shard 1 of 2 released its lock, shard 2 completed the dataset, and only then did shard 1's
+    report look at the directory and claim the dataset complete, so two shards said they completed it."""
+    import agents_free_training.commands as commands
+    from agents_free_training.cli import main
+
+    real = commands.generate_dataset
+
+    def then_the_other_shard(*args, **kw):
+        root = real(*args, **kw)  # shard 1/2 has finished and released its lock; before it reports, shard 2 runs
+        small(root, shard=(2, 2))
+        return root
+
+    monkeypatch.setattr(commands, "generate_dataset", then_the_other_shard)
+    root = tmp_path / "d"
+    assert main(["generate", "--preset", "simb", "--videos", "5", "--frames", "3", "--seed", "4", "--chunk-size", "1",
+                 "--out", str(root), "--shard", "1/2"]) == 0
+    said = capsys.readouterr().out
+    assert "2 of 5 chunk(s) finished: the dataset is complete once every shard has run" in said, said
+    assert gen.read_meta(root)["complete"]  # shard 2 did complete it
 
 
 # --- a killed shard resumes ------------------------------------------------------------------------------------
