@@ -1,7 +1,9 @@
-"""scripts/study_queue.sh, the background study runner, on one tiny cell run twice (no commits)."""
+"""scripts/study_queue.sh, the background study runner, on one tiny cell run twice, and scripts/precise_bn_followup.sh
+on the run it trained (no commits)."""
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -26,3 +28,22 @@ def test_a_second_pass_keeps_the_first_pass_log_and_skips_the_finished_cell(tmp_
     queue = (out / "logs" / "queue.log").read_text().splitlines()
     assert len(queue) == 2 and all(f"E3 {CELL} seed 0: exit 0" in line for line in queue), queue
     assert (out / "report.md").exists()
+
+    # The precise-BN follow-up evaluates a copy; the study's own results stay as trained.
+    run = next((out / "runs").iterdir()).name
+    trained = (out / "runs" / run / "results.json").read_text()
+    follow = tmp_path / "E3-precise-bn"
+    script = ["bash", str(ROOT / "scripts" / "precise_bn_followup.sh"), "E3", str(out), str(follow)]
+    for bad in ("0", "x", "-1"):
+        r = subprocess.run(script + [bad, run], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2 and f"BATCHES={bad}: must be a positive integer" in r.stderr, r.stderr
+    for _ in range(2):  # the second pass finds the copy evaluated with 2 batches and skips it
+        r = subprocess.run(script + ["2", run, "no-such-run"], cwd=tmp_path, env=env, capture_output=True,
+                           text=True, timeout=600)
+        assert r.returncode == 0, r.stderr
+        assert "no-such-run: not a finished run" in r.stderr, r.stderr
+    evaluated = json.loads((follow / "runs" / run / "results.json").read_text())["eval"]
+    assert evaluated["precise_bn_batches"] == 2 and evaluated["precise_bn_layers"] > 0, evaluated
+    assert (out / "runs" / run / "results.json").read_text() == trained
+    assert len((follow / "logs" / "followup.log").read_text().splitlines()) == 1 + 2  # one eval; the missing run, twice
+    assert (follow / "report.md").exists()

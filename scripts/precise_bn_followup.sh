@@ -1,0 +1,39 @@
+#!/usr/bin/env bash
+# The precise-BatchNorm follow-up (issue 12.2): evaluates finished study runs again with BatchNorm statistics
+# recomputed from N training batches, in a copy of each run, so the study's own results.json stays as trained.
+#
+#   SIMB_CODE=.study-code bash scripts/precise_bn_followup.sh E1 results/E1-cpu-sweep results/E1-precise-bn-cpu-sweep \
+#       50 simb-ones-zeros-p1-bias-batch-cpu-sweep-s0 ...       # EXPERIMENT SRC DST BATCHES RUN... (names under SRC/runs)
+#
+# Each copy (config, metrics, checkpoint) goes to DST/runs/<run>; its results.json is what `simb eval --precise-bn-
+# batches N` writes there; DST/report.md (EXPERIMENT's tables, these runs only) is rebuilt from every evaluated copy. A copy already evaluated with N
+# batches is skipped, so a killed follow-up resumes. Commits touch only DST (as study_queue.sh does).
+set -uo pipefail
+cd "$(dirname "$0")/.."
+# shellcheck source=scripts/study_lib.sh
+. scripts/study_lib.sh
+if [ $# -lt 5 ]; then
+  echo "usage: $0 EXPERIMENT SRC_STUDY DST_STUDY BATCHES RUN..." >&2; exit 2
+fi
+exp=$1 src=$2 dst=$3 batches=$4; shift 4
+case $batches in ''|*[!0-9]*|0) echo "BATCHES=$batches: must be a positive integer" >&2; exit 2;; esac
+mkdir -p "$dst/runs" "$dst/logs"
+for run in "$@"; do
+  from="$src/runs/$run" to="$dst/runs/$run"
+  if [ ! -f "$from/checkpoint.pt" ] || [ ! -f "$from/results.json" ]; then
+    echo "$from: not a finished run (no checkpoint.pt or results.json); skipped" | tee -a "$dst/logs/followup.log" >&2
+    continue
+  fi
+  if [ -f "$to/results.json" ] && "${PYX[@]}" -c "import json,sys; sys.exit(json.load(open('$to/results.json'))['eval'].get('precise_bn_batches') != $batches)" 2>/dev/null; then
+    continue  # evaluated before with these batches
+  fi
+  mkdir -p "$to"
+  cp "$from/config.json" "$from/metrics.jsonl" "$to/"
+  cp "$from/checkpoint.pt" "$to/checkpoint.pt.part" && mv "$to/checkpoint.pt.part" "$to/checkpoint.pt"
+  start=$(date +%s)
+  "${SIMB[@]}" eval "$to" --precise-bn-batches "$batches" --quiet >>"$dst/logs/$run.log" 2>&1
+  rc=$?
+  "${SIMB[@]}" study --experiment "$exp" --out "$dst" --report-only >/dev/null 2>>"$dst/logs/$run.log"
+  echo "$(date '+%F %T') $run: precise BN ($batches batches) exit $rc, $(( $(date +%s) - start )) s" | tee -a "$dst/logs/followup.log"
+  commit "$dst" "precise-BN follow-up: $run ($batches batches, exit $rc)"
+done
