@@ -15,8 +15,8 @@ from tqdm import tqdm
 from .batches import EvalWindows, TrainBatches
 from .norm_statistics import recompute_batchnorm_statistics
 from .run_config import TrainConfig, autocast
-from .run_dir import (CHECKPOINT, METRICS, RESULTS, atomic_write_text, dataset_provenance, load_checkpoint,
-                      load_trained_model, read_json)
+from .run_dir import (METRICS, RESULTS, atomic_write_text, dataset_provenance, load_trained_model_and_checkpoint,
+                      read_json)
 from .seeds import random_input_seed
 from .windows import split_window
 
@@ -136,7 +136,8 @@ def evaluate_model(model, cfg: TrainConfig, progress: bool = True) -> dict:
 def evaluate_run(run_dir: str | os.PathLike, progress: bool = True, overrides: dict | None = None) -> dict:
     """Evaluate a run's last checkpoint and write results.json beside it."""
     run_dir = Path(run_dir)
-    model, cfg, step = load_trained_model(run_dir)
+    model, cfg, ckpt = load_trained_model_and_checkpoint(run_dir)
+    step = int(ckpt["step"])
     if overrides:
         cfg = dataclasses.replace(cfg, **overrides)  # validated like every TrainConfig
     # The run's directory name, not its path: results stay true when the directory moves.
@@ -144,7 +145,7 @@ def evaluate_run(run_dir: str | os.PathLike, progress: bool = True, overrides: d
                **evaluate_model(model, cfg, progress=progress),
                "nonfinite_grad_steps": nonfinite_grad_steps(run_dir),
                # Training's own clock (summed over resumes, as the checkpoint keeps it); eval_time_s is evaluation's.
-               "train_wall_time_s": round(float(load_checkpoint(run_dir / CHECKPOINT).get("train_time_s", float("nan"))), 3)}
+               "train_wall_time_s": round(float(ckpt.get("train_time_s", float("nan"))), 3)}
     old = read_json(run_dir / RESULTS, "results file") if (run_dir / RESULTS).exists() else {}
     old.update({"eval": results})
     atomic_write_text(run_dir / RESULTS, json.dumps(old, indent=1))

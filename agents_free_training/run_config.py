@@ -274,9 +274,9 @@ LOCATION_FIELDS = ("data_root", "train_data", "test_data")
 
 
 def portable_path(text: str) -> str:
-    """An absolute path inside the working directory written relative to it, so committed records name no machine."""
-    cwd = os.getcwd().rstrip("/") + "/"
-    return "./" + text[len(cwd):] if text.startswith(cwd) else text
+    """A command-line word as config.json records it: an absolute path inside the working directory relative to
+    it, as portable_location writes locations (so committed records name no machine); any other word as given."""
+    return portable_location(text) if os.path.isabs(text) else text
 
 
 def portable_location(text: str) -> str:

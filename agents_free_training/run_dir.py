@@ -156,8 +156,9 @@ def build_model(cfg: TrainConfig) -> RPCIN:
     return init_model(cfg.model, cfg.seed)
 
 
-def load_trained_model(run_dir: str | os.PathLike) -> tuple[RPCIN, TrainConfig, int]:
-    """The model of a run directory at its last checkpoint, in eval mode, with its config and step."""
+def load_trained_model_and_checkpoint(run_dir: str | os.PathLike) -> tuple[RPCIN, TrainConfig, dict]:
+    """The model of a run directory at its last checkpoint, in eval mode, with its config and the checkpoint (step,
+    training time, optimiser state), read once."""
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise StudyError(f"run_dir={str(run_dir)!r}: not a directory")
@@ -172,4 +173,10 @@ def load_trained_model(run_dir: str | os.PathLike) -> tuple[RPCIN, TrainConfig, 
     if cfg.device.startswith("cuda") and torch.cuda.is_available():
         model = model.to(cfg.device)
     model.eval()
+    return model, cfg, ckpt
+
+
+def load_trained_model(run_dir: str | os.PathLike) -> tuple[RPCIN, TrainConfig, int]:
+    """The model of a run directory at its last checkpoint, in eval mode, with its config and step."""
+    model, cfg, ckpt = load_trained_model_and_checkpoint(run_dir)
     return model, cfg, int(ckpt["step"])

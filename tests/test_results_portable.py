@@ -31,6 +31,7 @@ def test_a_study_given_absolute_paths_writes_none(tmp_path):
     run = next((out / "runs").iterdir())
     meta = json.loads((run / "config.json").read_text())
     assert meta["config"]["data_root"] == "data"
+    assert meta["argv"][meta["argv"].index("--data-root") + 1] == "data"  # spelled as the config spells it
     assert len(meta["git_commit"].removesuffix("-dirty")) == 40 and meta["packages"]["torch"].startswith("2.")
     assert {"cores", "cpu", "bf16_support"} <= set(meta["machine"]) and meta["machine"]["cores"] >= 1
     assert meta["config"]["precision"] in ("fp32", "bf16")  # auto is resolved before it is recorded
