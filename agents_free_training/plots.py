@@ -26,7 +26,19 @@ FAIL_COLOUR, PASS_COLOUR = "#c44", "#48c"
 
 
 def study_plot(experiment: str, rows: list[dict], path: Path) -> Path | None:
-    """P1 by cell against the constant predictor; error bars are the std over seeds (none with one seed)."""
+    """P1 by cell against the constant predictor, saved at path (None when no cell has finished yet); the title
+    names the study's folder (e.g. a follow-up's) when it is not just the experiment."""
+    name = path.parent.name if path.parent.name and path.parent.name != experiment else None
+    fig = study_figure(experiment, rows, name)
+    if fig is None:
+        return None
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=130)
+    return path
+
+
+def study_figure(experiment: str, rows: list[dict], study_name: str | None = None) -> Figure | None:
+    """The figure of study_plot; error bars are the std over seeds (none with one seed)."""
     done = [r for r in rows if r["P1"] is not None]
     if not done:
         return None
@@ -46,6 +58,7 @@ def study_plot(experiment: str, rows: list[dict], path: Path) -> Path | None:
         ax.bar(range(len(done)), [r["P1"] for r in done], yerr=spread([r["P1_std"] for r in done]), capsize=2,
                color=[FAIL_COLOUR if r["fails"] and all(r["fails"]) else PASS_COLOUR for r in done])
         ax.set_xticks(range(len(done)), labels, rotation=90, fontsize=6)
+        ax.set_xlim(-0.6, len(done) - 0.4)  # every cell's slot, also an end cell that has no finite bar to scale to
         # Cells whose eval overflowed have no finite P1 to draw: say so where their bar would be, not leave a gap.
         for k, r in enumerate(done):
             if not math.isfinite(r["P1"]):
@@ -53,13 +66,11 @@ def study_plot(experiment: str, rows: list[dict], path: Path) -> Path | None:
     ax.axhline(statistics.fmean(r["P1_constant"] for r in done), color="k", ls="--", lw=1, label="constant predictor")
     seeds = sorted({s for r in done for s in r["seeds"]})
     ax.set_ylabel("P1 (lower is better)")
-    ax.set_title(f"{experiment}: P1 by cell ({'mean ± std over seeds ' if several else 'seed '}"
+    ax.set_title(f"{study_name or experiment}: P1 by cell ({'mean ± std over seeds ' if several else 'seed '}"
                  f"{', '.join(map(str, seeds))}; red: fails to encode position)", fontsize=9)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=130)
-    return path
+    return fig
 
 
 @torch.no_grad()
