@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -47,3 +48,17 @@ def test_a_location_spelled_absolute_or_relative_is_one_run(tmp_path, monkeypatc
     outside = resolve_config({"protocol": "tiny", "data_root": "/elsewhere/data"})
     assert json.loads(config_json(absolute))["data_root"] == json.loads(config_json(rel))["data_root"] == "data"
     assert json.loads(config_json(outside))["data_root"] == "/elsewhere/data"  # outside: kept as given
+
+
+MACHINE_PATH = re.compile(r"(?<![\w.~-])/(?:work|tmp|root|home|check|Users|mnt|scratch|var|opt)/")
+
+
+def test_committed_results_name_no_machine_path():
+    """Every committed file under results/ (configs, metrics, results, reports, the queue's logs): no absolute path
+    of the machine that made it. Earlier precision runs recorded their data root and their log lines absolute."""
+    listed = subprocess.run(["git", "ls-files", "-z", "results"], cwd=ROOT, capture_output=True, check=True).stdout
+    files = [ROOT / name for name in listed.decode().split("\0") if name and not name.endswith(".png")]
+    assert files, "no committed results found"
+    named = [f"{p.relative_to(ROOT)}: {m.group(0)}..." for p in files if p.is_file()
+             for m in [MACHINE_PATH.search(p.read_text(errors="replace"))] if m]
+    assert not named, named[:10]
