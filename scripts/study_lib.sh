@@ -9,7 +9,13 @@ if [ -n "${SIMB_CODE:-}" ]; then
 fi
 SIMB=("${PYX[@]}" -m agents_free_training.cli)
 
+portable_logs() {  # portable_logs DIR: cut this checkout's absolute prefix from DIR's logs (warnings name source
+  # files by absolute path), so committed results name no machine (tests/test_results_portable.py)
+  find "$1" -name '*.log' -type f -exec sed -i "s#$PWD/##g" {} + 2>/dev/null || true
+}
+
 commit() {  # commit PATH MESSAGE: retried while another git process holds the index
+  portable_logs "$1"
   [ "${SIMB_STUDY_NO_COMMIT:-0}" = 1 ] && return 0
   for _ in 1 2 3 4 5 6 7 8 9 10; do
     if git add -- "$1" 2>/dev/null && git commit -q -m "$2" -- "$1" 2>/dev/null; then return 0; fi

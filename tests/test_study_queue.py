@@ -19,11 +19,15 @@ def test_a_second_pass_keeps_the_first_pass_log_and_skips_the_finished_cell(tmp_
     out = tmp_path / "E3"
     env = {**os.environ, "PY": sys.executable, "SIMB_STUDY_NO_COMMIT": "1", "STUDY_CELLS": CELL,
            "STUDY_OUT": str(out), "STUDY_FLAGS": f"--protocol tiny --steps 2 --data-root {tmp_path / 'data'}"}
-    for _ in range(2):
+    for k in range(2):
         r = subprocess.run(["bash", str(ROOT / "scripts" / "study_queue.sh"), "E3:0"], cwd=tmp_path, env=env,
                            capture_output=True, text=True, timeout=600)
         assert r.returncode == 0, r.stderr
+        if k == 0:  # what a warning line looks like: the source file by absolute path (cut before committing)
+            with open(out / "logs" / f"{CELL}-s0.log", "a") as f:
+                f.write(f"{ROOT}/agents_free_training/plots.py:59: UserWarning: Tight layout not applied.\n")
     log = (out / "logs" / f"{CELL}-s0.log").read_text()
+    assert str(ROOT) not in log and "\nagents_free_training/plots.py:59: UserWarning" in log, log
     assert "1 trained, 0 done before" in log and "0 trained, 1 done before" in log, log
     queue = (out / "logs" / "queue.log").read_text().splitlines()
     assert len(queue) == 2 and all(f"E3 {CELL} seed 0: exit 0" in line for line in queue), queue
