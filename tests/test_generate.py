@@ -15,6 +15,8 @@ from tensordict import TensorDict
 import kernels.generate as gen
 from kernels import SimbError, preset
 
+from cli_kill import kill_generate_mid_run
+
 KEYS = ["pixels", "boxes", "position", "velocity", "ball_mask", "env_mask", "borders", "bar_center", "seed", "scene_index"]
 
 
@@ -110,18 +112,7 @@ def test_resume_after_kill_of_the_cli(tmp_path):
     args = ["generate", "--preset", "simb", "--videos", "24", "--frames", "40", "--seed", "5", "--chunk-size", "2", "--quiet"]
     simb(*args, "--out", tmp_path / "full")
     part = tmp_path / "part"
-    p = subprocess.Popen([sys.executable, "-m", "agents_free_training.cli", *args, "--out", str(part)],
-                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        import time
-
-        deadline = time.time() + 120
-        while time.time() < deadline and len(list((part / "chunks").glob("*.json"))) < 2:
-            time.sleep(0.01)
-    finally:
-        p.kill()
-        p.wait()
-    done = len(list((part / "chunks").glob("*.json")))
+    done = len(kill_generate_mid_run(args, part))
     assert 2 <= done < 12  # really killed mid-way
     simb(*args, "--out", part)
     assert_same_data(tmp_path / "full", part)

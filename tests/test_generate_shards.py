@@ -17,6 +17,8 @@ import kernels.generate as gen
 from kernels import SimbError, preset
 from kernels.dir_lock import DirLock, SharedDirLock
 
+from cli_kill import kill_generate_mid_run
+
 SIMB = dict(scene_config=preset("simb"), preset_name="simb", split="train", seed=4, progress=False)
 CLI = [sys.executable, "-m", "agents_free_training.cli"]
 
@@ -152,16 +154,7 @@ def test_a_killed_shard_resumes(tmp_path):
     full = gen.generate_dataset(tmp_path / "full", preset("simb"), "simb", "train", 24, 40, 5, chunk_size=2,
                                 progress=False)
     part = tmp_path / "part"
-    p = subprocess.Popen([*CLI, *args, "--out", str(part), "--shard", "1/2"],
-                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        deadline = time.time() + 120
-        while time.time() < deadline and len(list((part / "chunks").glob("*.json"))) < 2:
-            time.sleep(0.01)
-    finally:
-        p.kill()
-        p.wait()
-    done = sorted(int(q.name[:6]) for q in (part / "chunks").glob("*.json"))
+    done = kill_generate_mid_run([*args, "--shard", "1/2"], part)
     assert 2 <= len(done) < 6 and max(done) < 6, done  # really killed mid-way, inside its share (chunks 0-5)
     kw = dict(videos=24, frames=40, seed=5, chunk_size=2)
     gen.generate_dataset(part, **{**SIMB, **kw}, shard=(2, 2))
