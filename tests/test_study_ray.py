@@ -150,15 +150,18 @@ def test_the_command_joins_a_cluster_given_by_address(tmp_path, data_root, ray_c
 
 def test_ctrl_c_cancels_the_tasks_and_stops_the_local_ray_instance(tmp_path, data_root, ray_cluster):
     out = tmp_path / "E3"
-    # A run far longer than the test. With 200 steps a CI run at low load saw the study end normally (exit 0, nothing
-    # on stderr) after the Ctrl-C: most likely the task finished between the test seeing its lock and the signal.
+    # A run far longer than the test, so only the Ctrl-C can end it.
     steps = 100_000
     _, (job,) = study_jobs("E3", out, [0], base(data_root, steps=steps, threads=1), CELLS[:1])
     p = subprocess.Popen([sys.executable, "-m", "agents_free_training.cli", "study", "--experiment", "E3", "--protocol",
                           "tiny", "--steps", str(steps), "--seeds", "0", "--cells", CELLS[0], "--data-root", data_root,
                           "--out", out, "--executor", "ray", "--quiet"], cwd=ROOT, stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True,
-                         env={k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"})  # the fixture's, else joined
+                         env={k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"},  # the fixture's, else joined
+                         # Ctrl-C as a terminal delivers it: a suite started in the background of a non-interactive
+                         # shell inherits SIGINT ignored, and Python then installs no KeyboardInterrupt handler, so
+                         # the study ran on (to exit 0 with 200 steps, or past the wait below).
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         end = time.monotonic() + 300
         while (worker := lock_holder_pid(job.job_dir)) is None and time.monotonic() < end and p.poll() is None:
