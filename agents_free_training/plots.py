@@ -55,15 +55,23 @@ def study_figure(experiment: str, rows: list[dict], study_name: str | None = Non
         ax.set_xticks([1, 2, 3, 4])
     else:
         labels = [f"{r['row']}\n{r['col']}" for r in done]
-        ax.bar(range(len(done)), [r["P1"] for r in done], yerr=spread([r["P1_std"] for r in done]), capsize=2,
+        # An eval overflow is drawn as a label, not a bar: a finite but astronomic P1 (1e20) would flatten the rest.
+        overflow = [not math.isfinite(r["P1"]) or (bool(r.get("verdicts")) and
+                                                  all(v == "eval overflow" for v in r["verdicts"])) for r in done]
+        heights = [math.nan if o else r["P1"] for r, o in zip(done, overflow)]
+        ax.bar(range(len(done)), heights, yerr=spread([r["P1_std"] for r in done]), capsize=2,
                color=[FAIL_COLOUR if r["fails"] and all(r["fails"]) else PASS_COLOUR for r in done])
         ax.set_xticks(range(len(done)), labels, rotation=90, fontsize=6)
         ax.set_xlim(-0.6, len(done) - 0.4)  # every cell's slot, also an end cell that has no finite bar to scale to
         # Cells whose eval overflowed have no finite P1 to draw: say so where their bar would be, not leave a gap.
         for k, r in enumerate(done):
-            if not math.isfinite(r["P1"]):
+            if overflow[k]:
                 ax.text(k, 2, "eval overflow ✗", rotation=90, ha="center", va="bottom", fontsize=7, color=FAIL_COLOUR)
-    ax.axhline(statistics.fmean(r["P1_constant"] for r in done), color="k", ls="--", lw=1, label="constant predictor")
+    constant = statistics.fmean(r["P1_constant"] for r in done)
+    ax.axhline(constant, color="k", ls="--", lw=1, label="constant predictor")
+    if experiment != "E3":  # from 0, and tall enough for the constant's line where every drawn cell overflowed
+        drawn = [h + ((r["P1_std"] or 0) if several else 0) for h, r in zip(heights, done) if math.isfinite(h)]
+        ax.set_ylim(0, 1.08 * max(drawn + [constant]))
     seeds = sorted({s for r in done for s in r["seeds"]})
     ax.set_ylabel("P1 (lower is better)")
     ax.set_title(f"{study_name or experiment}: P1 by cell ({'mean ± std over seeds ' if several else 'seed '}"

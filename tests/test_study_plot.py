@@ -8,10 +8,12 @@ import math
 from agents_free_training.plots import study_figure, study_plot
 
 
-def row(col: str, p1: float | None, fails: bool = False) -> dict:
-    return {"cell": f"simb-ones-{col}-p1-bias", "row": "ones", "col": col, "seeds": [0] if p1 is not None else [],
-            "P1": p1, "P1_std": 0.0, "P1_constant": 150.7, "fails": [fails] if p1 is not None else [],
-            "verdicts": []}
+def row(col: str, p1: float | None, fails: bool = False, verdict: str | None = None) -> dict:
+    done = p1 is not None
+    return {"cell": f"simb-ones-{col}-p1-bias", "row": "ones", "col": col, "seeds": [0] if done else [],
+            "P1": p1, "P1_std": 0.0, "P1_constant": 150.7, "fails": [fails] if done else [],
+            "verdicts": [verdict or ("eval overflow" if done and not math.isfinite(p1) else "fails" if fails
+                                     else "learns")] if done else []}
 
 
 def test_an_overflowed_last_cell_keeps_its_slot_and_label_inside_the_axes():
@@ -34,3 +36,18 @@ def test_the_title_names_a_follow_up_folder(tmp_path):
     path = study_plot("E1", rows, tmp_path / "E1-precise-bn-cpu-sweep" / "E1_P1.png")
     assert path.stat().st_size > 0
     assert study_plot("E1", [row("zeros", None)], tmp_path / "x.png") is None and not (tmp_path / "x.png").exists()
+
+
+def test_a_finite_eval_overflow_is_a_label_not_a_bar_that_flattens_the_rest():
+    """The defect: exact numerics' constant cells overflow to a finite P1 of ~1e20, drawn as a bar, which made
+    the y axis 1e20 tall and flattened every other bar and the constant predictor's line to zero."""
+    rows = [row("zeros", 65.7), row("reflect", 2.6e20, True, verdict="eval overflow")]
+    ax = study_figure("E1", rows).axes[0]
+    assert ax.get_ylim()[1] < 1000, ax.get_ylim()
+    assert [t.get_position()[0] for t in ax.texts if "eval overflow" in t.get_text()] == [1]
+
+
+def test_when_every_cell_overflows_the_axes_still_hold_the_constant_line_and_the_labels():
+    ax = study_figure("E1", [row("zeros", 1.3e20, True, "eval overflow"), row("reflect", math.nan, True)]).axes[0]
+    bottom, top = ax.get_ylim()
+    assert bottom == 0 and 150.7 < top < 200 and len(ax.texts) == 2
