@@ -6,8 +6,9 @@
 #       50 simb-ones-zeros-p1-bias-batch-cpu-sweep-s0 ...       # EXPERIMENT SRC DST BATCHES RUN... (names under SRC/runs)
 #
 # Each copy (config, metrics, checkpoint) goes to DST/runs/<run>; its results.json is what `simb eval --precise-bn-
-# batches N` writes there; DST/report.md (EXPERIMENT's tables, these runs only) is rebuilt from every evaluated copy. A copy already evaluated with N
-# batches is skipped, so a killed follow-up resumes. Commits touch only DST (as study_queue.sh does).
+# batches N` writes there; DST/report.md (EXPERIMENT's tables, these runs only) is rebuilt from every evaluated
+# copy. A copy already evaluated with N batches is skipped, so a killed follow-up resumes. Commits touch only DST
+# (as study_queue.sh does).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 # shellcheck source=scripts/study_lib.sh
@@ -24,7 +25,10 @@ for run in "$@"; do
     echo "$from: not a finished run (no checkpoint.pt or results.json); skipped" | tee -a "$dst/logs/followup.log" >&2
     continue
   fi
-  if [ -f "$to/results.json" ] && "${PYX[@]}" -c "import json,sys; sys.exit(json.load(open('$to/results.json'))['eval'].get('precise_bn_batches') != $batches)" 2>/dev/null; then
+  # The path goes in as an argument, not into the code: a directory name with a quote cannot break the check.
+  if [ -f "$to/results.json" ] && "${PYX[@]}" -c 'import json, sys
+sys.exit(json.load(open(sys.argv[1]))["eval"].get("precise_bn_batches") != int(sys.argv[2]))' \
+      "$to/results.json" "$batches" 2>/dev/null; then
     continue  # evaluated before with these batches
   fi
   mkdir -p "$to"
