@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import time
 from pathlib import Path
@@ -39,6 +40,13 @@ VERDICTS = {
                      "the steps whose non-finite gradients were zeroed",
 }
 """What each verdict of a cell means (the evaluator gives one, the report prints it)."""
+
+
+def every_seed_overflowed(row: dict) -> bool:
+    """True when a study row (study.collect) has no P1 to show: every seed's evaluation overflowed, or its P1 is not
+    finite. The report's table and its plot both print such a cell as 'eval overflow', never as a number."""
+    verdicts = row.get("verdicts") or []
+    return not math.isfinite(row["P1"]) or (bool(verdicts) and all(v == "eval overflow" for v in verdicts))
 
 
 def recalibrate_batchnorm(model: torch.nn.Module, cfg: TrainConfig, num_batches: int) -> int:

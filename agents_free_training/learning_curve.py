@@ -68,7 +68,7 @@ def learning_curve_report(out: Path, run_dirs: list[Path], cells: list[tuple[str
     if len(batches) > 1:
         raise StudyError(f"runs: the curve's runs have several batch sizes ({sorted(batches)}); keep one")
     plot = learning_curve_plot(points, constant, out / "curve_P1.png", title, batches.pop())
-    lines = [f"# Learning curve: P1 (1000 x squared centre error) against training steps", "",
+    lines = ["# Learning curve: P1 (1000 x squared centre error) against training steps", "",
              f"Written {time.strftime('%Y-%m-%d %H:%M')}; seed {seed}; protocol {protocol} with --steps changed "
              f"(warm-up 50 steps, cosine decay and the tau ramp follow each run's own length). Constant predictor "
              f"P1 {constant:.1f}; a run fails to encode position above {0.9 * constant:.1f}.", "",

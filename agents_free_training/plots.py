@@ -16,6 +16,7 @@ from kernels.generate import render_videos
 from kernels.scene_config import PRESETS
 
 from .batches import EvalWindows
+from .evaluate import every_seed_overflowed
 from .model_config import HOURGLASS_INPUTS, PADDING_MODES
 from .run_config import resolve_config
 from .run_dir import CHECKPOINT, build_model, load_trained_model, run_name
@@ -54,10 +55,13 @@ def study_figure(experiment: str, rows: list[dict], study_name: str | None = Non
         ax.set_xlabel("padding size p")
         ax.set_xticks([1, 2, 3, 4])
     else:
-        labels = [f"{r['row']}\n{r['col']}" for r in done]
         # An eval overflow is drawn as a label, not a bar: a finite but astronomic P1 (1e20) would flatten the rest.
-        overflow = [not math.isfinite(r["P1"]) or (bool(r.get("verdicts")) and
-                                                  all(v == "eval overflow" for v in r["verdicts"])) for r in done]
+        # A cell where only some seeds overflowed has a bar over the others (study.summarise_seeds); its label counts
+        # the overflowed ones.
+        overflow = [every_seed_overflowed(r) for r in done]
+        labels = [f"{r['row']}\n{r['col']}" + (f"\n{len(r['overflowed_seeds'])}/{len(r['seeds'])} eval overflow"
+                                              if r.get("overflowed_seeds") and not o else "")
+                  for r, o in zip(done, overflow)]
         heights = [math.nan if o else r["P1"] for r, o in zip(done, overflow)]
         ax.bar(range(len(done)), heights, yerr=spread([r["P1_std"] for r in done]), capsize=2,
                color=[FAIL_COLOUR if r["fails"] and all(r["fails"]) else PASS_COLOUR for r in done])

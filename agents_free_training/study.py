@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import statistics
 import time
 from dataclasses import dataclass, field
@@ -10,7 +11,7 @@ from pathlib import Path
 
 from .cli_choices import EXPERIMENTS
 from .errors import StudyError
-from .evaluate import VERDICTS, nonfinite_grad_steps
+from .evaluate import VERDICTS, every_seed_overflowed, nonfinite_grad_steps
 from .model_config import HOURGLASS_INPUTS, PADDING_MODES
 from .plots import study_plot
 from .run_config import TrainConfig, resolve_config
@@ -193,17 +194,32 @@ def collect(experiment: str, out: Path, cells: list[Cell] | None = None) -> list
             raise StudyError(f"out={str(out)!r}: cell {cell.name} has runs of several protocols ({', '.join(protocols)}); "
                              f"keep one protocol per study directory")
         evals = [r for _, r in mine]
-        row = {"cell": cell.name, "row": cell.row, "col": cell.col, "seeds": [cfg.seed for cfg, _ in mine],
-               "protocol": protocols[0] if protocols else None}
-        for k in ("P1", "P2", "P1_constant", "P2_constant"):
-            vals = [r[k] for r in evals]
-            row[k] = statistics.fmean(vals) if vals else None
-            row[k + "_std"] = statistics.stdev(vals) if len(vals) > 1 else 0.0 if vals else None
-        row["fails"] = [r["fails_to_encode_position"] for r in evals]
-        row["verdicts"] = [verdict_of(r) for r in evals]
-        row["nonfinite_grad_steps"] = [r.get("nonfinite_grad_steps", 0) for r in evals]
+        row = {"cell": cell.name, "row": cell.row, "col": cell.col, "protocol": protocols[0] if protocols else None,
+               **summarise_seeds([cfg.seed for cfg, _ in mine], evals)}
         rows.append(row)
     return rows
+
+
+def summarise_seeds(seeds: list[int], evals: list[dict]) -> dict:
+    """One cell's seeds: mean and std of P1 and P2 over the seeds that have a reading, the constant predictor's over
+    all. A seed whose evaluation overflowed has none (its P1 can be ~1e20 and finite, which would swamp the mean):
+    it is left out and named in overflowed_seeds. Only when every seed overflowed are P1 and P2 over all of them;
+    the table and plot then print 'eval overflow' (evaluate.every_seed_overflowed), not the number."""
+    verdicts = [verdict_of(r) for r in evals]
+    read = [k for k, v in enumerate(verdicts) if v != "eval overflow"]
+    row = {"seeds": list(seeds), "read_seeds": [seeds[k] for k in read],
+           "overflowed_seeds": [seeds[k] for k, v in enumerate(verdicts) if v == "eval overflow"]}
+    for key in ("P1", "P2", "P1_constant", "P2_constant"):
+        vals = [r[key] for k, r in enumerate(evals) if k in read or key.endswith("_constant") or not read]
+        row[key] = statistics.fmean(vals) if vals else None
+        # statistics.stdev raises on a NaN (an overflowed seed's P1 can be one); its spread is then NaN too.
+        finite = all(math.isfinite(v) for v in vals)
+        row[key + "_std"] = (None if not vals else 0.0 if len(vals) == 1 else
+                             statistics.stdev(vals) if finite else math.nan)
+    row["fails"] = [r["fails_to_encode_position"] for r in evals]
+    row["verdicts"] = verdicts
+    row["nonfinite_grad_steps"] = [r.get("nonfinite_grad_steps", 0) for r in evals]
+    return row
 
 
 def verdict_of(results: dict) -> str:
@@ -218,12 +234,16 @@ def verdict_of(results: dict) -> str:
 def _fmt(row: dict, key: str) -> str:
     if row[key] is None:
         return "–"
-    overflows = row["verdicts"].count("eval overflow")
-    if overflows:
-        return f"eval overflow ✗ ({overflows}/{len(row['verdicts'])} seeds)" if len(row["verdicts"]) > 1 else "eval overflow ✗"
-    fail = " ✗" if row["fails"] and all(row["fails"]) else ""
-    spread = f" ± {row[key + '_std']:.1f}" if len(row["seeds"]) > 1 else ""
-    return f"{row[key]:.1f}{spread}{fail}"
+    verdicts = row["verdicts"]
+    if every_seed_overflowed(row):
+        return f"eval overflow ✗ ({len(verdicts)}/{len(verdicts)} seeds)" if len(verdicts) > 1 else "eval overflow ✗"
+    read = [v for v in verdicts if v != "eval overflow"]
+    fail = " ✗" if all(v == "fails" for v in read) else ""
+    spread = f" ± {row[key + '_std']:.1f}" if len(read) > 1 else ""
+    notes = [f"{read.count('fails')}/{len(verdicts)} seeds fail"] if "fails" in read and "learns" in read else []
+    if len(read) < len(verdicts):
+        notes.append(f"{len(verdicts) - len(read)}/{len(verdicts)} seeds eval overflow")
+    return f"{row[key]:.1f}{spread}{fail}" + (f" ({'; '.join(notes)})" if notes else "")
 
 
 def table_markdown(rows: list[dict], key: str) -> str:
@@ -246,7 +266,9 @@ def write_report(experiment: str, out: Path, cells: list[Cell] | None = None) ->
     seeds = sorted({s for r in rows for s in r["seeds"]})
     lines = [f"# {experiment}: P1 and P2 (1000 x squared centre error), mean ± std over seeds", "",
              f"Written {time.strftime('%Y-%m-%d %H:%M')}; seeds {seeds or 'none yet'}. ✗ marks a cell whose P1 stays "
-             f"above 90 % of the constant (mean-centre) predictor's in every seed: it fails to encode position."]
+             f"above 90 % of the constant (mean-centre) predictor's in every seed: it fails to encode position. "
+             f"A seed whose evaluation overflowed has no reading: a cell's mean is over its other seeds, and the cell "
+             f"says how many overflowed and, where seeds disagree, how many fail."]
     if consts:
         lines.append(f"Constant predictor on this test set: P1 {statistics.fmean(consts):.1f}.")
     lines += ["", "Verdicts: " + "; ".join(f"*{k}*: {v}" for k, v in VERDICTS.items()) + "."]

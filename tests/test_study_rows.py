@@ -1,0 +1,58 @@
+"""A study cell's row over several seeds: a seed whose evaluation overflowed has no P1 to average, so the mean is
+over the others and the table and plot say how many overflowed; seeds that disagree on the verdict are named."""
+
+from __future__ import annotations
+
+import math
+
+from agents_free_training.plots import study_figure
+from agents_free_training.study import summarise_seeds, table_markdown
+
+
+def result(p1: float, verdict: str, constant: float = 150.7) -> dict:
+    return {"P1": p1, "P2": 2 * p1, "P1_constant": constant, "P2_constant": 2 * constant, "verdict": verdict,
+            "fails_to_encode_position": verdict != "learns", "nonfinite_grad_steps": 0}
+
+
+def row(seeds: list[int], evals: list[dict], col: str = "zeros") -> dict:
+    return {"cell": f"simb-ones-{col}-p1-bias", "row": "ones", "col": col, **summarise_seeds(seeds, evals)}
+
+
+def test_one_overflowed_seed_does_not_become_the_cells_mean():
+    """The defect: the mean over seeds took an overflowed seed's P1 (~1e20, finite), so a cell whose other two
+    seeds learn at ~65 read 3e19 in summary.json and was drawn as a bar that flattened the plot."""
+    r = row([0, 1, 2], [result(65.0, "learns"), result(2.6e20, "eval overflow"), result(67.0, "learns")])
+    assert r["P1"] == 66.0 and math.isclose(r["P1_std"], math.sqrt(2.0))
+    assert r["P2"] == 132.0
+    assert r["read_seeds"] == [0, 2] and r["overflowed_seeds"] == [1]
+    cell = table_markdown([r], "P1").splitlines()[-1]
+    assert "66.0 ± 1.4" in cell and "1/3 seeds eval overflow" in cell, cell
+    ax = study_figure("E1", [r]).axes[0]
+    assert ax.get_ylim()[1] < 1000, ax.get_ylim()
+    assert "1/3 eval overflow" in ax.get_xticklabels()[0].get_text()
+
+
+def test_every_seed_overflowed_still_reads_as_eval_overflow():
+    r = row([0, 1], [result(2.6e20, "eval overflow"), result(math.nan, "eval overflow")])
+    assert r["read_seeds"] == [] and r["overflowed_seeds"] == [0, 1]
+    assert "eval overflow ✗ (2/2 seeds)" in table_markdown([r], "P1")
+    ax = study_figure("E1", [r]).axes[0]
+    assert [t.get_text() for t in ax.texts] == ["eval overflow ✗"] and ax.get_ylim()[1] < 1000
+
+
+def test_seeds_that_disagree_on_the_verdict_are_named():
+    """The defect: a cell that learns at one seed and fails at another printed a plain mean, no sign of the split."""
+    r = row([0, 1], [result(65.0, "learns"), result(149.0, "fails")])
+    cell = table_markdown([r], "P1").splitlines()[-1]
+    assert "107.0 ± 59.4" in cell and "1/2 seeds fail" in cell and "✗" not in cell, cell
+    every = row([0, 1], [result(148.0, "fails"), result(149.0, "fails")])
+    assert table_markdown([every], "P1").splitlines()[-1].endswith("148.5 ± 0.7 ✗ |")
+
+
+def test_one_seed_reads_as_before():
+    assert table_markdown([row([0], [result(65.25, "learns")])], "P1").splitlines()[-1] == "| ones | 65.2 |"
+    assert table_markdown([row([0], [result(140.0, "fails")])], "P1").splitlines()[-1] == "| ones | 140.0 ✗ |"
+    assert table_markdown([row([0], [result(1e20, "eval overflow")])], "P1").splitlines()[-1] == \
+        "| ones | eval overflow ✗ |"
+    empty = row([], [])
+    assert empty["P1"] is None and table_markdown([empty], "P1").splitlines()[-1] == "| ones | – |"
