@@ -14,12 +14,27 @@ portable_logs() {  # portable_logs DIR: cut this checkout's absolute prefix from
   find "$1" -name '*.log' -type f -exec sed -i "s#$PWD/##g" {} + 2>/dev/null || true
 }
 
-commit() {  # commit PATH MESSAGE: retried while another git process holds the index
+unfinished() {  # unfinished DIR: exclude-pathspecs for the runs/ and jobs/ folders of DIR's runs with no results.json
+  # yet: another stream may be training them right now, and a commit must not hold half a run
+  local run
+  for run in "$1"/runs/*/; do
+    [ -d "$run" ] && [ ! -f "$run/results.json" ] || continue
+    run=$(basename "$run")
+    printf '%s\n' ":(exclude)$1/runs/$run" ":(exclude)$1/jobs/$run"
+  done
+}
+
+commit() {  # commit PATH MESSAGE: PATH's finished work (unfinished runs left out); retried while another git process
+  # holds the index
   portable_logs "$1"
   [ "${SIMB_STUDY_NO_COMMIT:-0}" = 1 ] && return 0
+  local spec
   for _ in 1 2 3 4 5 6 7 8 9 10; do
-    if git add -- "$1" 2>/dev/null && git commit -q -m "$2" -- "$1" 2>/dev/null; then return 0; fi
-    git diff --cached --quiet -- "$1" && git diff --quiet -- "$1" && [ -z "$(git ls-files -o --exclude-standard -- "$1")" ] && return 0
+    mapfile -t spec < <(unfinished "$1")
+    spec=("$1" "${spec[@]}")
+    if git add -- "${spec[@]}" 2>/dev/null && git commit -q -m "$2" -- "${spec[@]}" 2>/dev/null; then return 0; fi
+    git diff --cached --quiet -- "${spec[@]}" && git diff --quiet -- "${spec[@]}" &&
+      [ -z "$(git ls-files -o --exclude-standard -- "${spec[@]}")" ] && return 0
     sleep 5
   done
   echo "study: could not commit $1 (left uncommitted)" >&2
