@@ -171,15 +171,15 @@ def run_study(experiment: str, out: str | Path, seeds: list[int], base_overrides
     return summary.report
 
 
-def finished_runs(out: Path) -> list[tuple[TrainConfig, dict]]:
-    """(config, eval results) of every evaluated run under out/runs."""
+def finished_runs(out: Path) -> list[tuple[TrainConfig, dict, str]]:
+    """(config, eval results, run folder name) of every evaluated run under out/runs."""
     runs = []
     for run_dir in sorted((out / "runs").glob("*")):
         if (run_dir / CONFIG).exists() and has_results(run_dir):
             results = read_json(run_dir / RESULTS, "results file")["eval"]
             # Results evaluated before they carried the count: the run's metrics log has it.
             results.setdefault("nonfinite_grad_steps", nonfinite_grad_steps(run_dir))
-            runs.append((read_run_config(run_dir), results))
+            runs.append((read_run_config(run_dir), results, run_dir.name))
     return runs
 
 
@@ -188,14 +188,20 @@ def collect(experiment: str, out: Path, cells: list[Cell] | None = None) -> list
     runs = finished_runs(out)
     rows = []
     for cell in cells or experiment_cells(experiment):
-        mine = sorted(((cfg, r) for cfg, r in runs if cell.matches(cfg)), key=lambda x: x[0].seed)
-        protocols = sorted({cfg.protocol for cfg, _ in mine})
+        mine = sorted(((cfg, r, name) for cfg, r, name in runs if cell.matches(cfg)), key=lambda x: x[0].seed)
+        seeds = [cfg.seed for cfg, _, _ in mine]
+        twice = sorted({seed for seed in seeds if seeds.count(seed) > 1})
+        if twice:  # e.g. a run copied in from another study under a new folder name: not a second seed
+            folders = [name for cfg, _, name in mine if cfg.seed in twice]
+            raise StudyError(f"out={str(out)!r}: cell {cell.name} has several runs of seed {twice[0]} "
+                             f"({', '.join(folders)}); one run per cell and seed, or its spread would not be a "
+                             f"spread over seeds")
+        protocols = sorted({cfg.protocol for cfg, _, _ in mine})
         if len(protocols) > 1:
             raise StudyError(f"out={str(out)!r}: cell {cell.name} has runs of several protocols ({', '.join(protocols)}); "
                              f"keep one protocol per study directory")
-        evals = [r for _, r in mine]
         row = {"cell": cell.name, "row": cell.row, "col": cell.col, "protocol": protocols[0] if protocols else None,
-               **summarise_seeds([cfg.seed for cfg, _ in mine], evals)}
+               **summarise_seeds(seeds, [r for _, r, _ in mine])}
         rows.append(row)
     return rows
 

@@ -3,10 +3,15 @@ over the others and the table and plot say how many overflowed; seeds that disag
 
 from __future__ import annotations
 
+import json
 import math
 
+import pytest
+
+from agents_free_training.errors import StudyError
 from agents_free_training.plots import study_figure
-from agents_free_training.study import summarise_seeds, table_markdown
+from agents_free_training.run_config import resolve_config, to_dict
+from agents_free_training.study import collect, summarise_seeds, table_markdown
 
 
 def result(p1: float, verdict: str, constant: float = 150.7) -> dict:
@@ -56,3 +61,17 @@ def test_one_seed_reads_as_before():
         "| ones | eval overflow ✗ |"
     empty = row([], [])
     assert empty["P1"] is None and table_markdown([empty], "P1").splitlines()[-1] == "| ones | – |"
+
+
+def test_two_runs_of_one_seed_in_a_cell_are_refused(tmp_path):
+    """The defect: a run copied into a study under another folder name was averaged in as if it were a second seed
+    (a cell of two seed-0 runs printed mean ± std)."""
+    cfg = resolve_config({"protocol": "tiny", "model": {"hourglass_input": "ones"}})
+    for name in ("run-s0", "run-copied-s1"):
+        run = tmp_path / "runs" / name
+        run.mkdir(parents=True)
+        (run / "config.json").write_text(json.dumps({"config": to_dict(cfg)}))
+        (run / "results.json").write_text(json.dumps({"eval": result(65.0, "learns")}))
+    with pytest.raises(StudyError, match=r"cell simb-ones-zeros-p1-bias has several runs of seed 0 "
+                                         r"\(run-copied-s1, run-s0\)"):
+        collect("E1", tmp_path)
