@@ -206,6 +206,16 @@ def collect(experiment: str, out: Path, cells: list[Cell] | None = None) -> list
     return rows
 
 
+def run_machines(out: Path) -> dict[str, int]:
+    """CPU model -> number of evaluated runs under out/runs that trained on it (from each config.json's machine)."""
+    counts: dict[str, int] = {}
+    for run_dir in sorted((out / "runs").glob("*")):
+        if (run_dir / CONFIG).exists() and has_results(run_dir):
+            cpu = (read_json(run_dir / CONFIG, "run config").get("machine") or {}).get("cpu") or "not recorded"
+            counts[cpu] = counts.get(cpu, 0) + 1
+    return dict(sorted(counts.items(), key=lambda kv: -kv[1]))
+
+
 def summarise_seeds(seeds: list[int], evals: list[dict]) -> dict:
     """One cell's seeds: mean and std of P1 and P2 over the seeds that have a reading, the constant predictor's over
     all. A seed whose evaluation overflowed has none (its P1 can be ~1e20 and finite, which would swamp the mean):
@@ -277,6 +287,11 @@ def write_report(experiment: str, out: Path, cells: list[Cell] | None = None) ->
              f"says how many overflowed and, where seeds disagree, how many fail."]
     if consts:
         lines.append(f"Constant predictor on this test set: P1 {statistics.fmean(consts):.1f}.")
+    machines = run_machines(out)
+    if machines:  # training on two CPU models is not bit-identical: a reader must see when a table mixes them
+        lines.append("Trained on: " + "; ".join(f"{cpu} ({n} run{'s' if n > 1 else ''})" for cpu, n in machines.items())
+                     + (" (different rounding: comparable as runs, not bit for bit)" if len(machines) > 1 else "")
+                     + ".")
     lines += ["", "Verdicts: " + "; ".join(f"*{k}*: {v}" for k, v in VERDICTS.items()) + "."]
     lines += ["", "## P1 (steps 1-20)", "", table_markdown(rows, "P1"), "", "## P2 (steps 21-40)", "",
               table_markdown(rows, "P2"), ""]

@@ -11,7 +11,7 @@ import pytest
 from agents_free_training.errors import StudyError
 from agents_free_training.plots import study_figure
 from agents_free_training.run_config import resolve_config, to_dict
-from agents_free_training.study import collect, summarise_seeds, table_markdown
+from agents_free_training.study import collect, summarise_seeds, table_markdown, write_report
 
 
 def result(p1: float, verdict: str, constant: float = 150.7) -> dict:
@@ -75,3 +75,16 @@ def test_two_runs_of_one_seed_in_a_cell_are_refused(tmp_path):
     with pytest.raises(StudyError, match=r"cell simb-ones-zeros-p1-bias has several runs of seed 0 "
                                          r"\(run-copied-s1, run-s0\)"):
         collect("E1", tmp_path)
+
+
+def test_the_report_names_the_machines_its_runs_trained_on(tmp_path):
+    """A study moved from one machine to another mid-way: its table mixed two CPUs' rounding without saying so."""
+    for k, (col, cpu) in enumerate((("zeros", "Xeon X"), ("reflect", "EPYC Y"), ("replicate", "EPYC Y"))):
+        cfg = resolve_config({"protocol": "tiny", "model": {"hourglass_input": "ones", "padding_mode": col}})
+        run = tmp_path / "runs" / f"run-{k}"
+        run.mkdir(parents=True)
+        (run / "config.json").write_text(json.dumps({"config": to_dict(cfg), "machine": {"cpu": cpu}}))
+        (run / "results.json").write_text(json.dumps({"eval": result(65.0 + k, "learns")}))
+    report = write_report("E1", tmp_path).read_text()
+    assert "Trained on: EPYC Y (2 runs); Xeon X (1 run) (different rounding: comparable as runs, not bit for bit)." \
+        in report, report
