@@ -26,6 +26,13 @@ for item in "$@"; do
   fi
   for cell in $cells; do
     log="$out/logs/$cell-s$seed.log"  # appended to: a later pass over a finished cell must not erase its training pass
+    # A cell another stream (or an earlier pass) finished: skip it without starting Python, which costs ~30 s a cell
+    # (imports, then the report rebuilt); a study folder holds one variant of each cell, so its name and seed decide.
+    finished=("$out"/runs/"$cell"-*-s"$seed"/results.json)
+    if [ -f "${finished[0]}" ]; then
+      echo "$(date '+%F %T') $exp $cell seed $seed: finished before, skipped" >>"$out/logs/queue.log"
+      continue
+    fi
     start=$(date +%s)
     # shellcheck disable=SC2086
     "${SIMB[@]}" study --experiment "$exp" --cells "$cell" --seeds "$seed" --out "$out" --protocol cpu-sweep \
@@ -36,4 +43,5 @@ for item in "$@"; do
     echo "$(date '+%F %T') $exp $cell seed $seed: exit $rc, $(( $(date +%s) - start )) s" | tee -a "$out/logs/queue.log"
     commit "$out" "study $exp${STUDY_FLAGS:+ ($STUDY_FLAGS)}: $cell seed $seed (exit $rc, $(( $(date +%s) - start )) s)"
   done
+  commit "$out" "study $exp${STUDY_FLAGS:+ ($STUDY_FLAGS)}: pass over seed $seed done"  # the skipped cells' queue lines
 done

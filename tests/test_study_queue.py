@@ -15,7 +15,7 @@ CELL = "simb-fixed_random-zeros-p1-bias"
 
 def test_a_second_pass_keeps_the_first_pass_log_and_skips_the_finished_cell(tmp_path):
     """Several streams pass over one cell list; a later pass over a finished cell used to overwrite the log of the
-    pass that trained it."""
+    pass that trained it, and cost ~30 s of Python start-up and report rebuilding for nothing."""
     out = tmp_path / "E3"
     env = {**os.environ, "PY": sys.executable, "SIMB_STUDY_NO_COMMIT": "1", "STUDY_CELLS": CELL,
            "STUDY_OUT": str(out), "STUDY_FLAGS": f"--protocol tiny --steps 2 --data-root {tmp_path / 'data'}"}
@@ -28,9 +28,11 @@ def test_a_second_pass_keeps_the_first_pass_log_and_skips_the_finished_cell(tmp_
                 f.write(f"{ROOT}/agents_free_training/plots.py:59: UserWarning: Tight layout not applied.\n")
     log = (out / "logs" / f"{CELL}-s0.log").read_text()
     assert str(ROOT) not in log and "\nagents_free_training/plots.py:59: UserWarning" in log, log
-    assert "1 trained, 0 done before" in log and "0 trained, 1 done before" in log, log
+    assert "1 trained, 0 done before" in log and log.count("trained, ") == 1, log
+    # The second pass finds the cell finished and skips it in the shell (no Python start, no report rebuild).
     queue = (out / "logs" / "queue.log").read_text().splitlines()
-    assert len(queue) == 2 and all(f"E3 {CELL} seed 0: exit 0" in line for line in queue), queue
+    assert len(queue) == 2 and f"E3 {CELL} seed 0: exit 0" in queue[0], queue
+    assert queue[1].endswith(f"E3 {CELL} seed 0: finished before, skipped"), queue
     assert (out / "report.md").exists()
 
     # The precise-BN follow-up evaluates a copy; the study's own results stay as trained.
