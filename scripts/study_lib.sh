@@ -18,7 +18,8 @@ unfinished() {  # unfinished DIR: exclude-pathspecs for the runs/ and jobs/ fold
   # yet: another stream may be training them right now, and a commit must not hold half a run
   local run
   for run in "$1"/runs/*/; do
-    [ -d "$run" ] && [ ! -f "$run/results.json" ] || continue
+    # a run folder has its config.json from its first step; a folder of runs (runs/bf16/<run>) is not one
+    [ -f "$run/config.json" ] && [ ! -f "$run/results.json" ] || continue
     run=$(basename "$run")
     printf '%s\n' ":(exclude)$1/runs/$run" ":(exclude)$1/jobs/$run"
   done

@@ -28,6 +28,10 @@ def test_commit_leaves_out_runs_without_results(tmp_path):
         (study / "jobs" / run / "task.log").write_text("started\n")
         if finished:
             (study / "runs" / run / "results.json").write_text("{}")
+    nested = study / "runs" / "bf16" / "cell-c-s0"  # a folder of runs is not an unfinished run
+    nested.mkdir(parents=True)
+    (nested / "config.json").write_text("{}")
+    (nested / "results.json").write_text("{}")
     (study / "logs").mkdir()
     (study / "logs" / "queue.log").write_text(f"{tmp_path}/x: done\n")
     (study / "report.md").write_text("# E1\n")
@@ -38,6 +42,7 @@ def test_commit_leaves_out_runs_without_results(tmp_path):
     assert "results/E1-cpu-sweep/jobs/cell-a-s0/task.log" in tracked
     assert "results/E1-cpu-sweep/report.md" in tracked and "results/E1-cpu-sweep/logs/queue.log" in tracked
     assert not [p for p in tracked if "cell-b" in p], tracked
+    assert "results/E1-cpu-sweep/runs/bf16/cell-c-s0/results.json" in tracked, tracked
     assert str(tmp_path) not in (study / "logs" / "queue.log").read_text()
 
     (study / "runs" / "cell-b-s0" / "results.json").write_text("{}")  # cell b finishes: the next commit takes it
