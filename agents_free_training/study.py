@@ -8,6 +8,7 @@ import statistics
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 from .cli_choices import EXPERIMENTS
 from .errors import StudyError
@@ -171,24 +172,37 @@ def run_study(experiment: str, out: str | Path, seeds: list[int], base_overrides
     return summary.report
 
 
-def finished_runs(out: Path) -> list[tuple[TrainConfig, dict, str]]:
-    """(config, eval results, run folder name) of every evaluated run under out/runs."""
+class FinishedRun(NamedTuple):
+    config: TrainConfig
+    results: dict
+    """The run's eval results."""
+    folder: str
+    """The run's folder name under out/runs."""
+    cpu: str
+    """The CPU model it trained on (its config.json's machine)."""
+
+
+def finished_runs(out: Path) -> list[FinishedRun]:
+    """Every evaluated run under out/runs."""
     runs = []
     for run_dir in sorted((out / "runs").glob("*")):
         if (run_dir / CONFIG).exists() and has_results(run_dir):
             results = read_json(run_dir / RESULTS, "results file")["eval"]
             # Results evaluated before they carried the count: the run's metrics log has it.
             results.setdefault("nonfinite_grad_steps", nonfinite_grad_steps(run_dir))
-            runs.append((read_run_config(run_dir), results, run_dir.name))
+            cpu = (read_json(run_dir / CONFIG, "run config").get("machine") or {}).get("cpu") or "not recorded"
+            runs.append(FinishedRun(read_run_config(run_dir), results, run_dir.name, cpu))
     return runs
 
 
-def collect(experiment: str, out: Path, cells: list[Cell] | None = None) -> list[dict]:
-    """Per cell: results of every finished seed, and their mean and std."""
-    runs = finished_runs(out)
+def collect(experiment: str, out: Path, cells: list[Cell] | None = None,
+            runs: list[FinishedRun] | None = None) -> list[dict]:
+    """Per cell: results of every finished seed, and their mean and std (runs: finished_runs(out), if read already)."""
+    runs = finished_runs(out) if runs is None else runs
     rows = []
     for cell in cells or experiment_cells(experiment):
-        mine = sorted(((cfg, r, name) for cfg, r, name in runs if cell.matches(cfg)), key=lambda x: x[0].seed)
+        mine = sorted(((run.config, run.results, run.folder) for run in runs if cell.matches(run.config)),
+                      key=lambda x: x[0].seed)
         seeds = [cfg.seed for cfg, _, _ in mine]
         twice = sorted({seed for seed in seeds if seeds.count(seed) > 1})
         if twice:  # e.g. a run copied in from another study under a new folder name: not a second seed
@@ -206,13 +220,11 @@ def collect(experiment: str, out: Path, cells: list[Cell] | None = None) -> list
     return rows
 
 
-def run_machines(out: Path) -> dict[str, int]:
-    """CPU model -> number of evaluated runs under out/runs that trained on it (from each config.json's machine)."""
+def run_machines(runs: list[FinishedRun]) -> dict[str, int]:
+    """CPU model -> number of the runs that trained on it, most first."""
     counts: dict[str, int] = {}
-    for run_dir in sorted((out / "runs").glob("*")):
-        if (run_dir / CONFIG).exists() and has_results(run_dir):
-            cpu = (read_json(run_dir / CONFIG, "run config").get("machine") or {}).get("cpu") or "not recorded"
-            counts[cpu] = counts.get(cpu, 0) + 1
+    for run in runs:
+        counts[run.cpu] = counts.get(run.cpu, 0) + 1
     return dict(sorted(counts.items(), key=lambda kv: -kv[1]))
 
 
@@ -276,7 +288,8 @@ def table_markdown(rows: list[dict], key: str) -> str:
 def write_report(experiment: str, out: Path, cells: list[Cell] | None = None) -> Path:
     """report.md (P1 and P2 tables, mean ± std over seeds, ✗ = fails to encode position), summary.json, a plot."""
     out = Path(out)
-    rows = collect(experiment, out, cells)
+    runs = finished_runs(out)
+    rows = collect(experiment, out, cells, runs)
     (out / "summary.json").write_text(json.dumps(rows, indent=1))
     consts = [r["P1_constant"] for r in rows if r["P1_constant"] is not None]
     seeds = sorted({s for r in rows for s in r["seeds"]})
@@ -287,7 +300,7 @@ def write_report(experiment: str, out: Path, cells: list[Cell] | None = None) ->
              f"says how many overflowed and, where seeds disagree, how many fail."]
     if consts:
         lines.append(f"Constant predictor on this test set: P1 {statistics.fmean(consts):.1f}.")
-    machines = run_machines(out)
+    machines = run_machines(runs)
     if machines:  # training on two CPU models is not bit-identical: a reader must see when a table mixes them
         lines.append("Trained on: " + "; ".join(f"{cpu} ({n} run{'s' if n > 1 else ''})" for cpu, n in machines.items())
                      + (" (different rounding: comparable as runs, not bit for bit)" if len(machines) > 1 else "")
