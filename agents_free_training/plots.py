@@ -24,6 +24,9 @@ from .seeds import PICTURE_SCENE_SEED, random_input_seed
 from .windows import normalise_boxes, split_window, to_model_frames
 
 FAIL_COLOUR, PASS_COLOUR = "#c44", "#48c"
+P1_AXIS_CAP = 3.0
+"""The study plot's P1 axis ends at this many times the constant predictor's P1: a cell far above it (E1's ones x
+zeros read 1,126.6, 7.5x) is drawn cut at the top with its value written on it, so it does not flatten the rest."""
 
 
 def study_plot(experiment: str, rows: list[dict], path: Path) -> Path | None:
@@ -75,11 +78,20 @@ def study_figure(experiment: str, rows: list[dict], study_name: str | None = Non
     ax.axhline(constant, color="k", ls="--", lw=1, label="constant predictor")
     if experiment != "E3":  # from 0, and tall enough for the constant's line where every drawn cell overflowed
         drawn = [h + ((r["P1_std"] or 0) if several else 0) for h, r in zip(heights, done) if math.isfinite(h)]
-        ax.set_ylim(0, 1.08 * max(drawn + [constant]))
+        top = min(1.08 * max(drawn + [constant]), P1_AXIS_CAP * constant)
+        ax.set_ylim(0, top)
+        for k, h in enumerate(heights):
+            if math.isfinite(h) and h > top:  # the bar is cut by the axes: its number goes where the cut is
+                ax.text(k, 0.97 * top, f"{h:,.1f} ↑", rotation=90, ha="center", va="top", fontsize=7, color="w",
+                        path_effects=[path_effects.withStroke(linewidth=1.5, foreground=FAIL_COLOUR)])
     seeds = sorted({s for r in done for s in r["seeds"]})
     ax.set_ylabel("P1 (lower is better)")
-    ax.set_title(f"{study_name or experiment}: P1 by cell ({'mean ± std over seeds ' if several else 'seed '}"
-                 f"{', '.join(map(str, seeds))}; red: fails to encode position)", fontsize=9)
+    # "over seeds 0, 1" would claim two seeds for every cell while a study is under way: say how many cells have all.
+    full = sum(len(r["seeds"]) == len(seeds) for r in done)
+    over = (f"mean ± std over seeds {', '.join(map(str, seeds))}" + (f", all in {full}/{len(done)} cells"
+                                                                      if full < len(done) else "")
+            if several else f"seed {', '.join(map(str, seeds))}")
+    ax.set_title(f"{study_name or experiment}: P1 by cell ({over}; red: fails to encode position)", fontsize=9)
     ax.legend(fontsize=7)
     fig.tight_layout()
     return fig

@@ -51,3 +51,24 @@ def test_when_every_cell_overflows_the_axes_still_hold_the_constant_line_and_the
     ax = study_figure("E1", [row("zeros", 1.3e20, True, "eval overflow"), row("reflect", math.nan, True)]).axes[0]
     bottom, top = ax.get_ylim()
     assert bottom == 0 and 150.7 < top < 200 and len(ax.texts) == 2
+
+
+def test_a_bar_far_above_the_constant_is_cut_at_the_cap_with_its_value_written_on_it():
+    """The defect: E1's ones x zeros (P1 1,126.6, 7.5x the constant) set the axis to ~1,200, which squeezed every
+    other bar and the constant predictor's line into the bottom eighth of the plot."""
+    from agents_free_training.plots import P1_AXIS_CAP
+    rows = [row("zeros", 65.7), row("reflect", 1126.6, True, "fails"), row("circular", 138.2, True)]
+    ax = study_figure("E1", rows).axes[0]
+    assert ax.get_ylim()[1] == P1_AXIS_CAP * 150.7
+    assert [t.get_text() for t in ax.texts] == ["1,126.6 ↑"]
+    ax = study_figure("E1", [row("zeros", 65.7), row("circular", 138.2, True)]).axes[0]
+    assert ax.get_ylim()[1] < 170 and not ax.texts  # nothing above the cap: the axis fits the bars as before
+
+
+def test_the_title_says_when_only_some_cells_have_every_seed():
+    rows = [row("zeros", 65.7), row("reflect", 66.1)]
+    rows[0].update(seeds=[0, 1], fails=[False, False], verdicts=["learns", "learns"], P1_std=0.6)
+    title = study_figure("E1", rows).axes[0].get_title()
+    assert "mean ± std over seeds 0, 1, all in 1/2 cells" in title, title
+    rows[1].update(seeds=[0, 1], fails=[False, False], verdicts=["learns", "learns"])
+    assert "over seeds 0, 1;" in study_figure("E1", rows).axes[0].get_title()
