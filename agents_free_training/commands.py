@@ -138,9 +138,16 @@ def cmd_study(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     out = Path(a.out) if a.out else Path("studies") / a.experiment
     base = overrides_from_args(a)
     if a.experiment == "maps":
+        # One picture is one seed's models: --seeds 1 draws seed 1's runs; the default (0 1 2) means seed 0.
+        if len(a.seeds) != 1 and a.seeds != [0, 1, 2]:
+            raise StudyError(f"seeds={a.seeds}: the feature-map picture shows one seed's models; give one, e.g. --seeds 1")
         pic = feature_map_picture(out / "feature_maps.png", preset=base.get("preset", "simb"), runs_dir=a.runs,
+                                  seed=a.seeds[0],
                                   protocol=base.get("protocol", "cpu-sweep"), model_overrides=base.get("model"))
-        print(f"wrote {pic}")
+        pic, sources = pic
+        trained = sum(src.startswith("trained") for src in sources.values())
+        print(f"wrote {pic}: {trained} of {len(sources)} cells from seed {a.seeds[0]}'s trained runs"
+              f"{' in ' + str(a.runs) if a.runs else ''}, the rest at initialisation")
         return 0
     if a.experiment == "curve":
         if len(a.seeds) != 1:

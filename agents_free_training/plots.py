@@ -97,11 +97,19 @@ def study_figure(experiment: str, rows: list[dict], study_name: str | None = Non
     return fig
 
 
+def flat_map_note(channel: torch.Tensor) -> str | None:
+    """'non-finite' or 'constant' for a feature-map channel [H, W] that carries no picture, else None."""
+    if not torch.isfinite(channel).all():
+        return "non-finite"
+    return "constant" if bool(channel.max() == channel.min()) else None
+
+
 @torch.no_grad()
 def feature_map_picture(out: str | Path, preset: str = "simb", runs_dir: str | Path | None = None, seed: int = 0,
                         protocol: str = "cpu-sweep", channels: int = 3, bias: bool = True,
-                        model_overrides: dict | None = None) -> Path:
-    """The hourglass module's output for every hourglass input x padding mode, boxes drawn on.
+                        model_overrides: dict | None = None) -> tuple[Path, dict[tuple[str, str], str]]:
+    """The hourglass module's output for every hourglass input x padding mode, boxes drawn on; returns the picture's
+    path and, for each (input, mode), which model drew it ('trained N steps' or 'initialisation').
 
     Uses a trained run of the cell where `runs_dir` has one (named as `simb study` names it for `protocol`), else
     a freshly initialised model: whether the map varies across space is already visible at initialisation.
@@ -131,6 +139,9 @@ def feature_map_picture(out: str | Path, preset: str = "simb", runs_dir: str | P
             for c in range(channels):
                 ax = axes[i, j * channels + c]
                 ax.imshow(fmap[order[c]].numpy(), cmap="viridis", interpolation="nearest")
+                note = flat_map_note(fmap[order[c]])
+                if note:  # a flat panel looks like any dark map: say what it is
+                    ax.text(0.5, 0.5, note, transform=ax.transAxes, ha="center", va="center", fontsize=7, color="w")
                 for x1, y1, x2, y2 in (boxes / 4).tolist():
                     ax.add_patch(Rectangle((x1 - 0.5, y1 - 0.5), x2 - x1, y2 - y1, fill=False, ec="r", lw=0.8))
                 ax.set_xticks([])
@@ -140,13 +151,13 @@ def feature_map_picture(out: str | Path, preset: str = "simb", runs_dir: str | P
                     ax.set_title(f"{mode} ({src})", fontsize=8)
             axes[i, 0].set_ylabel(hin, fontsize=8)
     kinds = sorted(set(sources.values()))
-    fig.suptitle(f"Hourglass output on {preset} ({', '.join(kinds)}); {channels} most varying channels per cell "
+    fig.suptitle(f"Hourglass output on {preset} (seed {seed}: {', '.join(kinds)}); {channels} most varying channels per cell "
                  f"(columns: padding mode; rows: hourglass input); red: ball boxes / 4", fontsize=9)
     fig.tight_layout()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
-    return out
+    return out, sources
 
 
 BALL_COLOURS = ("#ff4040", "#40ff40", "#4090ff", "#ffd000", "#00e0e0", "#ff40ff")

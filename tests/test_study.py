@@ -64,8 +64,25 @@ def test_study_and_maps_commands(tmp_path):
     r = simb("study", "--experiment", "maps", "--out", tmp_path / "maps")
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "maps" / "feature_maps.png").stat().st_size > 10_000
+    assert "0 of 20 cells from seed 0's trained runs" in r.stdout
     r = simb("study", "--experiment", "E7")
     assert r.returncode == 2 and "--experiment: invalid choice: 'E7'" in r.stderr
+
+
+def test_maps_draws_the_trained_runs_of_the_seed_asked_for(tmp_path):
+    """The defect: the picture always looked for seed 0's runs, so a study folder with only seed-1 checkpoints
+    (the others' checkpoints are not kept in git) was drawn from untrained models."""
+    r = simb("study", "--experiment", "E1", "--protocol", "tiny", "--steps", "2", "--seeds", "1", "--cells",
+             "simb-visual-zeros-p1-bias", "--data-root", tmp_path / "data", "--out", tmp_path / "E1", "--quiet")
+    assert r.returncode == 0, r.stderr
+    maps = ("study", "--experiment", "maps", "--protocol", "tiny", "--runs", tmp_path / "E1" / "runs", "--out")
+    r = simb(*maps, tmp_path / "m1", "--seeds", "1")
+    assert r.returncode == 0, r.stderr
+    assert "1 of 20 cells from seed 1's trained runs" in r.stdout
+    r = simb(*maps, tmp_path / "m0")
+    assert r.returncode == 0 and "0 of 20 cells from seed 0's" in r.stdout, r.stdout + r.stderr
+    r = simb(*maps, tmp_path / "m01", "--seeds", "0", "1")
+    assert r.returncode == 2 and "--seeds [0, 1]: the feature-map picture shows one seed" in r.stderr and not (tmp_path / "m01").exists(), r.stderr
 
 
 def test_demo_end_to_end(tmp_path):

@@ -72,3 +72,16 @@ def test_the_title_says_when_only_some_cells_have_every_seed():
     assert "mean ± std over seeds 0, 1, all in 1/2 cells" in title, title
     rows[1].update(seeds=[0, 1], fails=[False, False], verdicts=["learns", "learns"])
     assert "over seeds 0, 1;" in study_figure("E1", rows).axes[0].get_title()
+
+
+def test_a_flat_feature_map_panel_says_whether_it_is_constant_or_non_finite():
+    """Without a note, a constant map (the zeros and ones rows under reflect padding) and an overflowed one look the
+    same as a dark map with structure."""
+    import torch
+
+    from agents_free_training.plots import flat_map_note
+    assert flat_map_note(torch.zeros(8, 8)) == "constant"
+    assert flat_map_note(torch.full((8, 8), 3.5)) == "constant"
+    assert flat_map_note(torch.tensor([[0.0, float("inf")], [1.0, 2.0]])) == "non-finite"
+    assert flat_map_note(torch.tensor([[0.0, float("nan")], [0.0, 0.0]])) == "non-finite"
+    assert flat_map_note(torch.tensor([[0.0, 1e-7], [0.0, 0.0]])) is None
