@@ -246,6 +246,8 @@ def summarise_seeds(seeds: list[int], evals: list[dict]) -> dict:
                              statistics.stdev(vals) if finite else math.nan)
     row["fails"] = [r["fails_to_encode_position"] for r in evals]
     row["verdicts"] = verdicts
+    # Each seed's own P1 (seed order), so a reader sees which seed sits where in the spread; JSON has no inf or NaN.
+    row["P1_by_seed"] = [r["P1"] if math.isfinite(r["P1"]) else None for r in evals]
     row["nonfinite_grad_steps"] = [r.get("nonfinite_grad_steps", 0) for r in evals]
     return row
 
@@ -274,13 +276,25 @@ def _fmt(row: dict, key: str) -> str:
     return f"{row[key]:.1f}{spread}{fail}" + (f" ({'; '.join(notes)})" if notes else "")
 
 
+def _fmt_by_seed(row: dict) -> str:
+    """Each seed's P1 ('s0 65.2, s1 138.2 ✗'); an overflowed seed reads 'overflow', a failing one has ✗."""
+    if not row["seeds"]:
+        return "–"
+    parts = []
+    for seed, p1, v in zip(row["seeds"], row["P1_by_seed"], row["verdicts"]):
+        parts.append(f"s{seed} " + ("overflow" if v == "eval overflow" else f"{p1:.1f}" + (" ✗" if v == "fails" else "")))
+    return ", ".join(parts)
+
+
 def table_markdown(rows: list[dict], key: str) -> str:
+    """The experiment's grid (rows: hourglass input or preset, columns: padding); key 'P1', 'P2' or 'P1_by_seed'."""
+    fmt = _fmt_by_seed if key == "P1_by_seed" else (lambda row: _fmt(row, key))
     row_labels = list(dict.fromkeys(r["row"] for r in rows))
     col_labels = list(dict.fromkeys(r["col"] for r in rows))
     by = {(r["row"], r["col"]): r for r in rows}
     lines = ["| | " + " | ".join(col_labels) + " |", "|---" * (len(col_labels) + 1) + "|"]
     for rl in row_labels:
-        cells = [_fmt(by[(rl, cl)], key) if (rl, cl) in by else "" for cl in col_labels]
+        cells = [fmt(by[(rl, cl)]) if (rl, cl) in by else "" for cl in col_labels]
         lines.append(f"| {rl} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -308,6 +322,9 @@ def write_report(experiment: str, out: Path, cells: list[Cell] | None = None) ->
     lines += ["", "Verdicts: " + "; ".join(f"*{k}*: {v}" for k, v in VERDICTS.items()) + "."]
     lines += ["", "## P1 (steps 1-20)", "", table_markdown(rows, "P1"), "", "## P2 (steps 21-40)", "",
               table_markdown(rows, "P2"), ""]
+    if len(seeds) > 1:  # where in the spread each seed sits, and which seeds a cell has so far
+        lines += ["## P1 at each seed", "", "sN: seed N's P1; ✗ that seed fails, *overflow*: its evaluation "
+                  "overflowed.", "", table_markdown(rows, "P1_by_seed"), ""]
     grads = [r for r in rows if any(r["nonfinite_grad_steps"])]
     lines += ["## Training steps with non-finite gradients (zeroed), per seed", ""]
     if grads:

@@ -88,3 +88,28 @@ def test_the_report_names_the_machines_its_runs_trained_on(tmp_path):
     report = write_report("E1", tmp_path).read_text()
     assert "Trained on: EPYC Y (2 runs); Xeon X (1 run) (different rounding: comparable as runs, not bit for bit)." \
         in report, report
+
+
+def test_the_report_shows_each_seeds_p1_once_there_are_several_seeds(tmp_path):
+    """A mean ± std hides which seed sits where and which seeds a cell has so far (a cell with one seed and a cell
+    with two printed alike); the per-seed table names them."""
+    values = {("zeros", 0): (65.0, "learns"), ("zeros", 1): (138.0, "fails"), ("reflect", 0): (2.6e20, "eval overflow"),
+              ("reflect", 1): (66.0, "learns"), ("replicate", 0): (67.5, "learns")}
+    for (col, seed), (p1, verdict) in values.items():
+        cfg = resolve_config({"protocol": "tiny", "seed": seed,
+                              "model": {"hourglass_input": "ones", "padding_mode": col}})
+        run = tmp_path / "runs" / f"{col}-s{seed}"
+        run.mkdir(parents=True)
+        (run / "config.json").write_text(json.dumps({"config": to_dict(cfg)}))
+        (run / "results.json").write_text(json.dumps({"eval": result(p1, verdict)}))
+    report = write_report("E1", tmp_path).read_text()
+    per_seed = report.split("## P1 at each seed")[1]
+    ones = next(line for line in per_seed.splitlines() if line.startswith("| ones |"))
+    assert ones == "| ones | s0 65.0, s1 138.0 ✗ | s0 overflow, s1 66.0 | s0 67.5 | – |", ones
+    rows = json.loads((tmp_path / "summary.json").read_text())
+    assert next(r for r in rows if r["col"] == "zeros" and r["row"] == "ones")["P1_by_seed"] == [65.0, 138.0]
+    for run in (tmp_path / "runs").glob("*-s1"):  # one seed: the per-seed table would repeat the P1 table
+        for f in run.iterdir():
+            f.unlink()
+        run.rmdir()
+    assert "## P1 at each seed" not in write_report("E1", tmp_path).read_text()
