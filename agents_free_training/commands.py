@@ -137,6 +137,9 @@ def cmd_eval(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 def cmd_study(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     out = Path(a.out) if a.out else Path("studies") / a.experiment
     base = overrides_from_args(a)
+    if a.runs and not Path(a.runs).is_dir():  # a mistyped folder would quietly draw untrained models
+        raise StudyError(f"runs={a.runs!r}: no such directory; give a study's runs/ folder, e.g. "
+                         f"results/E1-cpu-sweep/runs")
     if a.experiment == "maps":
         # One picture is one seed's models: --seeds 1 draws seed 1's runs; the default (0 1 2) means seed 0.
         if len(a.seeds) != 1 and a.seeds != [0, 1, 2]:

@@ -81,6 +81,8 @@ def test_maps_draws_the_trained_runs_of_the_seed_asked_for(tmp_path):
     assert "1 of 20 cells from seed 1's trained runs" in r.stdout
     r = simb(*maps, tmp_path / "m0")
     assert r.returncode == 0 and "0 of 20 cells from seed 0's" in r.stdout, r.stdout + r.stderr
+    r = simb(*maps[:-3], "--runs", tmp_path / "E1" / "rnus", "--out", tmp_path / "typo")
+    assert r.returncode == 2 and "rnus" in r.stderr and "no such directory" in r.stderr, r.stderr
     r = simb(*maps, tmp_path / "m01", "--seeds", "0", "1")
     assert r.returncode == 2 and "--seeds [0, 1]: the feature-map picture shows one seed" in r.stderr and not (tmp_path / "m01").exists(), r.stderr
 
