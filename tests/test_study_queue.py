@@ -53,3 +53,28 @@ def test_a_second_pass_keeps_the_first_pass_log_and_skips_the_finished_cell(tmp_
     assert (out / "runs" / run / "results.json").read_text() == trained
     assert len((follow / "logs" / "followup.log").read_text().splitlines()) == 1 + 2  # one eval; the missing run, twice
     assert (follow / "report.md").exists()
+
+
+def test_the_learning_curve_skips_a_finished_run_instead_of_training_it_again(tmp_path):
+    """The defect: learning_curve.sh trained every (steps, input) it was given; a finished run keeps only its
+    results in git (no checkpoint), so a rerun started it from step 0 and overwrote its committed results."""
+    out = tmp_path / "curve"
+    done = out / "runs" / "simb-random-circular-p1-bias-steps1400-s0"
+    done.mkdir(parents=True)
+    (done / "results.json").write_text("{}")
+    # A simb that only records that it was started: the skipped run must not start it, the other one must.
+    fake = tmp_path / "fake_python"
+    fake.write_text(f"#!/bin/sh\necho \"$*\" >> {tmp_path / 'started'}\nexit 3\n")
+    fake.chmod(0o755)
+    env = {**os.environ, "PY": str(fake), "SIMB_STUDY_NO_COMMIT": "1", "CURVE_OUT": str(out),
+           "CURVE_INPUTS": "random visual"}
+    env.pop("SIMB_CODE", None)
+    r = subprocess.run(["bash", str(ROOT / "scripts" / "learning_curve.sh"), "1400"], cwd=tmp_path, env=env,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    log = (out / "logs" / "curve.log").read_text().splitlines()
+    assert log[0].endswith("simb-random-circular-p1-bias-steps1400-s0: finished before, skipped"), log
+    assert "simb-visual-circular-p1-bias-steps1400-s0: exit 3," in log[1], log
+    started = (tmp_path / "started").read_text().splitlines()
+    assert len(started) == 1 and "--hourglass-input visual" in started[0], started
+    assert (done / "results.json").read_text() == "{}"
