@@ -147,7 +147,7 @@ def cmd_study(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         pic = feature_map_picture(out / "feature_maps.png", preset=base.get("preset", "simb"), runs_dir=a.runs,
                                   seed=a.seeds[0],
                                   protocol=base.get("protocol", "cpu-sweep"), model_overrides=base.get("model"))
-        pic, sources = pic
+        pic, sources, _ = pic
         trained = sum(src.startswith("trained") for src in sources.values())
         print(f"wrote {pic}: {trained} of {len(sources)} cells from seed {a.seeds[0]}'s trained runs"
               f"{' in ' + str(a.runs) if a.runs else ''}, the rest at initialisation")

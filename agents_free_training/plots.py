@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import statistics
 from pathlib import Path
+from typing import NamedTuple
 
 import matplotlib.patheffects as path_effects
 import torch
@@ -97,6 +98,14 @@ def study_figure(experiment: str, rows: list[dict], study_name: str | None = Non
     return fig
 
 
+class FeatureMapPicture(NamedTuple):
+    path: Path
+    sources: dict[tuple[str, str], str]
+    """(input, mode) -> the model that drew it: 'trained N steps' or 'initialisation, batch statistics'."""
+    flat: dict[tuple[str, str], list[str | None]]
+    """(input, mode) -> flat_map_note of each channel drawn."""
+
+
 def flat_map_note(channel: torch.Tensor) -> str | None:
     """'non-finite' or 'constant' for a feature-map channel [H, W] that carries no picture, else None."""
     if not torch.isfinite(channel).all():
@@ -107,9 +116,8 @@ def flat_map_note(channel: torch.Tensor) -> str | None:
 @torch.no_grad()
 def feature_map_picture(out: str | Path, preset: str = "simb", runs_dir: str | Path | None = None, seed: int = 0,
                         protocol: str = "cpu-sweep", channels: int = 3, bias: bool = True,
-                        model_overrides: dict | None = None) -> tuple[Path, dict[tuple[str, str], str]]:
-    """The hourglass module's output for every hourglass input x padding mode, boxes drawn on; returns the picture's
-    path and, for each (input, mode), which model drew it ('trained N steps' or 'initialisation').
+                        model_overrides: dict | None = None) -> FeatureMapPicture:
+    """The hourglass module's output for every hourglass input x padding mode, boxes drawn on.
 
     Uses a trained run of the cell where `runs_dir` has one (named as `simb study` names it for `protocol`), else
     a freshly initialised model: whether the map varies across space is already visible at initialisation.
@@ -120,7 +128,7 @@ def feature_map_picture(out: str | Path, preset: str = "simb", runs_dir: str | P
     inputs, modes = HOURGLASS_INPUTS, PADDING_MODES
     fig = Figure(figsize=(1.6 * len(modes) * channels, 1.9 * len(inputs)))
     axes = fig.subplots(len(inputs), len(modes) * channels)
-    sources = {}
+    sources, flat = {}, {}
     for i, hin in enumerate(inputs):
         for j, mode in enumerate(modes):
             knobs = {**(model_overrides or {}), "hourglass_input": hin, "padding_mode": mode, "hourglass_bias": bias}
@@ -130,8 +138,11 @@ def feature_map_picture(out: str | Path, preset: str = "simb", runs_dir: str | P
                 model, _, step = load_trained_model(run)
                 sources[(hin, mode)] = f"trained {step} steps"
             else:
-                model = build_model(cfg).eval()
-                sources[(hin, mode)] = "initialisation"
+                # Batch statistics, as in training: a fresh model's running statistics (0 and 1) barely normalise,
+                # so in eval mode a constant input stays a non-zero constant whose zero padding draws a border
+                # pattern that no training step ever sees (under exact numerics too).
+                model = build_model(cfg).train()
+                sources[(hin, mode)] = "initialisation, batch statistics"
             model.reseed_random_input(random_input_seed(seed, "eval"))
             fmap = model.hourglass_output(frames)[0]  # [C, H/4, W/4]
             # The channels that vary most across space show best whether the map encodes position.
@@ -140,6 +151,7 @@ def feature_map_picture(out: str | Path, preset: str = "simb", runs_dir: str | P
                 ax = axes[i, j * channels + c]
                 ax.imshow(fmap[order[c]].numpy(), cmap="viridis", interpolation="nearest")
                 note = flat_map_note(fmap[order[c]])
+                flat.setdefault((hin, mode), []).append(note)
                 if note:  # a flat panel looks like any dark map: say what it is
                     ax.text(0.5, 0.5, note, transform=ax.transAxes, ha="center", va="center", fontsize=7, color="w")
                 for x1, y1, x2, y2 in (boxes / 4).tolist():
@@ -147,7 +159,7 @@ def feature_map_picture(out: str | Path, preset: str = "simb", runs_dir: str | P
                 ax.set_xticks([])
                 ax.set_yticks([])
                 if c == 0:  # which model drew this cell: a map at initialisation and a trained one look different
-                    src = sources[(hin, mode)].replace("trained ", "").replace("initialisation", "init")
+                    src = sources[(hin, mode)].replace("trained ", "").replace("initialisation, batch statistics", "init, batch stats")
                     ax.set_title(f"{mode} ({src})", fontsize=8)
             axes[i, 0].set_ylabel(hin, fontsize=8)
     kinds = sorted(set(sources.values()))
@@ -157,7 +169,7 @@ def feature_map_picture(out: str | Path, preset: str = "simb", runs_dir: str | P
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
-    return out, sources
+    return FeatureMapPicture(out, sources, flat)
 
 
 BALL_COLOURS = ("#ff4040", "#40ff40", "#4090ff", "#ffd000", "#00e0e0", "#ff40ff")

@@ -85,3 +85,17 @@ def test_a_flat_feature_map_panel_says_whether_it_is_constant_or_non_finite():
     assert flat_map_note(torch.tensor([[0.0, float("inf")], [1.0, 2.0]])) == "non-finite"
     assert flat_map_note(torch.tensor([[0.0, float("nan")], [0.0, 0.0]])) == "non-finite"
     assert flat_map_note(torch.tensor([[0.0, 1e-7], [0.0, 0.0]])) is None
+
+
+def test_untrained_feature_maps_use_batch_statistics_so_exact_constant_inputs_draw_constant_maps(tmp_path):
+    """The defect: untrained models were drawn in eval mode, whose fresh running statistics (0 and 1) barely
+    normalise, so a constant input under exact numerics showed a zero-padding border pattern that training never
+    sees (a trained exact run's maps are exactly constant)."""
+    from agents_free_training.plots import feature_map_picture
+    pic = feature_map_picture(tmp_path / "maps.png", model_overrides={"norm_numerics": "exact"})
+    assert pic.path.stat().st_size > 10_000
+    assert set(pic.sources.values()) == {"initialisation, batch statistics"}
+    for mode in ("zeros", "reflect", "replicate", "circular"):
+        for constant in ("zeros", "ones"):
+            assert pic.flat[(constant, mode)] == ["constant"] * 3, (constant, mode, pic.flat[(constant, mode)])
+        assert pic.flat[("visual", mode)] == [None] * 3 and pic.flat[("random", mode)] == [None] * 3
