@@ -65,6 +65,8 @@ def study_figure(experiment: str, rows: list[dict], study_name: str | None = Non
         overflow = [every_seed_overflowed(r) for r in done]
         labels = [f"{r['row']}\n{r['col']}" + (f"\n{len(r['overflowed_seeds'])}/{len(r['seeds'])} eval overflow"
                                               if r.get("overflowed_seeds") and not o else "")
+                  + (f"\n{r['verdicts'].count('fails')}/{len(r['seeds'])} seeds fail"  # seeds split: say so
+                     if "fails" in r["verdicts"] and "learns" in r["verdicts"] else "")
                   for r, o in zip(done, overflow)]
         heights = [math.nan if o else r["P1"] for r, o in zip(done, overflow)]
         ax.bar(range(len(done)), heights, yerr=spread([r["P1_std"] for r in done]), capsize=2,

@@ -99,3 +99,13 @@ def test_untrained_feature_maps_use_batch_statistics_so_exact_constant_inputs_dr
         for constant in ("zeros", "ones"):
             assert pic.flat[(constant, mode)] == ["constant"] * 3, (constant, mode, pic.flat[(constant, mode)])
         assert pic.flat[("visual", mode)] == [None] * 3 and pic.flat[("random", mode)] == [None] * 3
+
+
+def test_a_cell_whose_seeds_disagree_says_so_under_its_bar():
+    """The defect: E1's zeros x zeros (seed 0 learns at 65.3, seed 1 fails at 153.5) was drawn as one blue bar with
+    a wide error bar, nothing saying that one seed fails."""
+    r = row("zeros", 109.4)
+    r.update(seeds=[0, 1], verdicts=["learns", "fails"], fails=[False, True], P1_std=62.3)
+    ax = study_figure("E1", [r, row("reflect", 66.1)]).axes[0]
+    assert ax.get_xticklabels()[0].get_text() == "ones\nzeros\n1/2 seeds fail"
+    assert ax.get_xticklabels()[1].get_text() == "ones\nreflect"
