@@ -10,8 +10,11 @@ fi
 SIMB=("${PYX[@]}" -m agents_free_training.cli)
 
 portable_logs() {  # portable_logs DIR: cut this checkout's absolute prefix from DIR's logs (warnings name source
-  # files by absolute path), so committed results name no machine (tests/test_results_portable.py)
-  find "$1" -name '*.log' -type f -exec sed -i "s#$PWD/##g" {} + 2>/dev/null || true
+  # files by absolute path), and write the Python installation's (a traceback through the standard library names
+  # it) as <python>, so committed results name no machine (tests/test_results_portable.py)
+  local base
+  base=$("${PYX[@]}" -c 'import sys; print(sys.base_prefix)' 2>/dev/null)
+  find "$1" -name '*.log' -type f -exec sed -i -e "s#$PWD/##g" ${base:+-e "s#$base/#<python>/#g"} {} + 2>/dev/null || true
 }
 
 unfinished() {  # unfinished DIR: exclude-pathspecs for the runs/ and jobs/ folders of DIR's runs with no results.json

@@ -26,8 +26,12 @@ def test_a_second_pass_keeps_the_first_pass_log_and_skips_the_finished_cell(tmp_
         if k == 0:  # what a warning line looks like: the source file by absolute path (cut before committing)
             with open(out / "logs" / f"{CELL}-s0.log", "a") as f:
                 f.write(f"{ROOT}/agents_free_training/plots.py:59: UserWarning: Tight layout not applied.\n")
+                # A traceback through the standard library names the Python installation (the defect: these
+                # lines reached committed logs as /root/.pyenv/versions/...).
+                f.write(f'  File "{sys.base_prefix}/lib/statistics.py", line 922, in stdev\n')
     log = (out / "logs" / f"{CELL}-s0.log").read_text()
     assert str(ROOT) not in log and "\nagents_free_training/plots.py:59: UserWarning" in log, log
+    assert sys.base_prefix + "/" not in log and '  File "<python>/lib/statistics.py", line 922' in log, log
     assert "1 trained, 0 done before" in log and log.count("trained, ") == 1, log
     # The second pass finds the cell finished and skips it in the shell (no Python start, no report rebuild).
     queue = (out / "logs" / "queue.log").read_text().splitlines()
