@@ -79,6 +79,6 @@ def test_the_learning_curve_skips_a_finished_run_instead_of_training_it_again(tm
     log = (out / "logs" / "curve.log").read_text().splitlines()
     assert log[0].endswith("simb-random-circular-p1-bias-steps1400-s0: finished before, skipped"), log
     assert "simb-visual-circular-p1-bias-steps1400-s0: exit 3," in log[1], log
-    started = (tmp_path / "started").read_text().splitlines()
+    started = [line for line in (tmp_path / "started").read_text().splitlines() if "agents_free_training.cli train" in line]
     assert len(started) == 1 and "--hourglass-input visual" in started[0], started
     assert (done / "results.json").read_text() == "{}"
