@@ -144,12 +144,11 @@ def cmd_study(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         # One picture is one seed's models: --seeds 1 draws seed 1's runs; the default (0 1 2) means seed 0.
         if len(a.seeds) != 1 and a.seeds != [0, 1, 2]:
             raise StudyError(f"seeds={a.seeds}: the feature-map picture shows one seed's models; give one, e.g. --seeds 1")
-        pic = feature_map_picture(out / "feature_maps.png", preset=base.get("preset", "simb"), runs_dir=a.runs,
-                                  seed=a.seeds[0],
-                                  protocol=base.get("protocol", "cpu-sweep"), model_overrides=base.get("model"))
-        pic, sources, _ = pic
-        trained = sum(src.startswith("trained") for src in sources.values())
-        print(f"wrote {pic}: {trained} of {len(sources)} cells from seed {a.seeds[0]}'s trained runs"
+        picture = feature_map_picture(out / "feature_maps.png", preset=base.get("preset", "simb"), runs_dir=a.runs,
+                                      seed=a.seeds[0], protocol=base.get("protocol", "cpu-sweep"),
+                                      model_overrides=base.get("model"))
+        trained = sum(src.startswith("trained") for src in picture.sources.values())
+        print(f"wrote {picture.path}: {trained} of {len(picture.sources)} cells from seed {a.seeds[0]}'s trained runs"
               f"{' in ' + str(a.runs) if a.runs else ''}, the rest at initialisation")
         return 0
     if a.experiment == "curve":

@@ -125,9 +125,13 @@ def read_json(path: Path, what: str) -> dict:
 
 
 def read_run_config(run_dir: str | os.PathLike) -> TrainConfig:
-    meta = read_json(Path(run_dir) / CONFIG, "run config")
+    return config_of(read_json(Path(run_dir) / CONFIG, "run config"), Path(run_dir) / CONFIG)
+
+
+def config_of(meta: dict, path: Path) -> TrainConfig:
+    """The TrainConfig in a run's config.json contents (meta), read from path."""
     if "config" not in meta:
-        raise StudyError(f"{str(Path(run_dir) / CONFIG)!r}: has no 'config' entry (not written by simb train)")
+        raise StudyError(f"{str(path)!r}: has no 'config' entry (not written by simb train)")
     return from_dict(meta["config"])
 
 

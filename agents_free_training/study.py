@@ -16,7 +16,7 @@ from .evaluate import VERDICTS, every_seed_overflowed, nonfinite_grad_steps
 from .model_config import HOURGLASS_INPUTS, PADDING_MODES
 from .plots import study_plot
 from .run_config import TrainConfig, resolve_config
-from .run_dir import CONFIG, RESULTS, read_json, read_run_config, run_name
+from .run_dir import CONFIG, RESULTS, config_of, read_json, run_name
 from .study_executors import JOBS_DIR, STATUSES, TASK_LOG, Job, LocalExecutor, Outcome, ensure_datasets, has_results
 
 CONTEXT_PRESETS = ("simb-border", "simb-split")
@@ -190,8 +190,9 @@ def finished_runs(out: Path) -> list[FinishedRun]:
             results = read_json(run_dir / RESULTS, "results file")["eval"]
             # Results evaluated before they carried the count: the run's metrics log has it.
             results.setdefault("nonfinite_grad_steps", nonfinite_grad_steps(run_dir))
-            cpu = (read_json(run_dir / CONFIG, "run config").get("machine") or {}).get("cpu") or "not recorded"
-            runs.append(FinishedRun(read_run_config(run_dir), results, run_dir.name, cpu))
+            meta = read_json(run_dir / CONFIG, "run config")  # read once: the config and the machine it trained on
+            cpu = (meta.get("machine") or {}).get("cpu") or "not recorded"
+            runs.append(FinishedRun(config_of(meta, run_dir / CONFIG), results, run_dir.name, cpu))
     return runs
 
 
@@ -201,21 +202,20 @@ def collect(experiment: str, out: Path, cells: list[Cell] | None = None,
     runs = finished_runs(out) if runs is None else runs
     rows = []
     for cell in cells or experiment_cells(experiment):
-        mine = sorted(((run.config, run.results, run.folder) for run in runs if cell.matches(run.config)),
-                      key=lambda x: x[0].seed)
-        seeds = [cfg.seed for cfg, _, _ in mine]
+        mine = sorted((run for run in runs if cell.matches(run.config)), key=lambda run: run.config.seed)
+        seeds = [run.config.seed for run in mine]
         twice = sorted({seed for seed in seeds if seeds.count(seed) > 1})
         if twice:  # e.g. a run copied in from another study under a new folder name: not a second seed
-            folders = [name for cfg, _, name in mine if cfg.seed in twice]
+            folders = [run.folder for run in mine if run.config.seed in twice]
             raise StudyError(f"out={str(out)!r}: cell {cell.name} has several runs of seed {twice[0]} "
                              f"({', '.join(folders)}); one run per cell and seed, or its spread would not be a "
                              f"spread over seeds")
-        protocols = sorted({cfg.protocol for cfg, _, _ in mine})
+        protocols = sorted({run.config.protocol for run in mine})
         if len(protocols) > 1:
             raise StudyError(f"out={str(out)!r}: cell {cell.name} has runs of several protocols ({', '.join(protocols)}); "
                              f"keep one protocol per study directory")
         row = {"cell": cell.name, "row": cell.row, "col": cell.col, "protocol": protocols[0] if protocols else None,
-               **summarise_seeds(seeds, [r for _, r, _ in mine])}
+               **summarise_seeds(seeds, [run.results for run in mine])}
         rows.append(row)
     return rows
 
