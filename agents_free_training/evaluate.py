@@ -13,11 +13,12 @@ import torch
 from torch import Tensor
 from tqdm import tqdm
 
+from kernels.atomic_files import atomic_write_text
+
 from .batches import EvalWindows, TrainBatches
 from .norm_statistics import recompute_batchnorm_statistics
 from .run_config import TrainConfig, autocast
-from .run_dir import (METRICS, RESULTS, atomic_write_text, dataset_provenance, load_trained_model_and_checkpoint,
-                      read_json)
+from .run_dir import METRICS, RESULTS, dataset_provenance, load_trained_model_and_checkpoint, read_json
 from .seeds import random_input_seed
 from .windows import split_window
 

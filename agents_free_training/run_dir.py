@@ -13,7 +13,7 @@ from pathlib import Path
 
 import torch
 
-from kernels.atomic_files import atomic_write, atomic_write_text
+from kernels.atomic_files import atomic_write
 from kernels.generate import generator_fingerprint, read_meta
 
 from .errors import StudyError

@@ -186,8 +186,11 @@ def finished_runs(out: Path) -> list[FinishedRun]:
     """Every evaluated run under out/runs."""
     runs = []
     for run_dir in sorted((out / "runs").glob("*")):
-        if (run_dir / CONFIG).exists() and has_results(run_dir):
-            results = read_json(run_dir / RESULTS, "results file")["eval"]
+        if not ((run_dir / CONFIG).exists() and (run_dir / RESULTS).exists()):
+            continue
+        contents = read_json(run_dir / RESULTS, "results file")  # read once (has_results would read it again)
+        if "eval" in contents:
+            results = contents["eval"]
             # Results evaluated before they carried the count: the run's metrics log has it.
             results.setdefault("nonfinite_grad_steps", nonfinite_grad_steps(run_dir))
             meta = read_json(run_dir / CONFIG, "run config")  # read once: the config and the machine it trained on

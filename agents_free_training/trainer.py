@@ -13,6 +13,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
+from kernels.atomic_files import atomic_write_text
 from kernels.dir_lock import LOCK_FILE, DirLock
 
 from .batches import TrainBatches
@@ -21,8 +22,8 @@ from .errors import StudyError
 from .model import RPCIN, count_parameters
 from .objective import lr_at, prediction_loss, tau_at, time_weights
 from .run_config import TrainConfig, autocast, config_json, to_dict, with_defaults
-from .run_dir import (CHECKPOINT, CONFIG, METRICS, RESULTS, atomic_torch_save, atomic_write_text, build_model,
-                      git_commit, load_checkpoint, read_json, run_meta)
+from .run_dir import (CHECKPOINT, CONFIG, METRICS, RESULTS, atomic_torch_save, build_model, git_commit, load_checkpoint,
+                      read_json, run_meta)
 from .run_logger import check_logger, log_record, make_logger
 from .seeds import random_input_seed
 from .windows import split_window
