@@ -37,7 +37,7 @@ sys.exit(json.load(open(sys.argv[1]))["eval"].get("precise_bn_batches") != int(s
   start=$(date +%s)
   "${SIMB[@]}" eval "$to" --precise-bn-batches "$batches" --quiet >>"$dst/logs/$run.log" 2>&1
   rc=$?
-  "${SIMB[@]}" study --experiment "$exp" --out "$dst" --report-only >/dev/null 2>>"$dst/logs/$run.log"
+  "${REPORT[@]}" --experiment "$exp" --out "$dst" --report-only >/dev/null 2>>"$dst/logs/$run.log"
   echo "$(date '+%F %T') $run: precise BN ($batches batches) exit $rc, $(( $(date +%s) - start )) s" | tee -a "$dst/logs/followup.log"
   commit "$dst" "precise-BN follow-up: $run ($batches batches, exit $rc)"
 done

@@ -8,6 +8,10 @@ if [ -n "${SIMB_CODE:-}" ]; then
   PYX=("$PY" -P)
 fi
 SIMB=("${PYX[@]}" -m agents_free_training.cli)
+# Reports are a view of the finished runs, not part of training them: always this checkout's code, even when SIMB_CODE
+# pins the training code (a pinned 7a612f6 crashes writing a report with two overflowed seeds of one cell, and an
+# older report misses newer tables). `python -m` puts the current directory, this checkout, ahead of PYTHONPATH.
+REPORT=("$PY" -m agents_free_training.cli study)
 
 portable_logs() {  # portable_logs DIR: cut this checkout's absolute prefix from DIR's logs (warnings name source
   # files by absolute path), and write the Python installation's (a traceback through the standard library names

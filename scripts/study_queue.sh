@@ -10,7 +10,8 @@
 # STUDY_CELLS limits the cells (names as in the report). Commits touch only the study directory (git commit --
 # PATH), so other work in the same checkout is left alone; SIMB_STUDY_NO_COMMIT=1 skips committing.
 # SIMB_CODE=DIR runs the code of another checkout (e.g. `git worktree add --detach DIR COMMIT`), so a long study
-# keeps one code version (each run's config.json records that commit) while this checkout is being edited.
+# keeps one code version (each run's config.json records that commit) while this checkout is being edited; the
+# reports are rebuilt with this checkout's code all the same (study_lib.sh's REPORT).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 # shellcheck source=scripts/study_lib.sh
@@ -39,7 +40,7 @@ for item in "$@"; do
         --threads "$THREADS" --data-root data --quiet ${STUDY_FLAGS:-} >>"$log" 2>&1
     rc=$?
     # A --cells run reports only its own cell: rebuild the experiment's whole report from every finished run.
-    "${SIMB[@]}" study --experiment "$exp" --out "$out" --report-only >/dev/null 2>>"$log"
+    "${REPORT[@]}" --experiment "$exp" --out "$out" --report-only >/dev/null 2>>"$log"
     echo "$(date '+%F %T') $exp $cell seed $seed: exit $rc, $(( $(date +%s) - start )) s" | tee -a "$out/logs/queue.log"
     commit "$out" "study $exp${STUDY_FLAGS:+ ($STUDY_FLAGS)}: $cell seed $seed (exit $rc, $(( $(date +%s) - start )) s)"
   done

@@ -82,3 +82,23 @@ def test_the_learning_curve_skips_a_finished_run_instead_of_training_it_again(tm
     started = [line for line in (tmp_path / "started").read_text().splitlines() if "agents_free_training.cli train" in line]
     assert len(started) == 1 and "--hourglass-input visual" in started[0], started
     assert (done / "results.json").read_text() == "{}"
+
+
+def test_a_pinned_checkout_trains_and_this_checkout_writes_the_report(tmp_path):
+    """SIMB_CODE pins the training code; the defect: the report was rebuilt with the pinned code too, and the pinned
+    7a612f6 crashes writing a report in which one cell has two overflowed seeds, so committed reports went stale."""
+    pinned = tmp_path / "pinned" / "agents_free_training"
+    pinned.mkdir(parents=True)
+    (pinned / "__init__.py").write_text("")
+    calls = tmp_path / "pinned_calls"
+    # A pinned simb that only records how it was called.
+    (pinned / "cli.py").write_text(f"import sys\nopen({str(calls)!r}, 'a').write(' '.join(sys.argv[1:]) + '\\n')\n")
+    out = tmp_path / "E3"
+    env = {**os.environ, "PY": sys.executable, "SIMB_STUDY_NO_COMMIT": "1", "STUDY_CELLS": CELL,
+           "STUDY_OUT": str(out), "SIMB_CODE": str(pinned.parent)}
+    r = subprocess.run(["bash", str(ROOT / "scripts" / "study_queue.sh"), "E3:0"], cwd=tmp_path, env=env,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    recorded = calls.read_text().splitlines()
+    assert len(recorded) == 1 and recorded[0].startswith(f"study --experiment E3 --cells {CELL} --seeds 0"), recorded
+    assert "# E3: P1 and P2" in (out / "report.md").read_text()  # written by this checkout's simb
