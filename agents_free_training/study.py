@@ -231,6 +231,34 @@ def run_machines(runs: list[FinishedRun]) -> dict[str, int]:
     return dict(sorted(counts.items(), key=lambda kv: -kv[1]))
 
 
+# The settings a study may vary outside its grid, as the report names them: (label, value of one run).
+RUN_SETTINGS = (
+    ("precision", lambda run: run.config.precision),
+    ("numerics", lambda run: run.config.model.norm_numerics),
+    ("random_share", lambda run: run.config.model.random_share),
+    ("random_dist", lambda run: run.config.model.random_dist),
+    ("padding scope", lambda run: run.config.model.padding_scope),
+    ("eval BatchNorm statistics", lambda run: f"precise over {run.results['precise_bn_batches']} batches"
+     if run.results.get("precise_bn_batches") else "running"),
+)
+
+
+def run_settings(runs: list[FinishedRun]) -> str:
+    """The settings outside the grid, with how many runs have each value where the runs differ: a follow-up study's
+    report (exact numerics, another random reading) must say what it ran, not leave it to its folder's name."""
+    parts = []
+    for label, value_of in RUN_SETTINGS:
+        counts: dict[str, int] = {}
+        for run in runs:
+            counts[str(value_of(run))] = counts.get(str(value_of(run)), 0) + 1
+        if len(counts) == 1:
+            parts.append(f"{label} {next(iter(counts))}")
+        else:
+            parts.append(f"{label} " + ", ".join(f"{v} ({n} run{'s' if n > 1 else ''})" for v, n in
+                                                 sorted(counts.items(), key=lambda kv: -kv[1])))
+    return "; ".join(parts)
+
+
 def summarise_seeds(seeds: list[int], evals: list[dict]) -> dict:
     """One cell's seeds: mean and std of P1 and P2 over the seeds that have a reading, the constant predictor's over
     all. A seed whose evaluation overflowed has none (its P1 can be ~1e20 and finite, which would swamp the mean):
@@ -322,6 +350,8 @@ def write_report(experiment: str, out: Path, cells: list[Cell] | None = None) ->
         lines.append("Trained on: " + "; ".join(f"{cpu} ({n} run{'s' if n > 1 else ''})" for cpu, n in machines.items())
                      + (" (different rounding: comparable as runs, not bit for bit)" if len(machines) > 1 else "")
                      + ".")
+    if runs:
+        lines.append(f"Settings: {run_settings(runs)}.")
     lines += ["", "Verdicts: " + "; ".join(f"*{k}*: {v}" for k, v in VERDICTS.items()) + "."]
     lines += ["", "## P1 (steps 1-20)", "", table_markdown(rows, "P1"), "", "## P2 (steps 21-40)", "",
               table_markdown(rows, "P2"), ""]

@@ -113,3 +113,25 @@ def test_the_report_shows_each_seeds_p1_once_there_are_several_seeds(tmp_path):
             f.unlink()
         run.rmdir()
     assert "## P1 at each seed" not in write_report("E1", tmp_path).read_text()
+
+
+def test_the_report_says_which_settings_outside_the_grid_its_runs_used(tmp_path):
+    """The defect: a follow-up study's report (exact numerics, another random reading, precise statistics) read like
+    the default study's; only its folder's name said what had run."""
+    cells = (("zeros", {"norm_numerics": "exact"}, 0), ("reflect", {"norm_numerics": "exact"}, 50),
+             ("replicate", {"random_share": "sample", "random_dist": "uniform", "padding_scope": "backbone"}, 0))
+    for col, knobs, precise in cells:
+        cfg = resolve_config({"protocol": "tiny", "model": {"hourglass_input": "random", "padding_mode": col, **knobs}})
+        run = tmp_path / "runs" / col
+        run.mkdir(parents=True)
+        (run / "config.json").write_text(json.dumps({"config": to_dict(cfg)}))
+        (run / "results.json").write_text(json.dumps({"eval": {**result(65.0, "learns"), "precise_bn_batches": precise}}))
+    report = write_report("E1", tmp_path).read_text()
+    assert ("Settings: precision fp32; numerics exact (2 runs), native (1 run); random_share frame (2 runs), sample "
+            "(1 run); random_dist normal (2 runs), uniform (1 run); padding scope hourglass (2 runs), backbone (1 run); "
+            "eval BatchNorm statistics running (2 runs), precise over 50 batches (1 run).") in report, report
+    for col in ("reflect", "replicate"):
+        for f in (tmp_path / "runs" / col).iterdir():
+            f.unlink()
+    assert ("Settings: precision fp32; numerics exact; random_share frame; random_dist normal; padding scope hourglass; "
+            "eval BatchNorm statistics running.") in write_report("E1", tmp_path).read_text()
