@@ -6,6 +6,7 @@ import json
 import math
 import statistics
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import NamedTuple
@@ -225,10 +226,12 @@ def collect(experiment: str, out: Path, cells: list[Cell] | None = None,
 
 def run_machines(runs: list[FinishedRun]) -> dict[str, int]:
     """CPU model -> number of the runs that trained on it, most first."""
-    counts: dict[str, int] = {}
-    for run in runs:
-        counts[run.cpu] = counts.get(run.cpu, 0) + 1
-    return dict(sorted(counts.items(), key=lambda kv: -kv[1]))
+    return dict(Counter(run.cpu for run in runs).most_common())
+
+
+def _counted(counts: dict[str, int], sep: str) -> str:
+    """'a (2 runs)<sep>b (1 run)'."""
+    return sep.join(f"{value} ({n} run{'s' if n > 1 else ''})" for value, n in counts.items())
 
 
 # The settings a study may vary outside its grid, as the report names them: (label, value of one run).
@@ -248,14 +251,8 @@ def run_settings(runs: list[FinishedRun]) -> str:
     report (exact numerics, another random reading) must say what it ran, not leave it to its folder's name."""
     parts = []
     for label, value_of in RUN_SETTINGS:
-        counts: dict[str, int] = {}
-        for run in runs:
-            counts[str(value_of(run))] = counts.get(str(value_of(run)), 0) + 1
-        if len(counts) == 1:
-            parts.append(f"{label} {next(iter(counts))}")
-        else:
-            parts.append(f"{label} " + ", ".join(f"{v} ({n} run{'s' if n > 1 else ''})" for v, n in
-                                                 sorted(counts.items(), key=lambda kv: -kv[1])))
+        counts = dict(Counter(str(value_of(run)) for run in runs).most_common())
+        parts.append(f"{label} " + (next(iter(counts)) if len(counts) == 1 else _counted(counts, ", ")))
     return "; ".join(parts)
 
 
@@ -347,7 +344,7 @@ def write_report(experiment: str, out: Path, cells: list[Cell] | None = None) ->
         lines.append(f"Constant predictor on this test set: P1 {statistics.fmean(consts):.1f}.")
     machines = run_machines(runs)
     if machines:  # training on two CPU models is not bit-identical: a reader must see when a table mixes them
-        lines.append("Trained on: " + "; ".join(f"{cpu} ({n} run{'s' if n > 1 else ''})" for cpu, n in machines.items())
+        lines.append("Trained on: " + _counted(machines, "; ")
                      + (" (different rounding: comparable as runs, not bit for bit)" if len(machines) > 1 else "")
                      + ".")
     if runs:
