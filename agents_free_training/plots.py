@@ -94,7 +94,8 @@ def study_figure(experiment: str, rows: list[dict], study_name: str | None = Non
     over = (f"mean ± std over seeds {', '.join(map(str, seeds))}" + (f", all in {full}/{len(done)} cells"
                                                                       if full < len(done) else "")
             if several else f"seed {', '.join(map(str, seeds))}")
-    ax.set_title(f"{study_name or experiment}: P1 by cell ({over}; red: fails to encode position)", fontsize=9)
+    # Two lines: a follow-up folder's name plus the seeds' note overran the figure's width on one.
+    ax.set_title(f"{study_name or experiment}: P1 by cell\n({over}; red: fails to encode position)", fontsize=9)
     ax.legend(fontsize=7)
     fig.tight_layout()
     return fig

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import math
 
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+
 from agents_free_training.plots import study_figure, study_plot
 
 
@@ -109,3 +111,15 @@ def test_a_cell_whose_seeds_disagree_says_so_under_its_bar():
     ax = study_figure("E1", [r, row("reflect", 66.1)]).axes[0]
     assert ax.get_xticklabels()[0].get_text() == "ones\nzeros\n1/2 seeds fail"
     assert ax.get_xticklabels()[1].get_text() == "ones\nreflect"
+
+
+def test_a_long_title_stays_inside_the_figure():
+    """The defect: E2-precise-bn-cpu-sweep's title ('... all in 2/4 cells; red: fails to encode position') ran past
+    the figure's right edge and was cut in the saved PNG."""
+    first = row("zeros", 113.3)
+    first.update(seeds=[0, 1], verdicts=["learns", "learns"], fails=[False, False], P1_std=1.4)
+    fig = study_figure("E2", [first, row("reflect", 66.1)], "E2-precise-bn-cpu-sweep")
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    box = fig.axes[0].title.get_window_extent(canvas.get_renderer())
+    assert 0 <= box.x0 and box.x1 <= fig.bbox.width, (box, fig.bbox.width)
