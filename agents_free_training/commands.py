@@ -13,6 +13,7 @@ import sys
 import time
 from pathlib import Path
 
+from kernels.atomic_files import atomic_write_text
 from kernels.generate import generate_dataset, parse_shard, verify_dataset
 from kernels.scene_config import PRESETS, preset
 from kernels.show import show_video
@@ -194,7 +195,7 @@ def cmd_probe(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     print(f"({len(rows)} configuration(s), {a.num_boxes} boxes each, held-out R2 of a ridge fit box features -> "
           f"centres; {time.perf_counter() - t0:.1f} s)")
     if a.out:
-        Path(a.out).write_text(json.dumps(rows, indent=1))
+        atomic_write_text(a.out, json.dumps(rows, indent=1))
         print(f"wrote {a.out}")
     return 0
 

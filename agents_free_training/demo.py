@@ -6,6 +6,8 @@ import json
 import time
 from pathlib import Path
 
+from kernels.atomic_files import atomic_write_text
+
 from .evaluate import evaluate_run
 from .plots import trajectory_picture
 from .run_config import resolve_config
@@ -47,7 +49,7 @@ def run_demo(out: str | Path = "demo", steps: int | None = None, progress: bool 
     summary = {"cells": {k: {m: v[m] for m in ("P1", "P2", "P1_constant", "P2_constant", "fails_to_encode_position")}
                          for k, v in results.items()},
                "wall_time_s": round(time.time() - t0, 1), "picture": str(picture)}
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=1))
     return summary
 
 

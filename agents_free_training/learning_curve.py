@@ -7,6 +7,8 @@ import statistics
 import time
 from pathlib import Path
 
+from kernels.atomic_files import atomic_write_text
+
 from .errors import StudyError
 from .plots import learning_curve_plot
 from .run_config import TrainConfig
@@ -62,7 +64,7 @@ def learning_curve_report(out: Path, run_dirs: list[Path], cells: list[tuple[str
                          f"{sorted(wanted)} at seed {seed}, protocol {protocol}")
     rows.sort(key=lambda x: (x["cell"], x["steps"]))
     out.mkdir(parents=True, exist_ok=True)
-    (out / "curve.json").write_text(json.dumps(rows, indent=1))
+    atomic_write_text(out / "curve.json", json.dumps(rows, indent=1))
     constant = statistics.fmean(constants)
     title = f"P1 against training ({protocol} schedule stretched; seed {seed}; SimB, bias, p = 1)"
     if len(batches) > 1:
@@ -77,5 +79,5 @@ def learning_curve_report(out: Path, run_dirs: list[Path], cells: list[tuple[str
               f"{r['P1'] / r['P1_constant']:.2f} | {r['run']} |" for r in rows]
     lines += ["", f"![learning curve]({plot.name})", ""]
     report = out / "report.md"
-    report.write_text("\n".join(lines))
+    atomic_write_text(report, "\n".join(lines))
     return report

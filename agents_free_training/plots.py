@@ -13,6 +13,7 @@ from matplotlib.figure import Figure  # the object API: no pyplot state, no disp
 from matplotlib.lines import Line2D
 from matplotlib.patches import Rectangle
 
+from kernels.atomic_files import atomic_write
 from kernels.generate import render_videos
 from kernels.scene_config import PRESETS
 
@@ -38,8 +39,13 @@ def study_plot(experiment: str, rows: list[dict], path: Path) -> Path | None:
     if fig is None:
         return None
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=130)
+    save_figure(fig, path, dpi=130)
     return path
+
+
+def save_figure(fig: Figure, path: Path, **savefig_kw) -> None:
+    """Save fig as a PNG atomically: a kill or a full disk mid-save leaves the old picture, never half of one."""
+    atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", **savefig_kw))  # tmp ends .tmp: name the format
 
 
 def study_figure(experiment: str, rows: list[dict], study_name: str | None = None) -> Figure | None:
@@ -171,7 +177,7 @@ def feature_map_picture(out: str | Path, preset: str = "simb", runs_dir: str | P
     fig.tight_layout()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
+    save_figure(fig, out, dpi=110)
     return FeatureMapPicture(out, sources, flat)
 
 
@@ -232,7 +238,7 @@ def trajectory_picture(run_dirs: list[Path], out: Path, window: int | None = Non
     fig.legend(handles=legend, loc="lower center", ncol=4, fontsize=8, frameon=False)
     fig.tight_layout(rect=(0, 0.1, 1, 1))
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120, bbox_inches="tight")  # two-line titles: the layout alone clips their top
+    save_figure(fig, out, dpi=120, bbox_inches="tight")  # two-line titles: the layout alone clips their top
     return out
 
 
@@ -261,5 +267,5 @@ def learning_curve_plot(curves: dict[str, list[tuple[int, float]]], constant_p1:
     ax.legend(fontsize=7)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     return path

@@ -11,6 +11,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import NamedTuple
 
+from kernels.atomic_files import atomic_write_text
+
 from .cli_choices import EXPERIMENTS
 from .errors import StudyError
 from .evaluate import VERDICTS, every_seed_overflowed, nonfinite_grad_steps
@@ -332,7 +334,7 @@ def write_report(experiment: str, out: Path, cells: list[Cell] | None = None) ->
     out = Path(out)
     runs = finished_runs(out)
     rows = collect(experiment, out, cells, runs)
-    (out / "summary.json").write_text(json.dumps(rows, indent=1))
+    atomic_write_text(out / "summary.json", json.dumps(rows, indent=1))
     consts = [r["P1_constant"] for r in rows if r["P1_constant"] is not None]
     seeds = sorted({s for r in rows for s in r["seeds"]})
     lines = [f"# {experiment}: P1 and P2 (1000 x squared centre error), mean ± std over seeds", "",
@@ -367,5 +369,5 @@ def write_report(experiment: str, out: Path, cells: list[Cell] | None = None) ->
     if plot:
         lines += [f"![{experiment}]({plot.name})", ""]
     report = out / "report.md"
-    report.write_text("\n".join(lines))
+    atomic_write_text(report, "\n".join(lines))  # a killed rebuild keeps the old report whole
     return report

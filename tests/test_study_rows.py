@@ -3,10 +3,14 @@ over the others and the table and plot say how many overflowed; seeds that disag
 
 from __future__ import annotations
 
+import errno
 import json
 import math
+import shutil
+from pathlib import Path
 
 import pytest
+from matplotlib.figure import Figure
 
 from agents_free_training.errors import StudyError
 from agents_free_training.plots import study_figure
@@ -135,3 +139,45 @@ def test_the_report_says_which_settings_outside_the_grid_its_runs_used(tmp_path)
             f.unlink()
     assert ("Settings: precision fp32; numerics exact; random_share frame; random_dist normal; padding scope hourglass; "
             "eval BatchNorm statistics running.") in write_report("E1", tmp_path).read_text()
+
+
+def test_a_full_disk_mid_rebuild_keeps_the_old_report_summary_and_plot_whole(tmp_path, monkeypatch):
+    """The defect: report.md, summary.json and the plot were written in place, so a kill or a full disk while a
+    queue rebuilt them left half a file (a truncated table, unreadable JSON) until the next rebuild."""
+    def add_run(col: str, p1: float) -> None:
+        cfg = resolve_config({"protocol": "tiny", "model": {"hourglass_input": "ones", "padding_mode": col}})
+        run = tmp_path / "runs" / col
+        run.mkdir(parents=True)
+        (run / "config.json").write_text(json.dumps({"config": to_dict(cfg)}))
+        (run / "results.json").write_text(json.dumps({"eval": result(p1, "learns")}))
+
+    add_run("zeros", 65.0)
+    real_write_text, real_savefig = Path.write_text, Figure.savefig
+
+    def half_then_full_disk(kind: str, victim: str):
+        def write_text(self, text, *args, **kwargs):
+            if self.name.startswith(victim):
+                real_write_text(self, text[: len(text) // 2], *args, **kwargs)
+                raise OSError(errno.ENOSPC, "No space left on device")
+            return real_write_text(self, text, *args, **kwargs)
+
+        def savefig(self, fname, *args, **kwargs):
+            real_savefig(self, fname, *args, **kwargs)
+            Path(fname).write_bytes(Path(fname).read_bytes()[:100])
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return ("write_text", write_text) if kind == "text" else ("savefig", savefig)
+
+    for victim, owner in (("report.md", Path), ("summary.json", Path), ("E1_P1.png", Figure)):
+        shutil.rmtree(tmp_path / "runs" / "reflect", ignore_errors=True)
+        write_report("E1", tmp_path)
+        before = (tmp_path / victim).read_bytes()
+        add_run("reflect", 70.0)  # the next rebuild would change all three files
+        with monkeypatch.context() as patch:
+            attr, fake = half_then_full_disk("text" if owner is Path else "png", victim)
+            patch.setattr(owner, attr, fake)
+            with pytest.raises(OSError, match="No space left"):
+                write_report("E1", tmp_path)
+        assert (tmp_path / victim).read_bytes() == before, victim
+        assert not list(tmp_path.glob("*.tmp")), victim
+    write_report("E1", tmp_path)  # the disk has room again: the rebuild goes through
+    assert "70.0" in (tmp_path / "report.md").read_text()
