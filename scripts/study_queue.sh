@@ -41,8 +41,13 @@ for item in "$@"; do
     rc=$?
     # A --cells run reports only its own cell: rebuild the experiment's whole report from every finished run.
     "${REPORT[@]}" --experiment "$exp" --out "$out" --report-only >/dev/null 2>>"$log"
-    echo "$(date '+%F %T') $exp $cell seed $seed: exit $rc, $(( $(date +%s) - start )) s" | tee -a "$out/logs/queue.log"
-    commit "$out" "study $exp${STUDY_FLAGS:+ ($STUDY_FLAGS)}: $cell seed $seed (exit $rc, $(( $(date +%s) - start )) s)"
+    # Exit 0 is not proof the cell trained: `simb study` also exits 0 when another process holds the cell's run
+    # ("running elsewhere"); only its results.json says it finished.
+    finished=("$out"/runs/"$cell"-*-s"$seed"/results.json)
+    if [ -f "${finished[0]}" ]; then outcome=finished; else outcome="no results yet (running elsewhere, or see ${log#"$out"/})"; fi
+    line="exit $rc, $(( $(date +%s) - start )) s, $outcome"
+    echo "$(date '+%F %T') $exp $cell seed $seed: $line" | tee -a "$out/logs/queue.log"
+    commit "$out" "study $exp${STUDY_FLAGS:+ ($STUDY_FLAGS)}: $cell seed $seed ($line)"
   done
   commit "$out" "study $exp${STUDY_FLAGS:+ ($STUDY_FLAGS)}: pass over seed $seed done"  # the skipped cells' queue lines
 done

@@ -35,7 +35,7 @@ def test_a_second_pass_keeps_the_first_pass_log_and_skips_the_finished_cell(tmp_
     assert "1 trained, 0 done before" in log and log.count("trained, ") == 1, log
     # The second pass finds the cell finished and skips it in the shell (no Python start, no report rebuild).
     queue = (out / "logs" / "queue.log").read_text().splitlines()
-    assert len(queue) == 2 and f"E3 {CELL} seed 0: exit 0" in queue[0], queue
+    assert len(queue) == 2 and f"E3 {CELL} seed 0: exit 0" in queue[0] and queue[0].endswith(", finished"), queue
     assert queue[1].endswith(f"E3 {CELL} seed 0: finished before, skipped"), queue
     assert (out / "report.md").exists()
 
@@ -102,3 +102,20 @@ def test_a_pinned_checkout_trains_and_this_checkout_writes_the_report(tmp_path):
     recorded = calls.read_text().splitlines()
     assert len(recorded) == 1 and recorded[0].startswith(f"study --experiment E3 --cells {CELL} --seeds 0"), recorded
     assert "# E3: P1 and P2" in (out / "report.md").read_text()  # written by this checkout's simb
+
+
+def test_a_pass_that_finished_nothing_says_so_in_the_queue_log(tmp_path):
+    """The defect: a pass over a cell another stream was training logged "exit 0, 25 s" like a finished cell (simb
+    study exits 0 on "running elsewhere"); the queue line now says whether the cell's results exist."""
+    out = tmp_path / "E3"
+    fake = tmp_path / "fake_python"  # a simb that exits 0 and writes nothing, as a run held elsewhere does
+    fake.write_text("#!/bin/sh\nexit 0\n")
+    fake.chmod(0o755)
+    env = {**os.environ, "PY": str(fake), "SIMB_STUDY_NO_COMMIT": "1", "STUDY_CELLS": CELL, "STUDY_OUT": str(out)}
+    env.pop("SIMB_CODE", None)
+    r = subprocess.run(["bash", str(ROOT / "scripts" / "study_queue.sh"), "E3:0"], cwd=tmp_path, env=env,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    line = (out / "logs" / "queue.log").read_text().splitlines()[-1]
+    assert f"E3 {CELL} seed 0: exit 0, " in line and line.endswith(
+        f", no results yet (running elsewhere, or see logs/{CELL}-s0.log)"), line
