@@ -20,7 +20,8 @@ from .model_config import HOURGLASS_INPUTS, PADDING_MODES
 from .plots import study_plot
 from .run_config import TrainConfig, resolve_config
 from .run_dir import CONFIG, RESULTS, config_of, read_json, run_name
-from .study_executors import JOBS_DIR, STATUSES, TASK_LOG, Job, LocalExecutor, Outcome, ensure_datasets, has_results
+from .study_executors import (JOBS_DIR, STATUSES, TASK_LOG, Job, LocalExecutor, Outcome, ensure_datasets, evaluated,
+                              has_results)
 
 CONTEXT_PRESETS = ("simb-border", "simb-split")
 
@@ -192,7 +193,7 @@ def finished_runs(out: Path) -> list[FinishedRun]:
         if not ((run_dir / CONFIG).exists() and (run_dir / RESULTS).exists()):
             continue
         contents = read_json(run_dir / RESULTS, "results file")  # read once (has_results would read it again)
-        if "eval" in contents:
+        if evaluated(contents):
             results = contents["eval"]
             # Results evaluated before they carried the count: the run's metrics log has it.
             results.setdefault("nonfinite_grad_steps", nonfinite_grad_steps(run_dir))

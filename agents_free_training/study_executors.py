@@ -73,8 +73,13 @@ class Outcome:
     """For a failed job: the exit status its error asks for (2 bad input, 3 non-finite stop, 1 anything else)."""
 
 
+def evaluated(results: dict) -> bool:
+    """Whether a run's results.json contents hold its evaluation (training writes the file first, without one)."""
+    return "eval" in results
+
+
 def has_results(run_dir: Path) -> bool:
-    return (run_dir / RESULTS).exists() and "eval" in read_json(run_dir / RESULTS, "results file")
+    return (run_dir / RESULTS).exists() and evaluated(read_json(run_dir / RESULTS, "results file"))
 
 
 def held_elsewhere(directory: Path) -> bool:
