@@ -131,6 +131,10 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
     st.add_argument("--runs", metavar="DIR", help="maps: a study's runs/ directory to take trained models from; curve: another runs/ "
                     "directory with shorter runs of the curve's cells (e.g. E1's)")
     st.add_argument("--report-only", action="store_true", help="rebuild the report from finished runs")
+    st.add_argument("--adopt-from", metavar="DIR",
+                    help="first copy in another study's finished runs that are exactly runs of this one (same config "
+                         "field for field), e.g. E3 --adopt-from results/E1-cpu-sweep: E3's p = 1 row is E1's "
+                         "fixed_random row; with --report-only, adopt and report without training")
     st.add_argument("--executor", default="local", choices=STUDY_EXECUTORS,
                     help="local: one run after another here (default); ray: one Ray task per run (pip install -e "
                          ".[cluster]); runs another study process is on are skipped, failed runs reported")

@@ -20,6 +20,7 @@ from kernels.show import show_video
 from kernels.simb_errors import SimbError
 
 from .cli_args import overrides_from_args
+from .cli_choices import EXPERIMENTS
 from .demo import format_side_by_side, run_demo
 from .distributed import World, check_processes, launch, torchrun_world_size, worker_argv
 from .errors import StudyError
@@ -29,7 +30,7 @@ from .plots import feature_map_picture
 from .probe import format_probe_table, probe_grid, probe_position, scene_frames
 from .run_config import config_json, resolve_config
 from .run_dir import CHECKPOINT, load_trained_model, read_json, run_name
-from .study import run_study_jobs, select_cells, write_report
+from .study import adopt_runs, run_study_jobs, select_cells, write_report
 from .study_executors import make_executor
 from .trainer import Trainer
 
@@ -141,6 +142,9 @@ def cmd_study(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     if a.runs and not Path(a.runs).is_dir():  # a mistyped folder would quietly draw untrained models
         raise StudyError(f"runs={a.runs!r}: no such directory; give a study's runs/ folder, e.g. "
                          f"results/E1-cpu-sweep/runs")
+    if a.adopt_from and a.experiment in ("maps", "curve"):
+        raise StudyError(f"adopt_from={a.adopt_from!r}: only for the experiments {', '.join(EXPERIMENTS)} "
+                         f"(experiment={a.experiment!r} trains nothing)")
     if a.experiment == "maps":
         # One picture is one seed's models: --seeds 1 draws seed 1's runs; the default (0 1 2) means seed 0.
         if len(a.seeds) != 1 and a.seeds != [0, 1, 2]:
@@ -161,6 +165,11 @@ def cmd_study(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         print(f"wrote {report}")
         return 0
     executor = make_executor(a.executor, a.address, a.cpus_per_task, a.gpus_per_task, a.max_retries)
+    if a.adopt_from:
+        adopted, differ = adopt_runs(a.experiment, out, a.seeds, base, a.adopt_from, a.cells)
+        print(f"adopted {len(adopted)} finished run(s) from {a.adopt_from}" + "".join(f"\n  {n}" for n in adopted))
+        for line in differ:
+            print(f"simb study: not adopted, its config differs: {line}", file=sys.stderr)
     if a.report_only:
         only = select_cells(a.experiment, a.cells) if a.cells else None  # --cells limits the report too
         report, summary = write_report(a.experiment, out, only), None

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import shutil
 import statistics
 import time
 from collections import Counter
@@ -12,14 +14,15 @@ from pathlib import Path
 from typing import NamedTuple
 
 from kernels.atomic_files import atomic_write_text
+from kernels.dir_lock import LOCK_FILE
 
 from .cli_choices import EXPERIMENTS
 from .errors import StudyError
 from .evaluate import VERDICTS, every_seed_overflowed, nonfinite_grad_steps
 from .model_config import HOURGLASS_INPUTS, PADDING_MODES
 from .plots import study_plot
-from .run_config import TrainConfig, resolve_config
-from .run_dir import CONFIG, RESULTS, config_of, read_json, run_name
+from .run_config import TrainConfig, resolve_config, to_dict
+from .run_dir import CONFIG, RESULTS, config_of, read_json, read_run_config, run_name
 from .study_executors import (JOBS_DIR, STATUSES, TASK_LOG, Job, LocalExecutor, Outcome, ensure_datasets, evaluated,
                               has_results)
 
@@ -176,6 +179,61 @@ def run_study(experiment: str, out: str | Path, seeds: list[int], base_overrides
     return summary.report
 
 
+ADOPTED = "adopted.json"
+"""In a run copied from another study: where it was trained (a path relative to the study directory)."""
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    """{'model': {'padding_mode': 'zeros'}} -> {'model.padding_mode': 'zeros'}: names a differing field in full."""
+    flat = {}
+    for key, value in d.items():
+        flat.update(_flat(value, f"{prefix}{key}.") if isinstance(value, dict) else {prefix + key: value})
+    return flat
+
+
+def adopt_runs(experiment: str, out: str | Path, seeds: list[int], base_overrides: dict, source: str | Path,
+               cells: list[str] | None = None) -> tuple[list[str], list[str]]:
+    """Copy into out/runs each finished run of another study directory that is exactly a run this study would train
+    (its config equal field for field: cell, seed, protocol, every setting), so a cell two experiments share trains
+    once (E3's p = 1 row is E1's fixed_random row). A copy is whole (config, metrics, results, checkpoint, job log)
+    with adopted.json saying where it came from; a run this study has, finished or not, is left alone.
+
+    Returns (adopted run names, one line per same-named source run not adopted because its config differs)."""
+    out, source = Path(out), Path(source)
+    if not (source / "runs").is_dir():
+        raise StudyError(f"adopt_from={str(source)!r}: has no runs/ folder; give another study's directory, e.g. "
+                         f"results/E1-cpu-sweep")
+    if out.exists() and source.resolve() == out.resolve():
+        raise StudyError(f"adopt_from={str(source)!r}: is the study's own directory (out)")
+    _, jobs = study_jobs(experiment, out, seeds, base_overrides, cells)
+    adopted, differ = [], []
+    for job in jobs:
+        theirs = source / "runs" / job.name
+        if job.run_dir.exists() or not has_results(theirs):
+            continue
+        mine_fields, their_fields = _flat(to_dict(job.cfg)), _flat(to_dict(read_run_config(theirs)))
+        fields = sorted(k for k in mine_fields.keys() | their_fields.keys() if mine_fields.get(k) != their_fields.get(k))
+        if fields:  # e.g. another --data-root or --threads: not the run this study would train
+            differ.append(f"{job.name}: " + ", ".join(f"{k} {their_fields.get(k)!r} there, {mine_fields.get(k)!r} here"
+                                                      for k in fields))
+            continue
+        # Copied under a hidden name, then renamed: a kill mid-copy leaves no half run that would read as finished.
+        staging = job.run_dir.parent / f".adopting-{job.name}"  # finished_runs skips hidden folders
+        shutil.rmtree(staging, ignore_errors=True)
+        try:
+            shutil.copytree(theirs, staging, ignore=shutil.ignore_patterns(LOCK_FILE, "*.tmp"))
+            atomic_write_text(staging / ADOPTED, json.dumps({"from": os.path.relpath(theirs, out)}, indent=1))
+            their_job = source / JOBS_DIR / job.name
+            if their_job.is_dir() and not job.job_dir.exists():
+                shutil.copytree(their_job, job.job_dir)
+            os.rename(staging, job.run_dir)
+        except BaseException:  # a full disk mid-copy: nothing half-copied stays behind
+            shutil.rmtree(staging, ignore_errors=True)
+            raise
+        adopted.append(job.name)
+    return adopted, differ
+
+
 class FinishedRun(NamedTuple):
     config: TrainConfig
     results: dict
@@ -184,13 +242,15 @@ class FinishedRun(NamedTuple):
     """The run's folder name under out/runs."""
     cpu: str
     """The CPU model it trained on (its config.json's machine)."""
+    adopted_from: str | None = None
+    """For a run copied from another study (adopt_runs): that study's directory, relative to this one."""
 
 
 def finished_runs(out: Path) -> list[FinishedRun]:
     """Every evaluated run under out/runs."""
     runs = []
     for run_dir in sorted((out / "runs").glob("*")):
-        if not ((run_dir / CONFIG).exists() and (run_dir / RESULTS).exists()):
+        if run_dir.name.startswith(".") or not ((run_dir / CONFIG).exists() and (run_dir / RESULTS).exists()):
             continue
         contents = read_json(run_dir / RESULTS, "results file")  # read once (has_results would read it again)
         if evaluated(contents):
@@ -199,7 +259,9 @@ def finished_runs(out: Path) -> list[FinishedRun]:
             results.setdefault("nonfinite_grad_steps", nonfinite_grad_steps(run_dir))
             meta = read_json(run_dir / CONFIG, "run config")  # read once: the config and the machine it trained on
             cpu = (meta.get("machine") or {}).get("cpu") or "not recorded"
-            runs.append(FinishedRun(config_of(meta, run_dir / CONFIG), results, run_dir.name, cpu))
+            adopted = (run_dir / ADOPTED).exists() and read_json(run_dir / ADOPTED, "adoption record").get("from")
+            study = str(Path(adopted).parent.parent) if adopted else None  # ../E1-cpu-sweep/runs/<run> -> ../E1-cpu-sweep
+            runs.append(FinishedRun(config_of(meta, run_dir / CONFIG), results, run_dir.name, cpu, study))
     return runs
 
 
@@ -352,6 +414,10 @@ def write_report(experiment: str, out: Path, cells: list[Cell] | None = None) ->
                      + ".")
     if runs:
         lines.append(f"Settings: {run_settings(runs)}.")
+    adopted = dict(Counter(run.adopted_from for run in runs if run.adopted_from).most_common())
+    if adopted:  # a reader must know which cells this study did not train itself
+        lines.append(f"Adopted: {sum(adopted.values())} of the {len(runs)} runs were trained by another study with "
+                     f"exactly this study's config, and copied here ({_counted(adopted, '; ')}).")
     lines += ["", "Verdicts: " + "; ".join(f"*{k}*: {v}" for k, v in VERDICTS.items()) + "."]
     lines += ["", "## P1 (steps 1-20)", "", table_markdown(rows, "P1"), "", "## P2 (steps 21-40)", "",
               table_markdown(rows, "P2"), ""]
