@@ -26,6 +26,7 @@ from .seeds import PICTURE_SCENE_SEED, random_input_seed
 from .windows import normalise_boxes, split_window, to_model_frames
 
 FAIL_COLOUR, PASS_COLOUR = "#c44", "#48c"
+LINE_COLOURS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#9467bd", "#8c564b", "#7f7f7f")  # no red: red marks failing
 P1_AXIS_CAP = 3.0
 """The study plot's P1 axis ends at this many times the constant predictor's P1: a cell far above it (E1's ones x
 zeros read 1,126.6, 7.5x) is drawn cut at the top with its value written on it, so it does not flatten the rest."""
@@ -58,10 +59,16 @@ def study_figure(experiment: str, rows: list[dict], study_name: str | None = Non
     several = any(len(r["seeds"]) > 1 for r in done)
     spread = (lambda values: values) if several else (lambda values: None)
     if experiment == "E3":
-        for mode in dict.fromkeys(r["row"] for r in done):
-            pts = sorted((int(r["col"][2:]), r["P1"], r["P1_std"]) for r in done if r["row"] == mode)
-            ax.errorbar([p[0] for p in pts], [p[1] for p in pts], yerr=spread([p[2] for p in pts]), marker="o",
-                        capsize=3, label=mode)
+        # The lines' colours leave out the red that marks a failing cell (the default cycle's fourth line, circular,
+        # was that red): a failing point is a red x over its line's marker.
+        for mode, colour in zip(dict.fromkeys(r["row"] for r in done), LINE_COLOURS):
+            mine = sorted((r for r in done if r["row"] == mode), key=lambda r: int(r["col"][2:]))
+            sizes = [int(r["col"][2:]) for r in mine]
+            ax.errorbar(sizes, [r["P1"] for r in mine], yerr=spread([r["P1_std"] for r in mine]), marker="o",
+                        capsize=3, label=mode, color=colour)
+            failing = [(p, r["P1"]) for p, r in zip(sizes, mine) if r["fails"] and all(r["fails"])]
+            if failing:
+                ax.scatter(*zip(*failing), marker="x", s=70, color=FAIL_COLOUR, zorder=3)
         ax.set_xlabel("padding size p")
         ax.set_xticks([1, 2, 3, 4])
     else:
@@ -101,7 +108,8 @@ def study_figure(experiment: str, rows: list[dict], study_name: str | None = Non
                                                                       if full < len(done) else "")
             if several else f"seed {', '.join(map(str, seeds))}")
     # Two lines: a follow-up folder's name plus the seeds' note overran the figure's width on one.
-    ax.set_title(f"{study_name or experiment}: P1 by cell\n({over}; red: fails to encode position)", fontsize=9)
+    fail_mark = "red x" if experiment == "E3" else "red"
+    ax.set_title(f"{study_name or experiment}: P1 by cell\n({over}; {fail_mark}: fails to encode position)", fontsize=9)
     ax.legend(fontsize=7)
     fig.tight_layout()
     return fig

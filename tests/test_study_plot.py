@@ -123,3 +123,22 @@ def test_a_long_title_stays_inside_the_figure():
     canvas.draw()
     box = fig.axes[0].title.get_window_extent(canvas.get_renderer())
     assert 0 <= box.x0 and box.x1 <= fig.bbox.width, (box, fig.bbox.width)
+
+
+def test_e3_lines_are_not_drawn_in_the_red_that_marks_a_failing_cell():
+    """The defect: E3's lines took matplotlib's default colours, so circular, the fourth, was drawn red while the
+    title said red meant 'fails to encode position'."""
+    from matplotlib.colors import to_hex
+
+    from agents_free_training.plots import FAIL_COLOUR
+    rows = [{**row(f"p={p}", 64.0 + p, fails=(mode == "circular" and p == 4)), "row": mode, "col": f"p={p}"}
+            for mode in ("zeros", "reflect", "replicate", "circular") for p in (1, 2, 3, 4)]
+    ax = study_figure("E3", rows).axes[0]
+    lines = [c.lines[0] for c in ax.containers]  # each mode's errorbar: its data line
+    assert len(lines) == 4 and to_hex(FAIL_COLOUR) not in {to_hex(line.get_color()) for line in lines}
+    assert [c.get_label() for c in ax.containers][3] == "circular"
+    assert to_hex(lines[3].get_color()) != "#d62728"  # not matplotlib's default red
+    marks = [c for c in ax.collections if c.get_offsets().shape == (1, 2)]  # the failing cell's red x
+    assert len(marks) == 1 and tuple(marks[0].get_offsets()[0]) == (4, 68.0)
+    assert to_hex(marks[0].get_facecolor()[0]) == to_hex(FAIL_COLOUR)
+    assert "red x: fails to encode position" in ax.get_title()
