@@ -39,13 +39,14 @@ def study_plot(experiment: str, rows: list[dict], path: Path) -> Path | None:
     fig = study_figure(experiment, rows, name)
     if fig is None:
         return None
-    path.parent.mkdir(parents=True, exist_ok=True)
     save_figure(fig, path, dpi=130)
     return path
 
 
 def save_figure(fig: Figure, path: Path, **savefig_kw) -> None:
-    """Save fig as a PNG atomically: a kill or a full disk mid-save leaves the old picture, never half of one."""
+    """Save fig as a PNG atomically (its folder made if missing): a kill or a full disk mid-save leaves the old
+    picture, never half of one."""
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
     atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", **savefig_kw))  # tmp ends .tmp: name the format
 
 
@@ -184,7 +185,6 @@ def feature_map_picture(out: str | Path, preset: str = "simb", runs_dir: str | P
                  f"(columns: padding mode; rows: hourglass input); red: ball boxes / 4", fontsize=9)
     fig.tight_layout()
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     save_figure(fig, out, dpi=110)
     return FeatureMapPicture(out, sources, flat)
 
@@ -245,7 +245,6 @@ def trajectory_picture(run_dirs: list[Path], out: Path, window: int | None = Non
                Line2D([], [], color="grey", ls="none", marker="o", mfc="none", label="start (last reference)")]
     fig.legend(handles=legend, loc="lower center", ncol=4, fontsize=8, frameon=False)
     fig.tight_layout(rect=(0, 0.1, 1, 1))
-    out.parent.mkdir(parents=True, exist_ok=True)
     save_figure(fig, out, dpi=120, bbox_inches="tight")  # two-line titles: the layout alone clips their top
     return out
 
@@ -274,6 +273,5 @@ def learning_curve_plot(curves: dict[str, list[tuple[int, float]]], constant_p1:
     ax.set_title(title, fontsize=9)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
     save_figure(fig, path, dpi=110)
     return path

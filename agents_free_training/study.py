@@ -289,9 +289,14 @@ def collect(experiment: str, out: Path, cells: list[Cell] | None = None,
     return rows
 
 
+def _tally(values) -> dict[str, int]:
+    """value -> how many times it comes, most first (ties in first-seen order)."""
+    return dict(Counter(values).most_common())
+
+
 def run_machines(runs: list[FinishedRun]) -> dict[str, int]:
     """CPU model -> number of the runs that trained on it, most first."""
-    return dict(Counter(run.cpu for run in runs).most_common())
+    return _tally(run.cpu for run in runs)
 
 
 def _counted(counts: dict[str, int], sep: str) -> str:
@@ -316,7 +321,7 @@ def run_settings(runs: list[FinishedRun]) -> str:
     report (exact numerics, another random reading) must say what it ran, not leave it to its folder's name."""
     parts = []
     for label, value_of in RUN_SETTINGS:
-        counts = dict(Counter(str(value_of(run)) for run in runs).most_common())
+        counts = _tally(str(value_of(run)) for run in runs)
         parts.append(f"{label} " + (next(iter(counts)) if len(counts) == 1 else _counted(counts, ", ")))
     return "; ".join(parts)
 
@@ -414,7 +419,7 @@ def write_report(experiment: str, out: Path, cells: list[Cell] | None = None) ->
                      + ".")
     if runs:
         lines.append(f"Settings: {run_settings(runs)}.")
-    adopted = dict(Counter(run.adopted_from for run in runs if run.adopted_from).most_common())
+    adopted = _tally(run.adopted_from for run in runs if run.adopted_from)
     if adopted:  # a reader must know which cells this study did not train itself
         lines.append(f"Adopted: {sum(adopted.values())} of the {len(runs)} runs were trained by another study with "
                      f"exactly this study's config, and copied here ({_counted(adopted, '; ')}).")

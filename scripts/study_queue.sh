@@ -18,6 +18,12 @@ cd "$(dirname "$0")/.."
 . scripts/study_lib.sh
 THREADS=${STUDY_THREADS:-1}
 
+cell_finished() {  # cell_finished OUT CELL SEED: whether the cell's run at that seed has its results.json (a study
+  # folder holds one variant of each cell, so its name and seed decide)
+  local found=("$1"/runs/"$2"-*-s"$3"/results.json)
+  [ -f "${found[0]}" ]
+}
+
 for item in "$@"; do
   exp=${item%%:*}; seed=${item##*:}
   out=${STUDY_OUT:-results/${exp}-cpu-sweep}
@@ -28,9 +34,8 @@ for item in "$@"; do
   for cell in $cells; do
     log="$out/logs/$cell-s$seed.log"  # appended to: a later pass over a finished cell must not erase its training pass
     # A cell another stream (or an earlier pass) finished: skip it without starting Python, which costs ~30 s a cell
-    # (imports, then the report rebuilt); a study folder holds one variant of each cell, so its name and seed decide.
-    finished=("$out"/runs/"$cell"-*-s"$seed"/results.json)
-    if [ -f "${finished[0]}" ]; then
+    # (imports, then the report rebuilt).
+    if cell_finished "$out" "$cell" "$seed"; then
       echo "$(date '+%F %T') $exp $cell seed $seed: finished before, skipped" >>"$out/logs/queue.log"
       continue
     fi
@@ -43,8 +48,7 @@ for item in "$@"; do
     "${REPORT[@]}" --experiment "$exp" --out "$out" --report-only >/dev/null 2>>"$log"
     # Exit 0 is not proof the cell trained: `simb study` also exits 0 when another process holds the cell's run
     # ("running elsewhere"); only its results.json says it finished.
-    finished=("$out"/runs/"$cell"-*-s"$seed"/results.json)
-    if [ -f "${finished[0]}" ]; then outcome=finished; else outcome="no results yet (running elsewhere, or see ${log#"$out"/})"; fi
+    if cell_finished "$out" "$cell" "$seed"; then outcome=finished; else outcome="no results yet (running elsewhere, or see ${log#"$out"/})"; fi
     line="exit $rc, $(( $(date +%s) - start )) s, $outcome"
     echo "$(date '+%F %T') $exp $cell seed $seed: $line" | tee -a "$out/logs/queue.log"
     commit "$out" "study $exp${STUDY_FLAGS:+ ($STUDY_FLAGS)}: $cell seed $seed ($line)"
