@@ -166,10 +166,10 @@ def cmd_study(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         return 0
     executor = make_executor(a.executor, a.address, a.cpus_per_task, a.gpus_per_task, a.max_retries)
     if a.adopt_from:
-        adopted, differ = adopt_runs(a.experiment, out, a.seeds, base, a.adopt_from, a.cells)
+        adopted, skipped = adopt_runs(a.experiment, out, a.seeds, base, a.adopt_from, a.cells)
         print(f"adopted {len(adopted)} finished run(s) from {a.adopt_from}" + "".join(f"\n  {n}" for n in adopted))
-        for line in differ:
-            print(f"simb study: not adopted, its config differs: {line}", file=sys.stderr)
+        for line in skipped:
+            print(f"simb study: not adopted: {line}", file=sys.stderr)
     if a.report_only:
         only = select_cells(a.experiment, a.cells) if a.cells else None  # --cells limits the report too
         report, summary = write_report(a.experiment, out, only), None

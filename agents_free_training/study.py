@@ -14,7 +14,8 @@ from pathlib import Path
 from typing import NamedTuple
 
 from kernels.atomic_files import atomic_write_text
-from kernels.dir_lock import LOCK_FILE
+from kernels.dir_lock import LOCK_FILE, DirLock
+from kernels.simb_errors import SimbError
 
 from .cli_choices import EXPERIMENTS
 from .errors import StudyError
@@ -196,9 +197,11 @@ def adopt_runs(experiment: str, out: str | Path, seeds: list[int], base_override
     """Copy into out/runs each finished run of another study directory that is exactly a run this study would train
     (its config equal field for field: cell, seed, protocol, every setting), so a cell two experiments share trains
     once (E3's p = 1 row is E1's fixed_random row). A copy is whole (config, metrics, results, checkpoint, job log)
-    with adopted.json saying where it came from; a run this study has, finished or not, is left alone.
+    with adopted.json saying where it came from; a run this study has, finished or not, is left alone. Each copy is
+    made under the run's job lock, the one a study process holds while it trains the run, so two adopters, or an
+    adopter and a study training that run, never write one run folder at once.
 
-    Returns (adopted run names, one line per same-named source run not adopted because its config differs)."""
+    Returns (adopted run names, one line per same-named source run not adopted: "<run>: <why>")."""
     out, source = Path(out), Path(source)
     if not (source / "runs").is_dir():
         raise StudyError(f"adopt_from={str(source)!r}: has no runs/ folder; give another study's directory, e.g. "
@@ -206,7 +209,7 @@ def adopt_runs(experiment: str, out: str | Path, seeds: list[int], base_override
     if out.exists() and source.resolve() == out.resolve():
         raise StudyError(f"adopt_from={str(source)!r}: is the study's own directory (out)")
     _, jobs = study_jobs(experiment, out, seeds, base_overrides, cells)
-    adopted, differ = [], []
+    adopted, skipped = [], []
     for job in jobs:
         theirs = source / "runs" / job.name
         if job.run_dir.exists() or not has_results(theirs):
@@ -214,24 +217,41 @@ def adopt_runs(experiment: str, out: str | Path, seeds: list[int], base_override
         mine_fields, their_fields = _flat(to_dict(job.cfg)), _flat(to_dict(read_run_config(theirs)))
         fields = sorted(k for k in mine_fields.keys() | their_fields.keys() if mine_fields.get(k) != their_fields.get(k))
         if fields:  # e.g. another --data-root or --threads: not the run this study would train
-            differ.append(f"{job.name}: " + ", ".join(f"{k} {their_fields.get(k)!r} there, {mine_fields.get(k)!r} here"
-                                                      for k in fields))
+            skipped.append(f"{job.name}: its config differs: " + ", ".join(
+                f"{k} {their_fields.get(k)!r} there, {mine_fields.get(k)!r} here" for k in fields))
             continue
-        # Copied under a hidden name, then renamed: a kill mid-copy leaves no half run that would read as finished.
-        staging = job.run_dir.parent / f".adopting-{job.name}"  # finished_runs skips hidden folders
-        shutil.rmtree(staging, ignore_errors=True)
+        job.job_dir.mkdir(parents=True, exist_ok=True)
         try:
-            shutil.copytree(theirs, staging, ignore=shutil.ignore_patterns(LOCK_FILE, "*.tmp"))
-            atomic_write_text(staging / ADOPTED, json.dumps({"from": os.path.relpath(theirs, out)}, indent=1))
-            their_job = source / JOBS_DIR / job.name
-            if their_job.is_dir() and not job.job_dir.exists():
-                shutil.copytree(their_job, job.job_dir)
-            os.rename(staging, job.run_dir)
-        except BaseException:  # a full disk mid-copy: nothing half-copied stays behind
-            shutil.rmtree(staging, ignore_errors=True)
-            raise
+            lock = DirLock(job.job_dir, "adopting a run").acquire()
+        except SimbError as e:
+            skipped.append(f"{job.name}: {e}")
+            continue
+        try:
+            if job.run_dir.exists():  # trained or adopted by another process since the check above
+                continue
+            _copy_run(theirs, source / JOBS_DIR / job.name, job, out)
+        finally:
+            lock.release()
         adopted.append(job.name)
-    return adopted, differ
+    return adopted, skipped
+
+
+def _copy_run(theirs: Path, their_job: Path, job: Job, out: Path) -> None:
+    """Copy one finished run (and its job log) into job.run_dir; called holding the run's job lock."""
+    # Copied under a hidden name, then renamed: a kill mid-copy leaves no half run that would read as finished. The
+    # job lock makes the name this process's alone, so a staging folder found here is a killed adopter's: removed.
+    staging = job.run_dir.parent / f".adopting-{job.name}"  # finished_runs skips hidden folders
+    shutil.rmtree(staging, ignore_errors=True)
+    try:
+        shutil.copytree(theirs, staging, ignore=shutil.ignore_patterns(LOCK_FILE, "*.tmp"))
+        atomic_write_text(staging / ADOPTED, json.dumps({"from": os.path.relpath(theirs, out)}, indent=1))
+        if their_job.is_dir() and not (job.job_dir / TASK_LOG).exists():
+            shutil.copytree(their_job, job.job_dir, ignore=shutil.ignore_patterns(LOCK_FILE, "*.tmp"),
+                            dirs_exist_ok=True)
+        os.rename(staging, job.run_dir)
+    except BaseException:  # a full disk mid-copy: nothing half-copied stays behind
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
 
 
 class FinishedRun(NamedTuple):

@@ -4,6 +4,12 @@ trains once; only a run whose config equals this study's field for field is copi
 from __future__ import annotations
 
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import pytest
 
@@ -13,6 +19,7 @@ from agents_free_training.errors import StudyError
 from agents_free_training.run_config import to_dict
 from agents_free_training.run_dir import run_name
 from agents_free_training.study import adopt_runs, experiment_cells, finished_runs, write_report
+from kernels.dir_lock import DirLock
 
 BASE = {"protocol": "tiny", "data_root": "data", "threads": 1}
 
@@ -42,7 +49,7 @@ def test_the_shared_row_is_copied_once_and_the_report_says_it_was_adopted(tmp_pa
     fake_run(e1, "simb-visual-zeros-p1-bias", 0)  # not an E3 cell
     adopted, differ = adopt_runs("E3", e3, [0, 1], BASE, e1)
     assert sorted(adopted) == sorted([zeros, zeros.replace("-s0", "-s1")]), adopted
-    assert differ == [f"{reflect}: threads 2 there, 1 here"], differ
+    assert differ == [f"{reflect}: its config differs: threads 2 there, 1 here"], differ
     copy = e3 / "runs" / zeros
     assert (copy / "metrics.jsonl").read_text() == (e1 / "runs" / zeros / "metrics.jsonl").read_text()
     assert json.loads((copy / "adopted.json").read_text()) == {"from": f"../E1-x/runs/{zeros}"}  # no machine path
@@ -102,3 +109,63 @@ def test_the_command_adopts_then_reports_without_training(tmp_path, capsys, monk
     out = capsys.readouterr().out
     assert rc == 0 and f"adopted 1 finished run(s) from E1-x\n  {name}" in out, out
     assert "| circular | 65.0 | – | – | – |" in out, out
+
+
+def test_a_run_whose_job_lock_is_held_is_not_adopted(tmp_path):
+    """Another adopter, or a study process training the run, holds its job lock: before adoption took that lock, two
+    adopters could both copy into one staging folder (one removing the other's files mid-copy) and rename a run with
+    files missing; now the run is named as in use and left to the holder."""
+    e1, e3 = tmp_path / "E1-x", tmp_path / "E3-x"
+    name = fake_run(e1, "simb-fixed_random-zeros-p1-bias", 0)
+    (e3 / "jobs" / name).mkdir(parents=True)
+    with DirLock(e3 / "jobs" / name, "study job"):
+        adopted, skipped = adopt_runs("E3", e3, [0], BASE, e1)
+        assert adopted == [] and not (e3 / "runs" / name).exists(), adopted
+        assert len(skipped) == 1 and skipped[0].startswith(f"{name}: ") and "in use by another simb process" in skipped[0]
+    assert adopt_runs("E3", e3, [0], BASE, e1)[0] == [name]  # the lock is free again: it adopts
+    assert (e3 / "jobs" / name / "task.log").read_text() == "trained\n"  # the job folder existed (the lock's): filled
+
+
+SLOW_ADOPTER = """
+import functools, shutil, sys, time
+from pathlib import Path
+from agents_free_training.study import adopt_runs
+
+def slow_copy(src, dst, *a, **k):  # each file copied, then a pause long enough to be killed in
+    shutil.copy2(src, dst, *a, **k)
+    Path(sys.argv[3]).touch()
+    time.sleep(60)
+
+shutil.copytree = functools.partial(shutil.copytree, copy_function=slow_copy)
+adopt_runs("E3", sys.argv[2], [0], {"protocol": "tiny", "data_root": "data", "threads": 1}, sys.argv[1])
+"""
+
+
+def test_an_adopter_sigkilled_mid_copy_leaves_no_run_and_the_next_one_adopts(tmp_path):
+    """A real process killed with SIGKILL while copying: its staging folder is hidden (not a run), its lock is gone
+    with it, and the next adoption removes the half copy and copies the run whole."""
+    e1, e3 = tmp_path / "E1-x", tmp_path / "E3-x"
+    name = fake_run(e1, "simb-fixed_random-zeros-p1-bias", 0)
+    marker = tmp_path / "copied-one-file"
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.Popen([sys.executable, "-c", SLOW_ADOPTER, str(e1), str(e3), str(marker)], cwd=root,
+                            env={**os.environ, "PYTHONPATH": str(root)})
+    try:
+        deadline = time.monotonic() + 120
+        while not marker.exists():
+            assert proc.poll() is None, f"the adopter exited ({proc.returncode}) before copying a file"
+            assert time.monotonic() < deadline, "the adopter copied nothing in 120 s"
+            time.sleep(0.05)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    staging = e3 / "runs" / f".adopting-{name}"
+    assert staging.is_dir() and not (e3 / "runs" / name).exists()  # killed mid-copy: a hidden half copy only
+    assert finished_runs(e3) == []
+    assert adopt_runs("E3", e3, [0], BASE, e1)[0] == [name]
+    assert not staging.exists()
+    copy = e3 / "runs" / name
+    assert sorted(p.name for p in copy.iterdir()) == ["adopted.json", "config.json", "metrics.jsonl", "results.json"]
+    assert [r.folder for r in finished_runs(e3)] == [name]
