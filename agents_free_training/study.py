@@ -236,6 +236,10 @@ def adopt_runs(experiment: str, out: str | Path, seeds: list[int], base_override
     return adopted, skipped
 
 
+NOT_COPIED = shutil.ignore_patterns(LOCK_FILE, "*.tmp")
+"""What an adopted run's copy leaves out: the source's lock file (the copy has its own) and half-written temporaries."""
+
+
 def _copy_run(theirs: Path, their_job: Path, job: Job, out: Path) -> None:
     """Copy one finished run (and its job log) into job.run_dir; called holding the run's job lock."""
     # Copied under a hidden name, then renamed: a kill mid-copy leaves no half run that would read as finished. The
@@ -243,11 +247,10 @@ def _copy_run(theirs: Path, their_job: Path, job: Job, out: Path) -> None:
     staging = job.run_dir.parent / f".adopting-{job.name}"  # finished_runs skips hidden folders
     shutil.rmtree(staging, ignore_errors=True)
     try:
-        shutil.copytree(theirs, staging, ignore=shutil.ignore_patterns(LOCK_FILE, "*.tmp"))
+        shutil.copytree(theirs, staging, ignore=NOT_COPIED)
         atomic_write_text(staging / ADOPTED, json.dumps({"from": os.path.relpath(theirs, out)}, indent=1))
         if their_job.is_dir() and not (job.job_dir / TASK_LOG).exists():
-            shutil.copytree(their_job, job.job_dir, ignore=shutil.ignore_patterns(LOCK_FILE, "*.tmp"),
-                            dirs_exist_ok=True)
+            shutil.copytree(their_job, job.job_dir, ignore=NOT_COPIED, dirs_exist_ok=True)
         os.rename(staging, job.run_dir)
     except BaseException:  # a full disk mid-copy: nothing half-copied stays behind
         shutil.rmtree(staging, ignore_errors=True)

@@ -137,8 +137,7 @@ def slow_copy(src, dst, *a, **k):  # each file copied, then a pause long enough 
     time.sleep(60)
 
 shutil.copytree = functools.partial(shutil.copytree, copy_function=slow_copy)
-adopt_runs("E3", sys.argv[2], [0], {"protocol": "tiny", "data_root": "data", "threads": 1}, sys.argv[1])
-"""
+""" + f"adopt_runs('E3', sys.argv[2], [0], {BASE!r}, sys.argv[1])\n"
 
 
 def test_an_adopter_sigkilled_mid_copy_leaves_no_run_and_the_next_one_adopts(tmp_path):
