@@ -30,6 +30,8 @@ LINE_COLOURS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#9467bd", "#8c564b", "#7f7f7f"
 P1_AXIS_CAP = 3.0
 """The study plot's P1 axis ends at this many times the constant predictor's P1: a cell far above it (E1's ones x
 zeros read 1,126.6, 7.5x) is drawn cut at the top with its value written on it, so it does not flatten the rest."""
+E3_ZOOM_SHIFT = 0.06
+"""How far apart (in padding size) E3's zoomed panel draws the modes' points at one p, so their error bars show."""
 
 
 def study_plot(experiment: str, rows: list[dict], path: Path) -> Path | None:
@@ -55,24 +57,39 @@ def study_figure(experiment: str, rows: list[dict], study_name: str | None = Non
     done = [r for r in rows if r["P1"] is not None]
     if not done:
         return None
-    fig = Figure(figsize=(7, 4))
-    ax = fig.subplots()
     several = any(len(r["seeds"]) > 1 for r in done)
     spread = (lambda values: values) if several else (lambda values: None)
     if experiment == "E3":
-        # The lines' colours leave out the red that marks a failing cell (the default cycle's fourth line, circular,
-        # was that red): a failing point is a red x over its line's marker.
-        for mode, colour in zip(dict.fromkeys(r["row"] for r in done), LINE_COLOURS):
+        # Two panels: against the constant predictor the four modes' lines lie on one another (64-65 on an axis to
+        # 150.7), so the right panel draws them again on an axis zoomed to the cells, each mode a little apart.
+        fig = Figure(figsize=(10, 4))
+        ax, zoom = fig.subplots(1, 2)
+        modes = list(dict.fromkeys(r["row"] for r in done))
+        for k, (mode, colour) in enumerate(zip(modes, LINE_COLOURS)):
             mine = sorted((r for r in done if r["row"] == mode), key=lambda r: int(r["col"][2:]))
             sizes = [int(r["col"][2:]) for r in mine]
-            ax.errorbar(sizes, [r["P1"] for r in mine], yerr=spread([r["P1_std"] for r in mine]), marker="o",
-                        capsize=3, label=mode, color=colour)
-            failing = [(p, r["P1"]) for p, r in zip(sizes, mine) if r["fails"] and all(r["fails"])]
-            if failing:
-                ax.scatter(*zip(*failing), marker="x", s=70, color=FAIL_COLOUR, zorder=3)
-        ax.set_xlabel("padding size p")
-        ax.set_xticks([1, 2, 3, 4])
+            p1s, stds = [r["P1"] for r in mine], spread([r["P1_std"] for r in mine])
+            shift = E3_ZOOM_SHIFT * (k - (len(modes) - 1) / 2)  # only in the zoom: there the bars would overlap
+            for axes, xs in ((ax, sizes), (zoom, [p + shift for p in sizes])):
+                # The lines' colours leave out the red that marks a failing cell (the default cycle's fourth line,
+                # circular, was that red): a failing point is a red x over its line's marker.
+                axes.errorbar(xs, p1s, yerr=stds, marker="o", capsize=3, label=mode, color=colour)
+                failing = [(x, r["P1"]) for x, r in zip(xs, mine) if r["fails"] and all(r["fails"])]
+                if failing:
+                    axes.scatter(*zip(*failing), marker="x", s=70, color=FAIL_COLOUR, zorder=3)
+        for axes in (ax, zoom):
+            axes.set_xlabel("padding size p")
+            axes.set_xticks([1, 2, 3, 4])
+        low = min(r["P1"] - ((r["P1_std"] or 0) if several else 0) for r in done)
+        high = max(r["P1"] + ((r["P1_std"] or 0) if several else 0) for r in done)
+        margin = max(0.5, 0.1 * (high - low))
+        zoom.set_ylim(low - margin, high + margin)
+        zoom.set_title("the same cells, axis zoomed to them\n(modes drawn side by side at each p)", fontsize=9)
+        zoom.set_ylabel("P1")
+        zoom.legend(fontsize=7)
     else:
+        fig = Figure(figsize=(7, 4))
+        ax = fig.subplots()
         # An eval overflow is drawn as a label, not a bar: a finite but astronomic P1 (1e20) would flatten the rest.
         # A cell where only some seeds overflowed has a bar over the others (study.summarise_seeds); its label counts
         # the overflowed ones.

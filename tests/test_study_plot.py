@@ -142,3 +142,21 @@ def test_e3_lines_are_not_drawn_in_the_red_that_marks_a_failing_cell():
     assert len(marks) == 1 and tuple(marks[0].get_offsets()[0]) == (4, 68.0)
     assert to_hex(marks[0].get_facecolor()[0]) == to_hex(FAIL_COLOUR)
     assert "red x: fails to encode position" in ax.get_title()
+
+
+def test_e3_has_a_panel_zoomed_to_its_cells():
+    """The defect: E3's four lines were drawn only on an axis reaching to the constant predictor's 150.7, where cells
+    at 63.9-65.4 lay on one another and no difference could be read. The zoom panel's axis spans the cells (error
+    bars included) and not the constant's line, and its modes sit apart at each p."""
+    rows = [{**row(f"p={p}", 64.0 + 0.1 * p + 0.2 * k), "row": mode, "col": f"p={p}", "seeds": [0, 1],
+             "P1_std": 0.3}
+            for k, mode in enumerate(("zeros", "reflect", "replicate", "circular")) for p in (1, 2, 3, 4)]
+    fig = study_figure("E3", rows)
+    assert len(fig.axes) == 2
+    full, zoom = fig.axes
+    bottom, top = zoom.get_ylim()
+    assert bottom <= 64.1 - 0.3 and 64.4 + 0.6 + 0.3 <= top < 150.7 and top - bottom < 5, (bottom, top)
+    assert full.get_ylim()[1] > 150.7  # the left panel still shows the constant predictor
+    xs = [c.lines[0].get_xdata()[0] for c in zoom.containers]  # each mode's point at p = 1
+    assert len(set(xs)) == 4 and max(xs) - min(xs) < 0.5
+    FigureCanvasAgg(fig).draw()
