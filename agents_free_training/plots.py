@@ -108,8 +108,19 @@ def study_figure(experiment: str, rows: list[dict], study_name: str | None = Non
         for k, r in enumerate(done):
             if overflow[k]:
                 ax.text(k, 2, "eval overflow ✗", rotation=90, ha="center", va="bottom", fontsize=7, color=FAIL_COLOUR)
-    constant = statistics.fmean(r["P1_constant"] for r in done)
-    ax.axhline(constant, color="k", ls="--", lw=1, label="constant predictor")
+    # One dashed line per test set: E4's and E5's presets each have their own constant predictor, drawn over that
+    # preset's bars only (one line at the mean of two test sets' constants would be neither's).
+    datasets = list(dict.fromkeys(r.get("dataset", "simb") for r in done))
+    constants = {name: statistics.fmean(r["P1_constant"] for r in done if r.get("dataset", "simb") == name)
+                 for name in datasets}
+    if len(datasets) == 1 or experiment == "E3":
+        ax.axhline(constants[datasets[0]], color="k", ls="--", lw=1, label="constant predictor")
+    else:
+        for name, style in zip(datasets, ("--", ":", "-.", (0, (5, 1)))):
+            slots = [k for k, r in enumerate(done) if r.get("dataset", "simb") == name]
+            ax.hlines(constants[name], min(slots) - 0.45, max(slots) + 0.45, colors="k", linestyles=style, lw=1,
+                      label=f"constant predictor, {name} ({constants[name]:.1f})")
+    constant = max(constants.values())
     if experiment != "E3":  # from 0, and tall enough for the constant's line where every drawn cell overflowed
         drawn = [h + ((r["P1_std"] or 0) if several else 0) for h, r in zip(heights, done) if math.isfinite(h)]
         top = min(1.08 * max(drawn + [constant]), P1_AXIS_CAP * constant)

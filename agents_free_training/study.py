@@ -306,7 +306,8 @@ def collect(experiment: str, out: Path, cells: list[Cell] | None = None,
         if len(protocols) > 1:
             raise StudyError(f"out={str(out)!r}: cell {cell.name} has runs of several protocols ({', '.join(protocols)}); "
                              f"keep one protocol per study directory")
-        row = {"cell": cell.name, "row": cell.row, "col": cell.col, "protocol": protocols[0] if protocols else None,
+        row = {"cell": cell.name, "row": cell.row, "col": cell.col, "dataset": cell.overrides.get("preset", "simb"),
+               "protocol": protocols[0] if protocols else None,
                **summarise_seeds(seeds, [run.results for run in mine])}
         rows.append(row)
     return rows
@@ -420,21 +421,34 @@ def table_markdown(rows: list[dict], key: str) -> str:
     return "\n".join(lines)
 
 
+def constant_by_dataset(rows: list[dict]) -> dict[str, float]:
+    """Dataset (preset) -> the constant predictor's P1 on its test set, over the rows that have one. Two presets'
+    test sets differ (SimB-Split's constant reads 129.3, SimB's 150.7), so one mean over both would be neither's."""
+    by: dict[str, list[float]] = {}
+    for r in rows:
+        if r["P1_constant"] is not None:
+            by.setdefault(r.get("dataset", "simb"), []).append(r["P1_constant"])
+    return {name: statistics.fmean(values) for name, values in by.items()}
+
+
 def write_report(experiment: str, out: Path, cells: list[Cell] | None = None) -> Path:
     """report.md (P1 and P2 tables, mean ± std over seeds, ✗ = fails to encode position), summary.json, a plot."""
     out = Path(out)
     runs = finished_runs(out)
     rows = collect(experiment, out, cells, runs)
     atomic_write_text(out / "summary.json", json.dumps(rows, indent=1))
-    consts = [r["P1_constant"] for r in rows if r["P1_constant"] is not None]
     seeds = sorted({s for r in rows for s in r["seeds"]})
     lines = [f"# {experiment}: P1 and P2 (1000 x squared centre error), mean ± std over seeds", "",
              f"Written {time.strftime('%Y-%m-%d %H:%M')}; seeds {seeds or 'none yet'}. ✗ marks a cell whose P1 stays "
              f"above 90 % of the constant (mean-centre) predictor's in every seed: it fails to encode position. "
              f"A seed whose evaluation overflowed has no reading: a cell's mean is over its other seeds, and the cell "
              f"says how many overflowed and, where seeds disagree, how many fail."]
-    if consts:
-        lines.append(f"Constant predictor on this test set: P1 {statistics.fmean(consts):.1f}.")
+    constants = constant_by_dataset(rows)
+    if len(constants) == 1:
+        lines.append(f"Constant predictor on this test set: P1 {next(iter(constants.values())):.1f}.")
+    elif constants:  # E4/E5: each preset has its own test set, so its own constant and its own fails line
+        lines.append("Constant predictor on each test set (a cell's verdict is against its own): "
+                     + "; ".join(f"{name} P1 {c:.1f}" for name, c in constants.items()) + ".")
     machines = run_machines(runs)
     if machines:  # training on two CPU models is not bit-identical: a reader must see when a table mixes them
         lines.append("Trained on: " + _counted(machines, "; ")

@@ -181,3 +181,38 @@ def test_a_full_disk_mid_rebuild_keeps_the_old_report_summary_and_plot_whole(tmp
         assert not list(tmp_path.glob("*.tmp")), victim
     write_report("E1", tmp_path)  # the disk has room again: the rebuild goes through
     assert "70.0" in (tmp_path / "report.md").read_text()
+
+
+def test_e4_names_each_presets_own_constant_predictor_in_report_and_plot(tmp_path):
+    """The defect: E4 and E5 train on two presets whose test sets differ (SimB-Split's constant predictor read 129.3),
+    and the report printed one 'constant predictor on this test set', the mean of both, and the plot drew one
+    dashed line there: a number of neither test set, against which a reader would judge both presets' bars."""
+    from agents_free_training.study import experiment_cells
+    constants = {"simb-border": 140.0, "simb-split": 129.3}
+    for cell in experiment_cells("E4"):
+        cfg = cell.config({"protocol": "tiny"}, 0)
+        run = tmp_path / "runs" / cell.name
+        run.mkdir(parents=True)
+        (run / "config.json").write_text(json.dumps({"config": to_dict(cfg)}))
+        constant = constants[cfg.preset]
+        (run / "results.json").write_text(json.dumps({"eval": result(0.2 * constant, "learns", constant)}))
+    report = write_report("E4", tmp_path).read_text()
+    assert ("Constant predictor on each test set (a cell's verdict is against its own): simb-border P1 140.0; "
+            "simb-split P1 129.3.") in report, report
+    assert "on this test set" not in report
+    rows = json.loads((tmp_path / "summary.json").read_text())
+    ax = study_figure("E4", rows).axes[0]
+    dashed = {round(float(seg[0][1]), 1): (float(seg[0][0]), float(seg[1][0]))
+              for c in ax.collections if c.get_label().startswith("constant predictor")
+              for seg in c.get_segments()}
+    assert dashed == {140.0: (-0.45, 2.45), 129.3: (2.55, 5.45)}, dashed  # each over its own preset's three bars
+    assert not [line for line in ax.lines if line.get_label() == "constant predictor"]  # no line at their mean
+
+
+def test_e1_keeps_one_constant_predictor_line_and_sentence(tmp_path):
+    cfg = resolve_config({"protocol": "tiny", "model": {"hourglass_input": "visual", "padding_mode": "zeros"}})
+    run = tmp_path / "runs" / "run-0"
+    run.mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps({"config": to_dict(cfg)}))
+    (run / "results.json").write_text(json.dumps({"eval": result(65.0, "learns")}))
+    assert "Constant predictor on this test set: P1 150.7." in write_report("E1", tmp_path).read_text()
