@@ -123,7 +123,10 @@ def study_figure(experiment: str, rows: list[dict], study_name: str | None = Non
     constant = max(constants.values())
     if experiment != "E3":  # from 0, and tall enough for the constant's line where every drawn cell overflowed
         drawn = [h + ((r["P1_std"] or 0) if several else 0) for h, r in zip(heights, done) if math.isfinite(h)]
-        top = min(1.08 * max(drawn + [constant]), P1_AXIS_CAP * constant)
+        # Several test sets' constants each have a legend line: room above the tallest for the legend to sit clear
+        # of the dashed lines (at 1.08 it covered SimB-Split's).
+        headroom = 1.08 if len(datasets) == 1 else 1.35
+        top = min(headroom * max(drawn + [constant]), P1_AXIS_CAP * constant)
         ax.set_ylim(0, top)
         for k, h in enumerate(heights):
             if math.isfinite(h) and h > top:  # the bar is cut by the axes: its number goes where the cut is

@@ -183,30 +183,55 @@ def test_a_full_disk_mid_rebuild_keeps_the_old_report_summary_and_plot_whole(tmp
     assert "70.0" in (tmp_path / "report.md").read_text()
 
 
+def write_e4_runs(study: Path, p1s: dict[str, float], constants: dict[str, float]) -> None:
+    """Finished E4 runs at seed 0 for the named cells (cell -> P1), each evaluated against its preset's constant."""
+    from agents_free_training.study import experiment_cells
+    for cell in experiment_cells("E4"):
+        if cell.name not in p1s:
+            continue
+        cfg = cell.config({"protocol": "tiny"}, 0)
+        run = study / "runs" / cell.name
+        run.mkdir(parents=True)
+        (run / "config.json").write_text(json.dumps({"config": to_dict(cfg)}))
+        (run / "results.json").write_text(json.dumps({"eval": result(p1s[cell.name], "learns", constants[cfg.preset])}))
+
+
+def constant_segments(ax) -> dict[float, tuple[float, float]]:
+    """The plot's constant-predictor lines: P1 -> (first x, last x)."""
+    return {round(float(seg[0][1]), 1): (float(seg[0][0]), float(seg[1][0]))
+            for c in ax.collections if c.get_label().startswith("constant predictor") for seg in c.get_segments()}
+
+
 def test_e4_names_each_presets_own_constant_predictor_in_report_and_plot(tmp_path):
     """The defect: E4 and E5 train on two presets whose test sets differ (SimB-Split's constant predictor read 129.3),
     and the report printed one 'constant predictor on this test set', the mean of both, and the plot drew one
     dashed line there: a number of neither test set, against which a reader would judge both presets' bars."""
     from agents_free_training.study import experiment_cells
     constants = {"simb-border": 140.0, "simb-split": 129.3}
-    for cell in experiment_cells("E4"):
-        cfg = cell.config({"protocol": "tiny"}, 0)
-        run = tmp_path / "runs" / cell.name
-        run.mkdir(parents=True)
-        (run / "config.json").write_text(json.dumps({"config": to_dict(cfg)}))
-        constant = constants[cfg.preset]
-        (run / "results.json").write_text(json.dumps({"eval": result(0.2 * constant, "learns", constant)}))
+    write_e4_runs(tmp_path, {c.name: 30.0 for c in experiment_cells("E4")}, constants)
     report = write_report("E4", tmp_path).read_text()
     assert ("Constant predictor on each test set (a cell's verdict is against its own): simb-border P1 140.0; "
             "simb-split P1 129.3.") in report, report
     assert "on this test set" not in report
-    rows = json.loads((tmp_path / "summary.json").read_text())
-    ax = study_figure("E4", rows).axes[0]
-    dashed = {round(float(seg[0][1]), 1): (float(seg[0][0]), float(seg[1][0]))
-              for c in ax.collections if c.get_label().startswith("constant predictor")
-              for seg in c.get_segments()}
-    assert dashed == {140.0: (-0.45, 2.45), 129.3: (2.55, 5.45)}, dashed  # each over its own preset's three bars
+    ax = study_figure("E4", json.loads((tmp_path / "summary.json").read_text())).axes[0]
+    assert constant_segments(ax) == {140.0: (-0.45, 2.45), 129.3: (2.55, 5.45)}  # each over its preset's three bars
     assert not [line for line in ax.lines if line.get_label() == "constant predictor"]  # no line at their mean
+
+
+def test_e4s_legend_stays_clear_of_the_constant_lines():
+    """The defect: with E4's first three runs (these P1s and constants), the legend, top right, covered SimB-Split's
+    dashed line: the axis ended at 1.08x the tallest constant, too low for the legend's two lines above it."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    rows = [{"cell": f"{d}-{i}", "row": d, "col": i, "dataset": d, **summarise_seeds([0], [result(p1, "learns", c)])}
+            for d, i, p1, c in (("simb-border", "visual", 29.3, 127.1), ("simb-split", "zeros", 37.9, 129.3),
+                                ("simb-split", "fixed_random", 25.4, 129.3))]
+    ax = study_figure("E4", rows).axes[0]
+    canvas = FigureCanvasAgg(ax.figure)
+    canvas.draw()
+    legend = ax.get_legend().get_window_extent(canvas.get_renderer())
+    for y, (x0, x1) in constant_segments(ax).items():
+        (left, height), (right, _) = ax.transData.transform([(x0, y), (x1, y)])
+        assert height < legend.y0 or right < legend.x0 or left > legend.x1, (y, legend)
 
 
 def test_e1_keeps_one_constant_predictor_line_and_sentence(tmp_path):
