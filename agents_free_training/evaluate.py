@@ -6,6 +6,7 @@ import dataclasses
 import json
 import math
 import os
+import statistics
 import time
 from pathlib import Path
 
@@ -41,6 +42,16 @@ VERDICTS = {
                      "the steps whose non-finite gradients were zeroed",
 }
 """What each verdict of a cell means (the evaluator gives one, the report prints it)."""
+
+
+def constant_by_dataset(rows: list[dict]) -> dict[str, float]:
+    """Dataset (preset) -> the constant predictor's P1 on its test set, over the rows that have one. Two presets'
+    test sets differ (SimB-Split's constant reads 129.3, SimB's 150.7), so one mean over both would be neither's."""
+    by: dict[str, list[float]] = {}
+    for r in rows:
+        if r["P1_constant"] is not None:
+            by.setdefault(r.get("dataset", "simb"), []).append(r["P1_constant"])
+    return {name: statistics.fmean(values) for name, values in by.items()}
 
 
 def every_seed_overflowed(row: dict) -> bool:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import statistics
 from pathlib import Path
 from typing import NamedTuple
 
@@ -18,7 +17,7 @@ from kernels.generate import render_videos
 from kernels.scene_config import PRESETS
 
 from .batches import EvalWindows
-from .evaluate import every_seed_overflowed
+from .evaluate import constant_by_dataset, every_seed_overflowed
 from .model_config import HOURGLASS_INPUTS, PADDING_MODES
 from .run_config import resolve_config
 from .run_dir import CHECKPOINT, build_model, load_trained_model, run_name
@@ -110,10 +109,9 @@ def study_figure(experiment: str, rows: list[dict], study_name: str | None = Non
                 ax.text(k, 2, "eval overflow ✗", rotation=90, ha="center", va="bottom", fontsize=7, color=FAIL_COLOUR)
     # One dashed line per test set: E4's and E5's presets each have their own constant predictor, drawn over that
     # preset's bars only (one line at the mean of two test sets' constants would be neither's).
-    datasets = list(dict.fromkeys(r.get("dataset", "simb") for r in done))
-    constants = {name: statistics.fmean(r["P1_constant"] for r in done if r.get("dataset", "simb") == name)
-                 for name in datasets}
-    if len(datasets) == 1 or experiment == "E3":
+    constants = constant_by_dataset(done)
+    datasets = list(constants)
+    if len(datasets) == 1:
         ax.axhline(constants[datasets[0]], color="k", ls="--", lw=1, label="constant predictor")
     else:
         for name, style in zip(datasets, ("--", ":", "-.", (0, (5, 1)))):

@@ -19,7 +19,7 @@ from kernels.simb_errors import SimbError
 
 from .cli_choices import EXPERIMENTS
 from .errors import StudyError
-from .evaluate import VERDICTS, every_seed_overflowed, nonfinite_grad_steps
+from .evaluate import VERDICTS, constant_by_dataset, every_seed_overflowed, nonfinite_grad_steps
 from .model_config import HOURGLASS_INPUTS, PADDING_MODES
 from .plots import study_plot
 from .run_config import TrainConfig, resolve_config, to_dict
@@ -419,16 +419,6 @@ def table_markdown(rows: list[dict], key: str) -> str:
         cells = [fmt(by[(rl, cl)]) if (rl, cl) in by else "" for cl in col_labels]
         lines.append(f"| {rl} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
-
-
-def constant_by_dataset(rows: list[dict]) -> dict[str, float]:
-    """Dataset (preset) -> the constant predictor's P1 on its test set, over the rows that have one. Two presets'
-    test sets differ (SimB-Split's constant reads 129.3, SimB's 150.7), so one mean over both would be neither's."""
-    by: dict[str, list[float]] = {}
-    for r in rows:
-        if r["P1_constant"] is not None:
-            by.setdefault(r.get("dataset", "simb"), []).append(r["P1_constant"])
-    return {name: statistics.fmean(values) for name, values in by.items()}
 
 
 def write_report(experiment: str, out: Path, cells: list[Cell] | None = None) -> Path:
