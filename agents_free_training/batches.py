@@ -187,6 +187,14 @@ class EvalWindows:
     def __len__(self) -> int:
         return len(self.indices)
 
+    def velocities(self) -> Tensor | None:
+        """The generator's velocities of every window, float32 [len, L, N, 2], in batches' order; None when the dataset
+        has none."""
+        if "velocity" not in self.windows.data.keys():
+            return None
+        velocity = DatasetWindows(self.root, self.cfg.t_ref, self.cfg.eval_t_pred, keys=("velocity",))
+        return velocity.get_batch(self.indices)["velocity"].as_subclass(Tensor)
+
     def batches(self, batch_size: int) -> Iterator[tuple[Tensor, Tensor]]:
         """(pixels uint8 [b, L, H, W, 3], boxes [b, L, N, 4]) in order, b <= batch_size."""
         for i in range(0, len(self.indices), batch_size):

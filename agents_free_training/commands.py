@@ -132,7 +132,12 @@ def cmd_eval(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         raise StudyError(f"run_dir={a.run_dir!r}: no {CHECKPOINT} there (not a training run directory)")
     given = dict(test_data=a.test_data, eval_window_stride=a.eval_window_stride, precise_bn_batches=a.precise_bn_batches)
     overrides = {k: v for k, v in given.items() if v is not None}
-    print(f"{a.run_dir}: " + one_line(evaluate_run(a.run_dir, progress=not a.quiet, overrides=overrides)))
+    results = evaluate_run(a.run_dir, progress=not a.quiet, overrides=overrides)
+    print(f"{a.run_dir}: " + one_line(results))
+    if "P1_by_ball" in results:
+        print("  P1 by ball (steps 1-20; ratio to the constant predictor on the same balls, share of balls): " + "; ".join(
+            f"{name} {c['P1']:.2f} ({c['P1'] / c['P1_constant']:.2f}, {100 * c['share']:.0f} %)" if c["P1"] is not None
+            else f"{name} none" for name, c in results["P1_by_ball"].items()))
     return 0
 
 

@@ -17,6 +17,7 @@ from tqdm import tqdm
 from kernels.atomic_files import atomic_write_text
 
 from .batches import EvalWindows, TrainBatches
+from .contacts import ball_classes, p1_by_class
 from .norm_statistics import recompute_batchnorm_statistics
 from .run_config import TrainConfig, autocast
 from .run_dir import METRICS, RESULTS, dataset_provenance, load_trained_model_and_checkpoint, read_json
@@ -132,6 +133,10 @@ def evaluate_model(model, cfg: TrainConfig, progress: bool = True) -> dict:
     cc, cs = box_errors(mean_box.expand_as(target), target)
     const = summarise(cc, cs)
     results.update({f"{k}_constant": v for k, v in const.items()})
+    # Where context can matter: P1 of the balls that touch a wall or the bar in steps 1..20, apart from the rest.
+    velocity = windows.velocities()  # [W, L, N, 2]
+    if velocity is not None:
+        results["P1_by_ball"] = p1_by_class(centre_err, cc, ball_classes(velocity, cfg.t_ref, P1_STEPS), P1_STEPS)
     # Non-finite predictions (e.g. BatchNorm's eval mode on an exactly constant hourglass map, which amplifies the
     # gap between the map and the running mean by gamma / sqrt(eps) per layer) count as a failure, not as NaN < x.
     finite = torch.isfinite(centre_err).all(-1).all(-1)  # [W]

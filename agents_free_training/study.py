@@ -18,6 +18,7 @@ from kernels.dir_lock import LOCK_FILE, DirLock
 from kernels.simb_errors import SimbError
 
 from .cli_choices import EXPERIMENTS
+from .contacts import BALL_CLASSES
 from .errors import StudyError
 from .evaluate import VERDICTS, constant_by_dataset, every_seed_overflowed, nonfinite_grad_steps
 from .model_config import HOURGLASS_INPUTS, PADDING_MODES
@@ -421,6 +422,28 @@ def table_markdown(rows: list[dict], key: str) -> str:
     return "\n".join(lines)
 
 
+def by_ball_section(runs: list[FinishedRun], cells: list[Cell]) -> list[str]:
+    """Report lines: each run's P1 by ball class (contacts.py), for the runs evaluated with it (none before it
+    existed: then no lines)."""
+    table = []
+    for cell in cells:
+        for run in sorted((r for r in runs if cell.matches(r.config)), key=lambda r: r.config.seed):
+            by_ball = run.results.get("P1_by_ball")
+            if not by_ball or verdict_of(run.results) == "eval overflow":
+                continue
+            parts = [f"{c['P1']:.1f} ({c['P1'] / c['P1_constant']:.2f}; {100 * c['share']:.0f} %)"
+                     if c["P1"] is not None else "– (0 %)" for c in (by_ball[k] for k in BALL_CLASSES)]
+            table.append(f"| {cell.name} | {run.config.seed} | " + " | ".join(parts) + " |")
+    if not table:
+        return []
+    return ["## P1 by ball class (steps 1-20)", "",
+            "Each run's P1 over the balls that touch a wall or the bar in steps 1-20 (*contact*), move without "
+            "touching one (*free*) or rest (*rest*); in brackets its ratio to the constant predictor's P1 on the same "
+            "balls, and the share of (window, ball) pairs. Where the model uses the context shows in *contact*. "
+            "Runs whose evaluation overflowed are left out.", "",
+            "| cell | seed | " + " | ".join(BALL_CLASSES) + " |", "|---" * (len(BALL_CLASSES) + 2) + "|", *table, ""]
+
+
 def write_report(experiment: str, out: Path, cells: list[Cell] | None = None) -> Path:
     """report.md (P1 and P2 tables, mean ± std over seeds, ✗ = fails to encode position), summary.json, a plot."""
     out = Path(out)
@@ -456,6 +479,7 @@ def write_report(experiment: str, out: Path, cells: list[Cell] | None = None) ->
     if len(seeds) > 1:  # where in the spread each seed sits, and which seeds a cell has so far
         lines += ["## P1 at each seed", "", "sN: seed N's P1; ✗ that seed fails, *overflow*: its evaluation "
                   "overflowed.", "", table_markdown(rows, "P1_by_seed"), ""]
+    lines += by_ball_section(runs, cells or experiment_cells(experiment))
     grads = [r for r in rows if any(r["nonfinite_grad_steps"])]
     lines += ["## Training steps with non-finite gradients (zeroed), per seed", ""]
     if grads:

@@ -5,6 +5,9 @@
 #   SIMB_CODE=.study-code bash scripts/precise_bn_followup.sh E1 results/E1-cpu-sweep results/E1-precise-bn-cpu-sweep \
 #       50 simb-ones-zeros-p1-bias-batch-cpu-sweep-s0 ...       # EXPERIMENT SRC DST BATCHES RUN... (names under SRC/runs)
 #
+# BATCHES 0 keeps the running statistics: the copy is evaluated again as trained, by this checkout's evaluator when
+# SIMB_CODE is unset (e.g. for P1 by ball class, which the pinned study code does not compute).
+#
 # Each copy (config, metrics, checkpoint) goes to DST/runs/<run>; its results.json is what `simb eval --precise-bn-
 # batches N` writes there; DST/report.md (EXPERIMENT's tables, these runs only) is rebuilt from every evaluated
 # copy. A copy already evaluated with N batches is skipped, so a killed follow-up resumes. Commits touch only DST
@@ -17,7 +20,7 @@ if [ $# -lt 5 ]; then
   echo "usage: $0 EXPERIMENT SRC_STUDY DST_STUDY BATCHES RUN..." >&2; exit 2
 fi
 exp=$1 src=$2 dst=$3 batches=$4; shift 4
-case $batches in ''|*[!0-9]*|0) echo "BATCHES=$batches: must be a positive integer" >&2; exit 2;; esac
+case $batches in ''|*[!0-9]*) echo "BATCHES=$batches: must be an integer >= 0 (0: the running statistics)" >&2; exit 2;; esac
 mkdir -p "$dst/runs" "$dst/logs"
 for run in "$@"; do
   from="$src/runs/$run" to="$dst/runs/$run"
@@ -38,6 +41,6 @@ sys.exit(json.load(open(sys.argv[1]))["eval"].get("precise_bn_batches") != int(s
   "${SIMB[@]}" eval "$to" --precise-bn-batches "$batches" --quiet >>"$dst/logs/$run.log" 2>&1
   rc=$?
   "${REPORT[@]}" --experiment "$exp" --out "$dst" --report-only >/dev/null 2>>"$dst/logs/$run.log"
-  echo "$(date '+%F %T') $run: precise BN ($batches batches) exit $rc, $(( $(date +%s) - start )) s" | tee -a "$dst/logs/followup.log"
-  commit "$dst" "precise-BN follow-up: $run ($batches batches, exit $rc)"
+  echo "$(date '+%F %T') $run: $([ "$batches" = 0 ] && echo "evaluated again, running statistics" || echo "precise BN ($batches batches)") exit $rc, $(( $(date +%s) - start )) s" | tee -a "$dst/logs/followup.log"
+  commit "$dst" "$([ "$batches" = 0 ] && echo "evaluated again" || echo "precise-BN follow-up"): $run ($batches batches, exit $rc)"
 done

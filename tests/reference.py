@@ -73,10 +73,14 @@ def init_scene(cfg: SceneConfig, seed: int, stream: int, index: int, episode: in
     return dict(position=pos, velocity=vel, borders=np.array([top, left, bottom, right]), bar_center=c)
 
 
-def step_frame(cfg: SceneConfig, pos, vel, borders, bar_center):
-    """One frame for S scenes at once: pos, vel [S, N, 2] float64; borders [S, 4]; bar_center [S]."""
+def step_frame(cfg: SceneConfig, pos, vel, borders, bar_center, events: dict | None = None):
+    """One frame for S scenes at once: pos, vel [S, N, 2] float64; borders [S, 4]; bar_center [S].
+
+    events, if given, receives "wall" and "pair" [S, N] bool: the wall or bar rule, or a pair exchange, changed the
+    ball's velocity in this frame."""
     pos, vel = pos.copy(), vel.copy()
     S, N, _ = pos.shape
+    wall_hit, pair_hit = np.zeros((S, N), dtype=bool), np.zeros((S, N), dtype=bool)
     r, dt = cfg.radius, cfg.dt
     m = np.asarray(cfg.mass_array(), dtype=np.float64)
     origin = np.stack([borders[:, 1], borders[:, 0]], axis=1).astype(np.float64)  # [S, 2] (x0, y0)
@@ -89,12 +93,14 @@ def step_frame(cfg: SceneConfig, pos, vel, borders, bar_center):
         q = pos - origin[:, None, :]
         lo = q - r < 0
         hi = q + r > length[:, None, :] - 1
+        before = vel
         vel = np.where(lo, np.abs(vel), vel)
         vel = np.where(hi, -np.abs(vel), vel)
         if cfg.has_bar:
             x = pos[..., 0]
             vel[..., 0] = np.where((x - r < bl) & (bl < x + r), -np.abs(vel[..., 0]), vel[..., 0])
             vel[..., 0] = np.where((x - r < br) & (br < x + r), np.abs(vel[..., 0]), vel[..., 0])
+        wall_hit |= (vel != before).any(-1)
         for i in range(N):
             for j in range(i):
                 d = pos[:, i] - pos[:, j]  # [S, 2]
@@ -110,6 +116,9 @@ def step_frame(cfg: SceneConfig, pos, vel, borders, bar_center):
                 vel[hit, i] += (vi_new - vi)[:, None] * w
                 vel[hit, j] += (vj_new - vj)[:, None] * w
                 collided[hit, i, j] = True
+                pair_hit[hit, i] = pair_hit[hit, j] = True
+    if events is not None:
+        events.update(wall=wall_hit, pair=pair_hit)
     return pos, vel
 
 

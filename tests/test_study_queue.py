@@ -44,9 +44,9 @@ def test_a_second_pass_keeps_the_first_pass_log_and_skips_the_finished_cell(tmp_
     trained = (out / "runs" / run / "results.json").read_text()
     follow = tmp_path / "E3-precise-bn"
     script = ["bash", str(ROOT / "scripts" / "precise_bn_followup.sh"), "E3", str(out), str(follow)]
-    for bad in ("0", "x", "-1"):
+    for bad in ("", "x", "-1", "1.5"):
         r = subprocess.run(script + [bad, run], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=60)
-        assert r.returncode == 2 and f"BATCHES={bad}: must be a positive integer" in r.stderr, r.stderr
+        assert r.returncode == 2 and f"BATCHES={bad}: must be an integer >= 0" in r.stderr, r.stderr
     for _ in range(2):  # the second pass finds the copy evaluated with 2 batches and skips it
         r = subprocess.run(script + ["2", run, "no-such-run"], cwd=tmp_path, env=env, capture_output=True,
                            text=True, timeout=600)
@@ -57,6 +57,15 @@ def test_a_second_pass_keeps_the_first_pass_log_and_skips_the_finished_cell(tmp_
     assert (out / "runs" / run / "results.json").read_text() == trained
     assert len((follow / "logs" / "followup.log").read_text().splitlines()) == 1 + 2  # one eval; the missing run, twice
     assert (follow / "report.md").exists()
+    # BATCHES 0: the copy evaluated again as trained reads the trained P1 to the bit, with the class split.
+    again = tmp_path / "E3-again"
+    script[-1] = str(again)
+    r = subprocess.run(script + ["0", run], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    evaluated = json.loads((again / "runs" / run / "results.json").read_text())["eval"]
+    assert evaluated["precise_bn_batches"] == 0 and "P1_by_ball" in evaluated, evaluated
+    assert evaluated["P1"] == json.loads(trained)["eval"]["P1"]
+    assert "evaluated again, running statistics exit 0" in (again / "logs" / "followup.log").read_text()
 
 
 def test_the_learning_curve_skips_a_finished_run_instead_of_training_it_again(tmp_path):

@@ -241,3 +241,24 @@ def test_e1_keeps_one_constant_predictor_line_and_sentence(tmp_path):
     (run / "config.json").write_text(json.dumps({"config": to_dict(cfg)}))
     (run / "results.json").write_text(json.dumps({"eval": result(65.0, "learns")}))
     assert "Constant predictor on this test set: P1 150.7." in write_report("E1", tmp_path).read_text()
+
+
+def test_the_report_splits_p1_by_ball_class_for_runs_evaluated_with_it(tmp_path):
+    """Runs evaluated with the class split get one table line each (P1, its ratio to the constant on the same balls,
+    the share); runs evaluated before it existed, and overflowed ones, get none, and a study of only those no section."""
+    write_e4_runs(tmp_path, {"simb-border-visual-zeros-p1-bias": 29.3, "simb-border-zeros-zeros-p1-bias": 31.0,
+                             "simb-split-visual-zeros-p1-bias": 26.0}, {"simb-border": 127.1, "simb-split": 129.3})
+    assert "P1 by ball class" not in write_report("E4", tmp_path).read_text()
+    split = {"contact": {"share": 0.25, "P1": 60.0, "P1_constant": 120.0},
+             "free": {"share": 0.5, "P1": 20.0, "P1_constant": 160.0},
+             "rest": {"share": 0.25, "P1": 1.0, "P1_constant": 100.0}}
+    for name, extra in (("simb-border-visual-zeros-p1-bias", {"P1_by_ball": split}),
+                        ("simb-split-visual-zeros-p1-bias", {"P1_by_ball": split, "verdict": "eval overflow"})):
+        results = tmp_path / "runs" / name / "results.json"
+        contents = json.loads(results.read_text())
+        contents["eval"].update(extra)
+        results.write_text(json.dumps(contents))
+    report = write_report("E4", tmp_path).read_text()
+    assert "## P1 by ball class (steps 1-20)" in report
+    assert "| simb-border-visual-zeros-p1-bias | 0 | 60.0 (0.50; 25 %) | 20.0 (0.12; 50 %) | 1.0 (0.01; 25 %) |" in report
+    assert "| simb-split-visual" not in report and "| simb-border-zeros" not in report

@@ -214,6 +214,11 @@ def test_evaluation_is_deterministic_and_complete(tmp_path, data_root):
         assert a[k] == b[k]
     # 4 test videos of 40 frames, windows of 4 + 24 frames: 13 starts each, every 8th -> 2 per video.
     assert a["windows"] == 4 * 2 and a["eval_t_pred"] == 24
+    # P1 by ball class: the shares cover every (window, ball) pair and weight the classes back to P1 and its constant.
+    by_ball = a["P1_by_ball"]
+    assert set(by_ball) == {"contact", "free", "rest"} and sum(c["share"] for c in by_ball.values()) == pytest.approx(1)
+    for key in ("P1", "P1_constant"):
+        assert sum(c["share"] * c[key] for c in by_ball.values() if c[key] is not None) == pytest.approx(a[key], rel=1e-5)
 
 
 @pytest.mark.parametrize("overrides,match", [
