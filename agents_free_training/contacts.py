@@ -34,6 +34,11 @@ def ball_classes(velocity: Tensor, t_ref: int, steps: int) -> Tensor:
     Step k's target is frame t_ref - 1 + k, so the moves that shape steps 1..steps are those from frame t_ref - 1 to
     frame t_ref - 1 + steps.
     """
+    if velocity.dim() != 4 or velocity.shape[-1] != 2:
+        raise ValueError(f"velocity shape {tuple(velocity.shape)}: must be [windows, frames, balls, 2]")
+    if t_ref < 1 or steps < 1 or velocity.shape[1] < t_ref + steps:
+        raise ValueError(f"t_ref={t_ref}, steps={steps}: need t_ref >= 1, steps >= 1 and t_ref + steps <= the windows' "
+                         f"{velocity.shape[1]} frames (a shorter window would classify fewer steps without saying so)")
     span = velocity[:, t_ref - 1 : t_ref + steps]  # [W, steps + 1, N, 2]
     contact = wall_contacts(span).any(1)  # [W, N]
     rest = (span == 0).all(-1).all(1)  # [W, N]

@@ -72,3 +72,14 @@ def test_p1_by_class_is_the_mean_over_each_class_pairs():
     # The shares weight the classes back to P1 over every ball.
     whole = sum(c["share"] * c["P1"] for c in got.values() if c["P1"] is not None)
     assert whole == pytest.approx(1000 * err[:, :steps].mean().item(), rel=1e-5)
+
+
+@pytest.mark.parametrize("shape,t_ref,steps,match", [
+    ((5, 23, 3, 2), 4, 20, "t_ref \\+ steps <= the windows' 23 frames"),
+    ((5, 44, 3, 2), 0, 20, "need t_ref >= 1"),
+    ((5, 44, 3), 4, 20, "must be \\[windows, frames, balls, 2\\]"),
+])
+def test_ball_classes_refuse_windows_too_short_or_misshapen(shape, t_ref, steps, match):
+    # The defect it guards: a slice past the window's end is silently shorter, so fewer steps would be classified.
+    with pytest.raises(ValueError, match=match):
+        ball_classes(torch.zeros(shape), t_ref, steps)
