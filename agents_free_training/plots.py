@@ -128,8 +128,11 @@ def study_figure(experiment: str, rows: list[dict], study_name: str | None = Non
         ax.set_ylim(0, top)
         for k, h in enumerate(heights):
             if math.isfinite(h) and h > top:  # the bar is cut by the axes: its number goes where the cut is
-                ax.text(k, 0.97 * top, f"{h:,.1f} ↑", rotation=90, ha="center", va="top", fontsize=7, color="w",
+                # beside the bar's centre, where its error bar runs
+                ax.text(k + 0.22, 0.97 * top, f"{h:,.1f} ↑", rotation=90, ha="center", va="top", fontsize=7, color="w",
                         path_effects=[path_effects.withStroke(linewidth=1.5, foreground=FAIL_COLOUR)])
+        if several:  # a mean of seeds that disagree (29.7 and 1,583.7) is neither: each seed's P1 as a dot
+            seed_points(ax, done, top)
     seeds = sorted({s for r in done for s in r["seeds"]})
     ax.set_ylabel("P1 (lower is better)")
     # "over seeds 0, 1" would claim two seeds for every cell while a study is under way: say how many cells have all.
@@ -143,6 +146,21 @@ def study_figure(experiment: str, rows: list[dict], study_name: str | None = Non
     ax.legend(fontsize=7)
     fig.tight_layout()
     return fig
+
+
+def seed_points(ax, rows: list[dict], top: float) -> None:
+    """Each seed's P1 over its cell's bar (dots; one above the axis is drawn at its top as a triangle). A seed whose
+    evaluation overflowed has no P1 to draw."""
+    inside, above = [], []
+    for k, r in enumerate(rows):
+        for p1, verdict in zip(r.get("P1_by_seed") or [], r["verdicts"]):  # rows written before it: none
+            if p1 is not None and verdict != "eval overflow":
+                (inside if p1 <= top else above).append((k, p1 if p1 <= top else 0.995 * top))
+    for points, marker, size, label in ((inside, "o", 14, "one seed's P1"), (above, "^", 40, "one seed's P1, above the axis")):
+        if points:
+            xs, ys = zip(*points)
+            ax.scatter(xs, ys, s=size, marker=marker, color="k", edgecolors="w", linewidths=0.5, zorder=3, label=label,
+                       clip_on=False)
 
 
 class FeatureMapPicture(NamedTuple):

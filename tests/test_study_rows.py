@@ -262,3 +262,20 @@ def test_the_report_splits_p1_by_ball_class_for_runs_evaluated_with_it(tmp_path)
     assert "## P1 by ball class (steps 1-20)" in report
     assert "| simb-border-visual-zeros-p1-bias | 0 | 60.0 (0.50; 25 %) | 20.0 (0.12; 50 %) | 1.0 (0.01; 25 %) |" in report
     assert "| simb-split-visual" not in report and "| simb-border-zeros" not in report
+
+
+def test_the_plot_shows_each_seeds_p1_where_a_cells_seeds_disagree():
+    """The defect: E4's SimB-Border zeros x zeros drew one bar at the mean of 29.7 and 1,583.7, cut by the axis, so
+    nothing showed that seed 0 learns. Each seed's P1 is now a dot on its bar, one above the axis a triangle at the
+    axis top; an overflowed seed has none."""
+    rows = [{"cell": f"simb-border-{i}", "row": "simb-border", "col": i, "dataset": "simb-border",
+             **summarise_seeds([0, 1], [result(a, va, 127.1), result(b, vb, 127.1)])}
+            for i, (a, va), (b, vb) in (("visual", (29.3, "learns"), (29.5, "learns")),
+                                        ("zeros", (29.7, "learns"), (1583.7, "fails")),
+                                        ("ones", (31.0, "learns"), (3e20, "eval overflow")))]
+    ax = study_figure("E4", rows).axes[0]
+    points = {c.get_label(): sorted(map(tuple, c.get_offsets().tolist())) for c in ax.collections
+              if c.get_label().startswith("one seed")}
+    top = ax.get_ylim()[1]
+    assert points["one seed's P1"] == [(0.0, 29.3), (0.0, 29.5), (1.0, 29.7), (2.0, 31.0)], points
+    assert points["one seed's P1, above the axis"] == [(1.0, pytest.approx(0.995 * top))], points
