@@ -21,6 +21,7 @@ from kernels.simb_errors import SimbError
 
 from .cli_args import overrides_from_args
 from .cli_choices import EXPERIMENTS
+from .contacts import by_ball_line
 from .demo import format_side_by_side, run_demo
 from .distributed import World, check_processes, launch, torchrun_world_size, worker_argv
 from .errors import StudyError
@@ -135,9 +136,7 @@ def cmd_eval(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     results = evaluate_run(a.run_dir, progress=not a.quiet, overrides=overrides)
     print(f"{a.run_dir}: " + one_line(results))
     if "P1_by_ball" in results:
-        print("  P1 by ball (steps 1-20; ratio to the constant predictor on the same balls, share of balls): " + "; ".join(
-            f"{name} {c['P1']:.2f} ({c['P1'] / c['P1_constant']:.2f}, {100 * c['share']:.0f} %)" if c["P1"] is not None
-            else f"{name} none" for name, c in results["P1_by_ball"].items()))
+        print("  " + by_ball_line(results["P1_by_ball"]))
     return 0
 
 

@@ -58,3 +58,10 @@ def p1_by_class(centre_err: Tensor, const_err: Tensor, classes: Tensor, steps: i
                      "P1": 1000 * model.mean().item() if pairs else None,
                      "P1_constant": 1000 * const.mean().item() if pairs else None}
     return out
+
+
+def by_ball_line(by_ball: dict[str, dict]) -> str:
+    """One line of p1_by_class's result, for `simb eval`."""
+    return "P1 by ball (steps 1-20; ratio to the constant predictor on the same balls, share of balls): " + "; ".join(
+        f"{name} {c['P1']:.2f} ({c['P1'] / c['P1_constant']:.2f}, {100 * c['share']:.0f} %)" if c["P1"] is not None
+        else f"{name} none (0 %)" for name, c in by_ball.items())

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 import reference as ref
-from agents_free_training.contacts import BALL_CLASSES, ball_classes, p1_by_class, wall_contacts
+from agents_free_training.contacts import BALL_CLASSES, ball_classes, by_ball_line, p1_by_class, wall_contacts
 from kernels import BilliardSim, preset, split_stream
 
 
@@ -83,3 +83,9 @@ def test_ball_classes_refuse_windows_too_short_or_misshapen(shape, t_ref, steps,
     # The defect it guards: a slice past the window's end is silently shorter, so fewer steps would be classified.
     with pytest.raises(ValueError, match=match):
         ball_classes(torch.zeros(shape), t_ref, steps)
+
+
+def test_by_ball_line_names_an_empty_class_instead_of_dividing_by_none():
+    classes = torch.zeros(4, 3, dtype=torch.int64)  # every ball in contact: free and rest are empty
+    got = by_ball_line(p1_by_class(torch.full((4, 20, 3), 0.05), torch.full((4, 20, 3), 0.1), classes, 20))
+    assert got.endswith("contact 50.00 (0.50, 100 %); free none (0 %); rest none (0 %)"), got

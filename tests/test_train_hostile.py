@@ -121,6 +121,8 @@ def test_damaged_run_files_give_one_line_errors(tmp_path, data_root, capsys):
         code, _, err = run_cli(capsys, *cmd)
         assert code == 2 and "damaged checkpoint" in err and err.count("\n") == 1, err
     (run / "checkpoint.pt").write_bytes(good)
+    code, out, _ = run_cli(capsys, "eval", run, "--quiet")  # whole again: P1 and its split by ball class
+    assert code == 0 and "\n  P1 by ball (steps 1-20; ratio to the constant predictor" in out and "; rest " in out, out
     code, _, err = run_cli(capsys, "eval", run, "--eval-window-stride", "0", "--quiet")
     assert code == 2 and err == "simb eval: error: --eval-window-stride 0: must be an integer >= 1\n"
     meta = json.loads((run / "config.json").read_text())
