@@ -5,14 +5,19 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import secrets
 from collections.abc import Callable
 from pathlib import Path
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[Path], None]) -> None:
-    """Call write(tmp) for a temporary sibling of `path`, then rename it over `path`; on failure remove it."""
+    """Call write(tmp) for a temporary sibling of `path`, then rename it over `path`; on failure remove it.
+
+    The temporary name is this process's and this call's own: two processes writing one file at once (two studies
+    rebuilding one report) each rename a whole file of their own, and the last one wins. With one shared name, one
+    process's rename took the other's half-written or renamed file, and the other died on FileNotFoundError."""
     path = Path(path)
-    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
     try:
         write(tmp)
         os.replace(tmp, path)

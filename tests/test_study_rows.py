@@ -279,3 +279,19 @@ def test_the_plot_shows_each_seeds_p1_where_a_cells_seeds_disagree():
     top = ax.get_ylim()[1]
     assert points["one seed's P1"] == [(0.0, 29.3), (0.0, 29.5), (1.0, 29.7), (2.0, 31.0)], points
     assert points["one seed's P1, above the axis"] == [(1.0, pytest.approx(0.995 * top))], points
+
+
+def test_two_writers_of_one_file_at_once_each_rename_their_own_temporary(tmp_path):
+    """The defect (CI, test_two_study_processes_on_one_directory_train_each_run_once): two study processes rebuilt
+    one report at once through one temporary name, E3_P1.png.tmp; one's rename took the other's file and the other
+    died with FileNotFoundError. Here the second writer starts and finishes while the first is mid-write."""
+    from kernels.atomic_files import atomic_write, atomic_write_text
+    target = tmp_path / "E3_P1.png"
+
+    def first(tmp):
+        tmp.write_text("first")
+        atomic_write_text(target, "second")  # another process's whole write, inside this one's
+
+    atomic_write(target, first)
+    assert target.read_text() == "first"  # the last rename wins, and neither writer failed
+    assert not list(tmp_path.glob("*.tmp"))
