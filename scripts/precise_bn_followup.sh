@@ -21,6 +21,9 @@ if [ $# -lt 5 ]; then
 fi
 exp=$1 src=$2 dst=$3 batches=$4; shift 4
 case $batches in ''|*[!0-9]*) echo "BATCHES=$batches: must be an integer >= 0 (0: the running statistics)" >&2; exit 2;; esac
+# what the log line and the commit message call this evaluation
+if [ "$batches" = 0 ]; then what="evaluated again, running statistics" label="evaluated again"
+else what="precise BN ($batches batches)" label="precise-BN follow-up"; fi
 mkdir -p "$dst/runs" "$dst/logs"
 for run in "$@"; do
   from="$src/runs/$run" to="$dst/runs/$run"
@@ -41,6 +44,6 @@ sys.exit(json.load(open(sys.argv[1]))["eval"].get("precise_bn_batches") != int(s
   "${SIMB[@]}" eval "$to" --precise-bn-batches "$batches" --quiet >>"$dst/logs/$run.log" 2>&1
   rc=$?
   "${REPORT[@]}" --experiment "$exp" --out "$dst" --report-only >/dev/null 2>>"$dst/logs/$run.log"
-  echo "$(date '+%F %T') $run: $([ "$batches" = 0 ] && echo "evaluated again, running statistics" || echo "precise BN ($batches batches)") exit $rc, $(( $(date +%s) - start )) s" | tee -a "$dst/logs/followup.log"
-  commit "$dst" "$([ "$batches" = 0 ] && echo "evaluated again" || echo "precise-BN follow-up"): $run ($batches batches, exit $rc)"
+  echo "$(date '+%F %T') $run: $what exit $rc, $(( $(date +%s) - start )) s" | tee -a "$dst/logs/followup.log"
+  commit "$dst" "$label: $run ($batches batches, exit $rc)"
 done
