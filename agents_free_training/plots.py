@@ -139,7 +139,9 @@ def study_figure(experiment: str, rows: list[dict], study_name: str | None = Non
     full = sum(len(r["seeds"]) == len(seeds) for r in done)
     over = (f"mean ± std over seeds {', '.join(map(str, seeds))}" + (f", all in {full}/{len(done)} cells"
                                                                       if full < len(done) else "")
-            if several else f"seed {', '.join(map(str, seeds))}")
+            if several else f"seed {seeds[0]}" if len(seeds) == 1
+            # a follow-up folder whose cells each ran at a different single seed: "seed 0, 1" read as two seeds a cell
+            else f"one run per cell, at seed {' or '.join(map(str, seeds))}")
     # Two lines: a follow-up folder's name plus the seeds' note overran the figure's width on one.
     fail_mark = "red x" if experiment == "E3" else "red"
     ax.set_title(f"{study_name or experiment}: P1 by cell\n({over}; {fail_mark}: fails to encode position)", fontsize=9)

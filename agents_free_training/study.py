@@ -451,7 +451,9 @@ def write_report(experiment: str, out: Path, cells: list[Cell] | None = None) ->
     rows = collect(experiment, out, cells, runs)
     atomic_write_text(out / "summary.json", json.dumps(rows, indent=1))
     seeds = sorted({s for r in rows for s in r["seeds"]})
-    lines = [f"# {experiment}: P1 and P2 (1000 x squared centre error), mean ± std over seeds", "",
+    # Cells that each ran once (a follow-up folder, at a different seed each) have no spread: say so, not "mean ± std".
+    spread = "mean ± std over seeds" if any(len(r["seeds"]) > 1 for r in rows) else "one run per cell"
+    lines = [f"# {experiment}: P1 and P2 (1000 x squared centre error), {spread}", "",
              f"Written {time.strftime('%Y-%m-%d %H:%M')}; seeds {seeds or 'none yet'}. ✗ marks a cell whose P1 stays "
              f"above 90 % of the constant (mean-centre) predictor's in every seed: it fails to encode position. "
              f"A seed whose evaluation overflowed has no reading: a cell's mean is over its other seeds, and the cell "

@@ -119,6 +119,32 @@ def test_the_report_shows_each_seeds_p1_once_there_are_several_seeds(tmp_path):
     assert "## P1 at each seed" not in write_report("E1", tmp_path).read_text()
 
 
+def test_cells_that_each_ran_once_at_different_seeds_are_not_called_a_mean_over_seeds(tmp_path):
+    """A follow-up folder (E4 by ball: one cell at seed 1, another at seed 0): its report said "mean ± std over
+    seeds" and its plot "seed 0, 1", as if each bar were a mean of two seeds."""
+    from agents_free_training.plots import study_figure
+    for col, seed in (("zeros", 1), ("reflect", 0)):
+        cfg = resolve_config({"protocol": "tiny", "seed": seed,
+                              "model": {"hourglass_input": "ones", "padding_mode": col}})
+        run = tmp_path / "runs" / f"{col}-s{seed}"
+        run.mkdir(parents=True)
+        (run / "config.json").write_text(json.dumps({"config": to_dict(cfg)}))
+        (run / "results.json").write_text(json.dumps({"eval": result(65.0, "learns")}))
+    report = write_report("E1", tmp_path).read_text()
+    assert report.startswith("# E1: P1 and P2 (1000 x squared centre error), one run per cell\n"), report[:120]
+    rows = json.loads((tmp_path / "summary.json").read_text())
+    title = study_figure("E1", rows).axes[0].get_title()
+    assert "(one run per cell, at seed 0 or 1;" in title, title
+    cfg = resolve_config({"protocol": "tiny", "seed": 0, "model": {"hourglass_input": "ones", "padding_mode": "zeros"}})
+    run = tmp_path / "runs" / "zeros-s0"  # a second seed in one cell: a spread again
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"config": to_dict(cfg)}))
+    (run / "results.json").write_text(json.dumps({"eval": result(66.0, "learns")}))
+    assert "mean ± std over seeds\n" in write_report("E1", tmp_path).read_text()
+    rows = [r for r in json.loads((tmp_path / "summary.json").read_text()) if r["col"] == "reflect"]
+    assert "(seed 0;" in study_figure("E1", rows).axes[0].get_title()
+
+
 def test_the_report_says_which_settings_outside_the_grid_its_runs_used(tmp_path):
     """The defect: a follow-up study's report (exact numerics, another random reading, precise statistics) read like
     the default study's; only its folder's name said what had run."""
