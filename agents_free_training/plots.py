@@ -324,3 +324,37 @@ def learning_curve_plot(curves: dict[str, list[tuple[int, float]]], constant_p1:
     fig.tight_layout()
     save_figure(fig, path, dpi=110)
     return path
+
+
+def by_ball_plot(entries: list[tuple[str, dict]], path: Path, title: str) -> Path | None:
+    """Each run's P1 on each ball class as a fraction of the constant predictor's P1 on the same balls, saved at
+    path (None without entries). A fraction, not P1: classes differ in how far their balls move (resting balls read
+    ~6 against contact balls' ~70), so raw bars would say only which balls move most.
+
+    entries: (run label, the evaluation's P1_by_ball: class -> {P1, P1_constant, share})."""
+    from .contacts import BALL_CLASSES
+    if not entries:
+        return None
+    fig = Figure(figsize=(max(5.0, 1.1 * len(entries) + 2.5), 4.2))
+    ax = fig.subplots()
+    width = 0.8 / len(BALL_CLASSES)
+    colours = {"contact": "#c0504d", "free": "#4a89cc", "rest": "#9bbb59"}
+    for j, name in enumerate(BALL_CLASSES):
+        shares = [by[name]["share"] for _, by in entries]
+        ratios = [by[name]["P1"] / by[name]["P1_constant"] if by[name]["P1"] is not None else math.nan
+                  for _, by in entries]
+        xs = [k + (j - (len(BALL_CLASSES) - 1) / 2) * width for k in range(len(entries))]
+        ax.bar(xs, ratios, width, color=colours.get(name), label=f"{name} balls")
+        for x, r, s in zip(xs, ratios, shares):  # each bar's ratio, and how many of the pairs it covers
+            ax.text(x, (r if math.isfinite(r) else 0) + 0.02, f"{r:.2f}\n{100 * s:.0f}%" if math.isfinite(r)
+                    else "none", ha="center", va="bottom", fontsize=6)
+    ax.axhline(1.0, color="k", ls="--", lw=1, label="constant predictor on the same balls")
+    ax.set_xticks(range(len(entries)), [label for label, _ in entries], rotation=0, fontsize=7)
+    ax.set_ylabel("P1 / constant predictor's P1 (lower is better)")
+    ax.set_ylim(0, 1.25)
+    ax.set_title(f"{title}: P1 by ball class, steps 1-20\n(number under each ratio: the class's share of "
+                 f"(window, ball) pairs)", fontsize=9)
+    ax.legend(fontsize=7, loc="upper left", ncol=2)
+    fig.tight_layout()
+    save_figure(fig, path, dpi=120)
+    return path

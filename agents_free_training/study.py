@@ -22,7 +22,7 @@ from .contacts import BALL_CLASSES
 from .errors import StudyError
 from .evaluate import VERDICTS, constant_by_dataset, every_seed_overflowed, nonfinite_grad_steps
 from .model_config import HOURGLASS_INPUTS, PADDING_MODES
-from .plots import study_plot
+from .plots import by_ball_plot, study_plot
 from .run_config import TrainConfig, resolve_config, to_dict
 from .run_dir import CONFIG, RESULTS, config_of, read_json, read_run_config, run_name
 from .study_executors import (JOBS_DIR, STATUSES, TASK_LOG, Job, LocalExecutor, Outcome, ensure_datasets, evaluated,
@@ -422,18 +422,28 @@ def table_markdown(rows: list[dict], key: str) -> str:
     return "\n".join(lines)
 
 
-def by_ball_section(runs: list[FinishedRun], cells: list[Cell]) -> list[str]:
+def by_ball_runs(runs: list[FinishedRun], cells: list[Cell]) -> list[tuple[Cell, FinishedRun]]:
+    """The runs evaluated with P1 by ball class (contacts.py; none before it existed) whose evaluation did not
+    overflow, in cell then seed order."""
+    return [(cell, run) for cell in cells
+            for run in sorted((r for r in runs if cell.matches(r.config)), key=lambda r: r.config.seed)
+            if run.results.get("P1_by_ball") and verdict_of(run.results) != "eval overflow"]
+
+
+def by_ball_label(cell: Cell, run: FinishedRun) -> str:
+    """A plot's short name for a run: the grid's row and column (E4/E5's rows are the presets), and the seed."""
+    return f"{cell.row}\n{cell.col}\ns{run.config.seed}"
+
+
+def by_ball_section(runs: list[FinishedRun], cells: list[Cell], plot: Path | None = None) -> list[str]:
     """Report lines: each run's P1 by ball class (contacts.py), for the runs evaluated with it (none before it
-    existed: then no lines)."""
+    existed: then no lines), and its picture when plot (a path) is given."""
     table = []
-    for cell in cells:
-        for run in sorted((r for r in runs if cell.matches(r.config)), key=lambda r: r.config.seed):
-            by_ball = run.results.get("P1_by_ball")
-            if not by_ball or verdict_of(run.results) == "eval overflow":
-                continue
-            parts = [f"{c['P1']:.1f} ({c['P1'] / c['P1_constant']:.2f}; {100 * c['share']:.0f} %)"
-                     if c["P1"] is not None else "– (0 %)" for c in (by_ball[k] for k in BALL_CLASSES)]
-            table.append(f"| {cell.name} | {run.config.seed} | " + " | ".join(parts) + " |")
+    for cell, run in by_ball_runs(runs, cells):
+        by_ball = run.results["P1_by_ball"]
+        parts = [f"{c['P1']:.1f} ({c['P1'] / c['P1_constant']:.2f}; {100 * c['share']:.0f} %)"
+                 if c["P1"] is not None else "– (0 %)" for c in (by_ball[k] for k in BALL_CLASSES)]
+        table.append(f"| {cell.name} | {run.config.seed} | " + " | ".join(parts) + " |")
     if not table:
         return []
     return ["## P1 by ball class (steps 1-20)", "",
@@ -441,7 +451,8 @@ def by_ball_section(runs: list[FinishedRun], cells: list[Cell]) -> list[str]:
             "touching one (*free*) or rest (*rest*); in brackets its ratio to the constant predictor's P1 on the same "
             "balls, and the share of (window, ball) pairs. Where the model uses the context shows in *contact*. "
             "Runs whose evaluation overflowed are left out.", "",
-            "| cell | seed | " + " | ".join(BALL_CLASSES) + " |", "|---" * (len(BALL_CLASSES) + 2) + "|", *table, ""]
+            "| cell | seed | " + " | ".join(BALL_CLASSES) + " |", "|---" * (len(BALL_CLASSES) + 2) + "|", *table, "",
+            *([f"![P1 by ball class]({plot.name})", ""] if plot else [])]
 
 
 def write_report(experiment: str, out: Path, cells: list[Cell] | None = None) -> Path:
@@ -481,7 +492,11 @@ def write_report(experiment: str, out: Path, cells: list[Cell] | None = None) ->
     if len(seeds) > 1:  # where in the spread each seed sits, and which seeds a cell has so far
         lines += ["## P1 at each seed", "", "sN: seed N's P1; ✗ that seed fails, *overflow*: its evaluation "
                   "overflowed.", "", table_markdown(rows, "P1_by_seed"), ""]
-    lines += by_ball_section(runs, cells or experiment_cells(experiment))
+    grid = cells or experiment_cells(experiment)
+    name = out.name if out.name and out.name != experiment else experiment
+    by_ball_png = by_ball_plot([(by_ball_label(c, r), r.results["P1_by_ball"]) for c, r in by_ball_runs(runs, grid)],
+                               out / f"{experiment}_P1_by_ball.png", name)
+    lines += by_ball_section(runs, grid, by_ball_png)
     grads = [r for r in rows if any(r["nonfinite_grad_steps"])]
     lines += ["## Training steps with non-finite gradients (zeroed), per seed", ""]
     if grads:

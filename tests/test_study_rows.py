@@ -275,6 +275,7 @@ def test_the_report_splits_p1_by_ball_class_for_runs_evaluated_with_it(tmp_path)
     write_e4_runs(tmp_path, {"simb-border-visual-zeros-p1-bias": 29.3, "simb-border-zeros-zeros-p1-bias": 31.0,
                              "simb-split-visual-zeros-p1-bias": 26.0}, {"simb-border": 127.1, "simb-split": 129.3})
     assert "P1 by ball class" not in write_report("E4", tmp_path).read_text()
+    assert not (tmp_path / "E4_P1_by_ball.png").exists()
     split = {"contact": {"share": 0.25, "P1": 60.0, "P1_constant": 120.0},
              "free": {"share": 0.5, "P1": 20.0, "P1_constant": 160.0},
              "rest": {"share": 0.25, "P1": 1.0, "P1_constant": 100.0}}
@@ -288,6 +289,31 @@ def test_the_report_splits_p1_by_ball_class_for_runs_evaluated_with_it(tmp_path)
     assert "## P1 by ball class (steps 1-20)" in report
     assert "| simb-border-visual-zeros-p1-bias | 0 | 60.0 (0.50; 25 %) | 20.0 (0.12; 50 %) | 1.0 (0.01; 25 %) |" in report
     assert "| simb-split-visual" not in report and "| simb-border-zeros" not in report
+    # and its picture: one group of class bars per run shown in the table, linked under it
+    assert "![P1 by ball class](E4_P1_by_ball.png)" in report.split("## P1 by ball class")[1].split("## ")[0]
+    assert (tmp_path / "E4_P1_by_ball.png").read_bytes().startswith(b"\x89PNG")
+
+
+def test_the_by_ball_picture_draws_each_class_as_its_ratio_to_the_constant_and_marks_an_empty_class(tmp_path, monkeypatch):
+    """A class with no balls (P1 None: no run rests in a window) is written as 'none', not drawn as a zero bar
+    (a zero ratio would read as a perfect prediction)."""
+    from agents_free_training.plots import by_ball_plot
+    by = {"contact": {"share": 0.4, "P1": 60.0, "P1_constant": 120.0},
+          "free": {"share": 0.6, "P1": 20.0, "P1_constant": 160.0},
+          "rest": {"share": 0.0, "P1": None, "P1_constant": None}}
+    from matplotlib.figure import Figure
+    drawn, real = {}, Figure.savefig
+
+    def keep(fig, *args, **kwargs):  # the figure as saved, to read its bars
+        drawn["ax"] = fig.axes[0]
+        return real(fig, *args, **kwargs)
+    monkeypatch.setattr(Figure, "savefig", keep)
+    assert by_ball_plot([("visual\nzeros\ns0", by)], tmp_path / "p.png", "E1") == tmp_path / "p.png"
+    ax = drawn["ax"]
+    heights = [p.get_height() for p in ax.patches]
+    assert heights[:2] == [0.5, 0.125] and math.isnan(heights[2]), heights
+    assert [t.get_text() for t in ax.texts] == ["0.50\n40%", "0.12\n60%", "none"]
+    assert by_ball_plot([], tmp_path / "q.png", "E1") is None and not (tmp_path / "q.png").exists()
 
 
 def test_the_plot_shows_each_seeds_p1_where_a_cells_seeds_disagree():
