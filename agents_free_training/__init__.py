@@ -9,6 +9,7 @@ Layout, lowest layer first (each module imports only from modules above it in th
 - objective: the loss and its schedules.   run_dir: a run's files, its name, loading its model.
 - batches: the dataset cache, training batches (pure functions of the step), evaluation windows.
 - distributed: one run on K processes (torchrun): global-batch BatchNorm, sharded random maps, the --nproc launcher.
+- contacts: wall and bar contacts read from velocities, P1 by ball class (contact, free, rest).
 - trainer (train_step, Trainer), evaluate (P1/P2), probe (ridge read-out of position).
 - study_executors: one job per (cell, seed) under a lock, run in this process or as Ray tasks (optional extra).
 - plots: every figure.   study: E1-E5 cells and reports.   learning_curve: P1 against training steps.

@@ -17,6 +17,7 @@ from kernels.generate import render_videos
 from kernels.scene_config import PRESETS
 
 from .batches import EvalWindows
+from .contacts import BALL_CLASSES
 from .evaluate import constant_by_dataset, every_seed_overflowed
 from .model_config import HOURGLASS_INPUTS, PADDING_MODES
 from .run_config import resolve_config
@@ -332,7 +333,6 @@ def by_ball_plot(entries: list[tuple[str, dict]], path: Path, title: str) -> Pat
     ~6 against contact balls' ~70), so raw bars would say only which balls move most.
 
     entries: (run label, the evaluation's P1_by_ball: class -> {P1, P1_constant, share})."""
-    from .contacts import BALL_CLASSES
     if not entries:
         return None
     fig = Figure(figsize=(max(5.0, 1.1 * len(entries) + 2.5), 4.2))
