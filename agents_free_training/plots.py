@@ -37,12 +37,17 @@ E3_ZOOM_SHIFT = 0.06
 def study_plot(experiment: str, rows: list[dict], path: Path) -> Path | None:
     """P1 by cell against the constant predictor, saved at path (None when no cell has finished yet); the title
     names the study's folder (e.g. a follow-up's) when it is not just the experiment."""
-    name = path.parent.name if path.parent.name and path.parent.name != experiment else None
-    fig = study_figure(experiment, rows, name)
+    fig = study_figure(experiment, rows, study_name(experiment, path))
     if fig is None:
         return None
     save_figure(fig, path, dpi=130)
     return path
+
+
+def study_name(experiment: str, path: Path) -> str | None:
+    """The study folder's name for a figure saved in it (e.g. a follow-up's), None when it is just the experiment."""
+    name = Path(path).parent.name
+    return name if name and name != experiment else None
 
 
 def save_figure(fig: Figure, path: Path, **savefig_kw) -> None:
@@ -327,9 +332,9 @@ def learning_curve_plot(curves: dict[str, list[tuple[int, float]]], constant_p1:
     return path
 
 
-def by_ball_plot(entries: list[tuple[str, dict]], path: Path, title: str) -> Path | None:
+def by_ball_plot(entries: list[tuple[str, dict]], path: Path, experiment: str) -> Path | None:
     """Each run's P1 on each ball class as a fraction of the constant predictor's P1 on the same balls, saved at
-    path (None without entries). A fraction, not P1: classes differ in how far their balls move (resting balls read
+    path (None without entries); the title names the study's folder as study_plot's does. A fraction, not P1: classes differ in how far their balls move (resting balls read
     ~6 against contact balls' ~70), so raw bars would say only which balls move most.
 
     entries: (run label, the evaluation's P1_by_ball: class -> {P1, P1_constant, share})."""
@@ -352,7 +357,7 @@ def by_ball_plot(entries: list[tuple[str, dict]], path: Path, title: str) -> Pat
     ax.set_xticks(range(len(entries)), [label for label, _ in entries], rotation=0, fontsize=7)
     ax.set_ylabel("P1 / constant predictor's P1 (lower is better)")
     ax.set_ylim(0, 1.25)
-    ax.set_title(f"{title}: P1 by ball class, steps 1-20\n(number under each ratio: the class's share of "
+    ax.set_title(f"{study_name(experiment, path) or experiment}: P1 by ball class, steps 1-20\n(number under each ratio: the class's share of "
                  f"(window, ball) pairs)", fontsize=9)
     ax.legend(fontsize=7, loc="upper left", ncol=2)
     fig.tight_layout()

@@ -435,11 +435,11 @@ def by_ball_label(cell: Cell, run: FinishedRun) -> str:
     return f"{cell.row}\n{cell.col}\ns{run.config.seed}"
 
 
-def by_ball_section(runs: list[FinishedRun], cells: list[Cell], plot: Path | None = None) -> list[str]:
-    """Report lines: each run's P1 by ball class (contacts.py), for the runs evaluated with it (none before it
-    existed: then no lines), and its picture when plot (a path) is given."""
+def by_ball_section(split: list[tuple[Cell, FinishedRun]], plot: Path | None = None) -> list[str]:
+    """Report lines: each run's P1 by ball class (contacts.py) for the runs by_ball_runs picked (none: no lines),
+    and its picture when plot (a path) is given."""
     table = []
-    for cell, run in by_ball_runs(runs, cells):
+    for cell, run in split:
         by_ball = run.results["P1_by_ball"]
         parts = [f"{c['P1']:.1f} ({c['P1'] / c['P1_constant']:.2f}; {100 * c['share']:.0f} %)"
                  if c["P1"] is not None else "– (0 %)" for c in (by_ball[k] for k in BALL_CLASSES)]
@@ -492,11 +492,10 @@ def write_report(experiment: str, out: Path, cells: list[Cell] | None = None) ->
     if len(seeds) > 1:  # where in the spread each seed sits, and which seeds a cell has so far
         lines += ["## P1 at each seed", "", "sN: seed N's P1; ✗ that seed fails, *overflow*: its evaluation "
                   "overflowed.", "", table_markdown(rows, "P1_by_seed"), ""]
-    grid = cells or experiment_cells(experiment)
-    name = out.name if out.name and out.name != experiment else experiment
-    by_ball_png = by_ball_plot([(by_ball_label(c, r), r.results["P1_by_ball"]) for c, r in by_ball_runs(runs, grid)],
-                               out / f"{experiment}_P1_by_ball.png", name)
-    lines += by_ball_section(runs, grid, by_ball_png)
+    split = by_ball_runs(runs, cells or experiment_cells(experiment))
+    by_ball_png = by_ball_plot([(by_ball_label(c, r), r.results["P1_by_ball"]) for c, r in split],
+                               out / f"{experiment}_P1_by_ball.png", experiment)
+    lines += by_ball_section(split, by_ball_png)
     grads = [r for r in rows if any(r["nonfinite_grad_steps"])]
     lines += ["## Training steps with non-finite gradients (zeroed), per seed", ""]
     if grads:
