@@ -332,6 +332,10 @@ def learning_curve_plot(curves: dict[str, list[tuple[int, float]]], constant_p1:
     return path
 
 
+BY_BALL_TOP = 3.0
+"""The by-ball picture's highest ratio drawn; a run worse than this on a class has its bar cut there and marked."""
+
+
 def by_ball_plot(entries: list[tuple[str, dict]], path: Path, experiment: str) -> Path | None:
     """Each run's P1 on each ball class as a fraction of the constant predictor's P1 on the same balls, saved at
     path (None without entries); the title names the study's folder as study_plot's does. A fraction, not P1: classes differ in how far their balls move (resting balls read
@@ -340,26 +344,37 @@ def by_ball_plot(entries: list[tuple[str, dict]], path: Path, experiment: str) -
     entries: (run label, the evaluation's P1_by_ball: class -> {P1, P1_constant, share})."""
     if not entries:
         return None
-    fig = Figure(figsize=(max(5.0, 1.1 * len(entries) + 2.5), 4.2))
+    fig = Figure(figsize=(max(5.0, 1.1 * len(entries) + 2.5) + 2.2, 4.2))  # + the legend's column
     ax = fig.subplots()
     width = 0.8 / len(BALL_CLASSES)
     colours = {"contact": "#c0504d", "free": "#4a89cc", "rest": "#9bbb59"}
+    ratio = {name: [by[name]["P1"] / by[name]["P1_constant"] if by[name]["P1"] is not None else math.nan
+                    for _, by in entries] for name in BALL_CLASSES}
+    # The axis reaches a little past the worst ratio up to BY_BALL_TOP: a bar above it (an untrained or diverging
+    # run can be many times worse than the constant) is cut at the top and marked, as its label would otherwise
+    # float off the axes.
+    worst = max((r for rs in ratio.values() for r in rs if math.isfinite(r)), default=1.0)
+    top = min(BY_BALL_TOP, max(1.25, 1.15 * worst))
     for j, name in enumerate(BALL_CLASSES):
         shares = [by[name]["share"] for _, by in entries]
-        ratios = [by[name]["P1"] / by[name]["P1_constant"] if by[name]["P1"] is not None else math.nan
-                  for _, by in entries]
         xs = [k + (j - (len(BALL_CLASSES) - 1) / 2) * width for k in range(len(entries))]
-        ax.bar(xs, ratios, width, color=colours.get(name), label=f"{name} balls")
-        for x, r, s in zip(xs, ratios, shares):  # each bar's ratio, and how many of the pairs it covers
-            ax.text(x, (r if math.isfinite(r) else 0) + 0.02, f"{r:.2f}\n{100 * s:.0f}%" if math.isfinite(r)
-                    else "none", ha="center", va="bottom", fontsize=6)
+        ax.bar(xs, [min(r, top) for r in ratio[name]], width, color=colours.get(name), label=f"{name} balls")
+        for x, r, s in zip(xs, ratio[name], shares):  # each bar's ratio, and how many of the pairs it covers
+            if not math.isfinite(r):
+                ax.text(x, 0.02, "none", ha="center", va="bottom", fontsize=6)
+            elif r > top:  # written inside the cut bar's top
+                ax.text(x, 0.98 * top, f"{r:.3g}\n(cut)\n{100 * s:.0f}%", ha="center", va="top", fontsize=6,
+                        color="white", fontweight="bold")
+            else:
+                ax.text(x, r + 0.02, f"{r:.2f}\n{100 * s:.0f}%", ha="center", va="bottom", fontsize=6)
     ax.axhline(1.0, color="k", ls="--", lw=1, label="constant predictor on the same balls")
     ax.set_xticks(range(len(entries)), [label for label, _ in entries], rotation=0, fontsize=7)
     ax.set_ylabel("P1 / constant predictor's P1 (lower is better)")
-    ax.set_ylim(0, 1.25)
+    ax.set_ylim(0, top)
     ax.set_title(f"{study_name(experiment, path) or experiment}: P1 by ball class, steps 1-20\n(number under each ratio: the class's share of "
                  f"(window, ball) pairs)", fontsize=9)
-    ax.legend(fontsize=7, loc="upper left", ncol=2)
+    # Beside the axes, not in them: no bar (a cut one reaches the top) is hidden under it.
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     fig.tight_layout()
     save_figure(fig, path, dpi=120)
     return path

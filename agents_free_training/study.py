@@ -270,6 +270,45 @@ class FinishedRun(NamedTuple):
     """For a run copied from another study (adopt_runs): that study's directory, relative to this one."""
 
 
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def check_eval(results: dict, path: Path) -> dict:
+    """A run's eval results as the report reads them, or a StudyError naming the file and what in it is damaged (a
+    hand-edited or half-restored results.json would otherwise end a report in a KeyError or TypeError)."""
+    def damaged(what: str) -> StudyError:
+        return StudyError(f"{str(path)!r}: damaged results file: eval{what}; rerun the evaluation "
+                          f"(`simb eval`) or remove the run's folder to leave it out of the report")
+    if not isinstance(results, dict):
+        raise damaged(f" is a {type(results).__name__}, not an object")
+    for key in ("P1", "P2", "P1_constant", "P2_constant"):
+        if key not in results:
+            raise damaged(f" has no {key!r}")
+        if not _is_number(results[key]):
+            raise damaged(f"[{key!r}] is {results[key]!r}, not a number")
+    if "verdict" in results:
+        if results["verdict"] not in VERDICTS:
+            raise damaged(f"['verdict'] is {results['verdict']!r}; allowed: {', '.join(map(repr, VERDICTS))}")
+    elif not isinstance(results.get("fails_to_encode_position"), bool):
+        raise damaged(" has neither a 'verdict' nor a true/false 'fails_to_encode_position'")
+    by_ball = results.get("P1_by_ball")
+    if by_ball is not None:
+        if not isinstance(by_ball, dict):
+            raise damaged(f"['P1_by_ball'] is a {type(by_ball).__name__}, not an object")
+        for name in BALL_CLASSES:
+            entry = by_ball.get(name)
+            if not isinstance(entry, dict):
+                raise damaged(f"['P1_by_ball'] has no class {name!r} (classes: {', '.join(BALL_CLASSES)})")
+            for key in ("share", "P1", "P1_constant"):
+                value = entry.get(key, "missing")
+                if not (_is_number(value) or (value is None and key != "share")):
+                    raise damaged(f"['P1_by_ball'][{name!r}][{key!r}] is {value!r}, not a number")
+            if (entry["P1"] is None) != (entry["P1_constant"] is None):
+                raise damaged(f"['P1_by_ball'][{name!r}] has one of P1 and P1_constant and not the other")
+    return results
+
+
 def finished_runs(out: Path) -> list[FinishedRun]:
     """Every evaluated run under out/runs."""
     runs = []
@@ -278,7 +317,7 @@ def finished_runs(out: Path) -> list[FinishedRun]:
             continue
         contents = read_json(run_dir / RESULTS, "results file")  # read once (has_results would read it again)
         if evaluated(contents):
-            results = contents["eval"]
+            results = check_eval(contents["eval"], run_dir / RESULTS)
             # Results evaluated before they carried the count: the run's metrics log has it.
             results.setdefault("nonfinite_grad_steps", nonfinite_grad_steps(run_dir))
             meta = read_json(run_dir / CONFIG, "run config")  # read once: the config and the machine it trained on

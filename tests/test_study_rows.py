@@ -347,3 +347,73 @@ def test_two_writers_of_one_file_at_once_each_rename_their_own_temporary(tmp_pat
     atomic_write(target, first)
     assert target.read_text() == "first"  # the last rename wins, and neither writer failed
     assert not list(tmp_path.glob("*.tmp"))
+
+
+GOOD_SPLIT = {"contact": {"share": 0.25, "P1": 60.0, "P1_constant": 120.0},
+              "free": {"share": 0.75, "P1": 20.0, "P1_constant": 160.0},
+              "rest": {"share": 0.0, "P1": None, "P1_constant": None}}
+
+
+@pytest.mark.parametrize("damage, named", [
+    (lambda e: e.pop("P1"), "eval has no 'P1'"),
+    (lambda e: e.update(P2="12.5"), "eval['P2'] is '12.5', not a number"),
+    (lambda e: e.update(P1_constant=True), "eval['P1_constant'] is True, not a number"),
+    (lambda e: e.update(verdict="fine"), "eval['verdict'] is 'fine'; allowed: 'learns', 'fails', 'eval overflow'"),
+    (lambda e: (e.pop("verdict"), e.pop("fails_to_encode_position")), "neither a 'verdict' nor"),
+    (lambda e: e["P1_by_ball"].pop("rest"), "eval['P1_by_ball'] has no class 'rest' (classes: contact, free, rest)"),
+    (lambda e: e.update(P1_by_ball=[1, 2]), "eval['P1_by_ball'] is a list, not an object"),
+    (lambda e: e["P1_by_ball"]["free"].pop("share"), "eval['P1_by_ball']['free']['share'] is 'missing'"),
+    (lambda e: e["P1_by_ball"]["contact"].update(P1_constant=None), "has one of P1 and P1_constant and not the other"),
+])
+def test_a_damaged_results_file_is_named_with_what_is_wrong_not_a_traceback(tmp_path, damage, named):
+    """A hand-edited or half-restored results.json (a P1_by_ball short of a class, a key gone, a number turned into
+    a string) ended the report in a KeyError or TypeError that named neither the run nor the key."""
+    write_e4_runs(tmp_path, {"simb-border-visual-zeros-p1-bias": 29.3, "simb-split-visual-zeros-p1-bias": 26.0},
+                  {"simb-border": 127.1, "simb-split": 129.3})
+    runs = sorted((tmp_path / "runs").iterdir())
+    for run in runs:
+        results = run / "results.json"
+        contents = json.loads(results.read_text())
+        contents["eval"]["P1_by_ball"] = json.loads(json.dumps(GOOD_SPLIT))
+        results.write_text(json.dumps(contents))
+    assert "## P1 by ball class" in write_report("E4", tmp_path).read_text()  # undamaged (an empty class too): read
+    contents = json.loads((runs[1] / "results.json").read_text())
+    damage(contents["eval"])
+    (runs[1] / "results.json").write_text(json.dumps(contents))
+    with pytest.raises(StudyError) as caught:
+        write_report("E4", tmp_path)
+    message = str(caught.value)
+    assert str(runs[1] / "results.json") in message and "damaged results file" in message, message
+    assert named in message, message
+
+
+def test_a_class_far_worse_than_the_constant_is_cut_at_the_top_and_marked_not_lost_off_the_axes(tmp_path, monkeypatch):
+    """The axis stopped at 1.25: a run worse than the constant on a class (an untrained one, 1.9 or 8e17 times) drew
+    a bar cut without a word and its label off the axes (matplotlib: 'Tight layout not applied')."""
+    import warnings
+    from matplotlib.figure import Figure
+    from agents_free_training import plots
+    from agents_free_training.plots import by_ball_plot
+    good = json.loads(json.dumps(GOOD_SPLIT))
+    worse = json.loads(json.dumps(GOOD_SPLIT))
+    worse["free"]["P1"] = 300.0  # 1.875 x the constant: drawn whole, the axis reaching past it
+    diverged = json.loads(json.dumps(GOOD_SPLIT))
+    diverged["contact"]["P1"] = 1e20
+    drawn, real = {}, Figure.savefig
+
+    def keep(fig, *args, **kwargs):
+        drawn["ax"] = fig.axes[0]
+        return real(fig, *args, **kwargs)
+    monkeypatch.setattr(Figure, "savefig", keep)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        by_ball_plot([("a", good), ("b", worse)], tmp_path / "p.png", "E1")
+        ax = drawn["ax"]
+        assert [p.get_height() for p in ax.patches][3] == 1.875 and ax.get_ylim()[1] > 1.875 + 0.2
+        by_ball_plot([("a", good), ("b", worse), ("c", diverged)], tmp_path / "q.png", "E1")
+    ax = drawn["ax"]
+    heights = [p.get_height() for p in ax.patches]
+    top = plots.BY_BALL_TOP
+    assert heights[2] == top and ax.get_ylim()[1] == top, heights  # contact bars: a, b, c
+    assert "8.33e+17\n(cut)\n25%" in [t.get_text() for t in ax.texts]
+    assert all(t.get_position()[1] <= top for t in ax.texts)
