@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections import Counter
 from pathlib import Path
 from typing import NamedTuple
 
@@ -139,21 +140,40 @@ def study_figure(experiment: str, rows: list[dict], study_name: str | None = Non
                         path_effects=[path_effects.withStroke(linewidth=1.5, foreground=FAIL_COLOUR)])
         if several:  # a mean of seeds that disagree (29.7 and 1,583.7) is neither: each seed's P1 as a dot
             seed_points(ax, done, top)
-    seeds = sorted({s for r in done for s in r["seeds"]})
     ax.set_ylabel("P1 (lower is better)")
-    # "over seeds 0, 1" would claim two seeds for every cell while a study is under way: say how many cells have all.
-    full = sum(len(r["seeds"]) == len(seeds) for r in done)
-    over = (f"mean ± std over seeds {', '.join(map(str, seeds))}" + (f", all in {full}/{len(done)} cells"
-                                                                      if full < len(done) else "")
-            if several else f"seed {seeds[0]}" if len(seeds) == 1
-            # a follow-up folder whose cells each ran at a different single seed: "seed 0, 1" read as two seeds a cell
-            else f"one run per cell, at seed {' or '.join(map(str, seeds))}")
-    # Two lines: a follow-up folder's name plus the seeds' note overran the figure's width on one.
+    over, long_note = seeds_note([r["seeds"] for r in done])
+    # Two lines, three where the seeds' note is a list: a follow-up folder's name plus the note overran the figure.
     fail_mark = "red x" if experiment == "E3" else "red"
-    ax.set_title(f"{study_name or experiment}: P1 by cell\n({over}; {fail_mark}: fails to encode position)", fontsize=9)
+    ax.set_title(f"{study_name or experiment}: P1 by cell\n({over};{chr(10) if long_note else ' '}"
+                 f"{fail_mark}: fails to encode position)", fontsize=9)
     ax.legend(fontsize=7)
     fig.tight_layout()
     return fig
+
+
+def seeds_note(seeds_by_cell: list[list[int]]) -> tuple[str, bool]:
+    """What the bars are, in words, for a plot's title, and whether the note is a list (long enough for its own
+    line). "over seeds 0, 1" would claim two seeds for every cell while a study is under way, and the earlier
+    "all in 1/4 cells" left the reader to guess the other three: where cells differ, say which seeds how many
+    cells have."""
+    sets = Counter(tuple(sorted(s)) for s in seeds_by_cell)
+    seeds = sorted({s for cell in seeds_by_cell for s in cell})
+    if max(map(len, sets)) == 1:  # one run a cell
+        # a follow-up folder whose cells each ran at a different single seed: "seed 0, 1" read as two seeds a cell
+        return (f"seed {seeds[0]}" if len(seeds) == 1 else f"one run per cell, at seed {' or '.join(map(str, seeds))}",
+                False)
+    if len(sets) == 1:
+        return f"mean ± std over seeds {', '.join(map(str, seeds))}", False
+    groups = sorted(sets.items(), key=lambda kv: (-len(kv[0]), kv[0]))  # most seeds first
+    return ("each cell's mean ± std over its seeds: "
+            + ", ".join(f"{seed_words(s)} ({n} cell{'s' * (n > 1)})" for s, n in groups)), True
+
+
+def seed_words(seeds) -> str:
+    """A set of seeds in words: "0", "0 and 2", "0, 1 and 2" (in a list of such sets, "0, 1, 2 (1 cell), 0, 1 (2
+    cells)" would not say where one set ends)."""
+    seeds = sorted(seeds)
+    return f"{', '.join(map(str, seeds[:-1]))} and {seeds[-1]}" if len(seeds) > 1 else f"{seeds[0]}"
 
 
 def seed_points(ax, rows: list[dict], top: float) -> None:

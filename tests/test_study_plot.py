@@ -67,13 +67,28 @@ def test_a_bar_far_above_the_constant_is_cut_at_the_cap_with_its_value_written_o
     assert ax.get_ylim()[1] < 170 and not ax.texts  # nothing above the cap: the axis fits the bars as before
 
 
-def test_the_title_says_when_only_some_cells_have_every_seed():
+def test_the_title_says_which_seeds_how_many_cells_have_when_cells_differ():
+    """The defect: a follow-up folder whose cells ran at different seeds was titled "mean ± std over seeds 0, 1, 2,
+    all in 1/4 cells", which left the reader to guess what the other three cells had."""
     rows = [row("zeros", 65.7), row("reflect", 66.1)]
     rows[0].update(seeds=[0, 1], fails=[False, False], verdicts=["learns", "learns"], P1_std=0.6)
     title = study_figure("E1", rows).axes[0].get_title()
-    assert "mean ± std over seeds 0, 1, all in 1/2 cells" in title, title
+    assert "each cell's mean ± std over its seeds: 0 and 1 (1 cell), 0 (1 cell);\nred" in title, title
     rows[1].update(seeds=[0, 1], fails=[False, False], verdicts=["learns", "learns"])
-    assert "over seeds 0, 1;" in study_figure("E1", rows).axes[0].get_title()
+    assert "(mean ± std over seeds 0, 1; red" in study_figure("E1", rows).axes[0].get_title()
+
+
+def test_the_seeds_note_groups_cells_by_their_seeds_most_seeds_first():
+    from agents_free_training.plots import seeds_note
+    # the E2 padding-scope folder as of 2026-12-19: reflect at three seeds, replicate and circular at two, the rest one
+    by_cell = [[0]] * 7 + [[0, 1], [0, 1, 2], [1, 0]]
+    note, long_note = seeds_note(by_cell)
+    assert long_note and note == ("each cell's mean ± std over its seeds: 0, 1 and 2 (1 cell), 0 and 1 (2 cells), "
+                                  "0 (7 cells)")
+    assert seeds_note([[0, 2], [0]]) == ("each cell's mean ± std over its seeds: 0 and 2 (1 cell), 0 (1 cell)", True)
+    assert seeds_note([[1], [1]]) == ("seed 1", False)
+    assert seeds_note([[0], [1]]) == ("one run per cell, at seed 0 or 1", False)
+    assert seeds_note([[0, 1, 2]] * 3) == ("mean ± std over seeds 0, 1, 2", False)
 
 
 def test_a_flat_feature_map_panel_says_whether_it_is_constant_or_non_finite():
@@ -123,6 +138,19 @@ def test_a_long_title_stays_inside_the_figure():
     canvas.draw()
     box = fig.axes[0].title.get_window_extent(canvas.get_renderer())
     assert 0 <= box.x0 and box.x1 <= fig.bbox.width, (box, fig.bbox.width)
+
+
+def test_a_three_group_seeds_note_stays_inside_the_figure():
+    """The seeds' note of a padding-scope folder (three groups of cells) on its own line fits the figure's width."""
+    rows = [row(mode, 110.0 + k) for k, mode in enumerate(("zeros", "reflect", "replicate", "circular"))]
+    rows[1].update(seeds=[0, 1, 2], verdicts=["learns"] * 3, fails=[False] * 3, P1_std=1.0)
+    rows[2].update(seeds=[0, 1], verdicts=["learns"] * 2, fails=[False] * 2, P1_std=1.0)
+    fig = study_figure("E2", rows, "E2-backbone-cpu-sweep")
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    box = fig.axes[0].title.get_window_extent(canvas.get_renderer())
+    assert 0 <= box.x0 and box.x1 <= fig.bbox.width, (box, fig.bbox.width)
+    assert fig.axes[0].get_title().count("\n") == 2
 
 
 def test_e3_lines_are_not_drawn_in_the_red_that_marks_a_failing_cell():
