@@ -94,7 +94,7 @@ def study_figure(experiment: str, rows: list[dict], study_name: str | None = Non
         zoom.set_ylabel("P1")
         zoom.legend(fontsize=7)
     else:
-        fig = Figure(figsize=(7, 4))
+        fig = Figure(figsize=(8.4, 4))  # 7 for the axes, the rest for the legend beside them
         ax = fig.subplots()
         # An eval overflow is drawn as a label, not a bar: a finite but astronomic P1 (1e20) would flatten the rest.
         # A cell where only some seeds overflowed has a bar over the others (study.summarise_seeds); its label counts
@@ -128,10 +128,7 @@ def study_figure(experiment: str, rows: list[dict], study_name: str | None = Non
     constant = max(constants.values())
     if experiment != "E3":  # from 0, and tall enough for the constant's line where every drawn cell overflowed
         drawn = [h + ((r["P1_std"] or 0) if several else 0) for h, r in zip(heights, done) if math.isfinite(h)]
-        # Several test sets' constants each have a legend line: room above the tallest for the legend to sit clear
-        # of the dashed lines (at 1.08 it covered SimB-Split's).
-        headroom = 1.08 if len(datasets) == 1 else 1.35
-        top = min(headroom * max(drawn + [constant]), P1_AXIS_CAP * constant)
+        top = min(1.08 * max(drawn + [constant]), P1_AXIS_CAP * constant)  # the legend sits beside the axes
         ax.set_ylim(0, top)
         for k, h in enumerate(heights):
             if math.isfinite(h) and h > top:  # the bar is cut by the axes: its number goes where the cut is
@@ -146,7 +143,10 @@ def study_figure(experiment: str, rows: list[dict], study_name: str | None = Non
     fail_mark = "red x" if experiment == "E3" else "red"
     ax.set_title(f"{study_name or experiment}: P1 by cell\n({over};{chr(10) if long_note else ' '}"
                  f"{fail_mark}: fails to encode position)", fontsize=9)
-    ax.legend(fontsize=7)
+    if experiment == "E3":
+        ax.legend(fontsize=7)
+    else:  # beside the axes: inside, matplotlib's "best" place covered a bar where every corner held one or a label
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     fig.tight_layout()
     return fig
 

@@ -188,3 +188,21 @@ def test_e3_has_a_panel_zoomed_to_its_cells():
     xs = [c.lines[0].get_xdata()[0] for c in zoom.containers]  # each mode's point at p = 1
     assert len(set(xs)) == 4 and max(xs) - min(xs) < 0.5
     FigureCanvasAgg(fig).draw()
+
+
+def test_the_legend_covers_no_bar():
+    """The defect: E1-backbone-cpu-sweep's legend (matplotlib's "best" place) sat over the random x circular bar,
+    the six overflowed cells' labels taking the left corners and the constant predictor's line the top."""
+    rows = [row(f"{c}-{m}", math.nan, True, "eval overflow")
+            for c in ("zeros", "ones") for m in ("reflect", "replicate", "circular")]
+    rows += [row("random-zeros", 66.1), row("random-reflect", 141.6, True, "fails"), row("random-replicate", 108.1),
+             row("random-circular", 150.8, True, "fails")]
+    fig = study_figure("E1", rows, "E1-backbone-cpu-sweep")
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    ax = fig.axes[0]
+    legend = ax.get_legend().get_window_extent(canvas.get_renderer())
+    bars = [p.get_window_extent(canvas.get_renderer()) for p in ax.patches if p.get_height() > 0]
+    assert len(bars) == 4
+    assert not [b for b in bars if b.overlaps(legend)], legend
+    assert 0 <= legend.x0 and legend.x1 <= fig.bbox.width and legend.y1 <= fig.bbox.height
