@@ -169,7 +169,7 @@ def seeds_note(seeds_by_cell: list[list[int]]) -> tuple[str, bool]:
             + ", ".join(f"{seed_words(s)} ({n} cell{'s' * (n > 1)})" for s, n in groups)), True
 
 
-def seed_words(seeds) -> str:
+def seed_words(seeds: tuple[int, ...]) -> str:
     """A set of seeds in words: "0", "0 and 2", "0, 1 and 2" (in a list of such sets, "0, 1, 2 (1 cell), 0, 1 (2
     cells)" would not say where one set ends)."""
     seeds = sorted(seeds)

@@ -18,6 +18,13 @@ def row(col: str, p1: float | None, fails: bool = False, verdict: str | None = N
                                      else "learns")] if done else []}
 
 
+def title_box(fig):
+    """Where the first axes' title lands in the drawn figure, in pixels."""
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    return fig.axes[0].title.get_window_extent(canvas.get_renderer())
+
+
 def test_an_overflowed_last_cell_keeps_its_slot_and_label_inside_the_axes():
     """The defect: with the last cell's P1 not finite, the axes ended at the last finite bar, and that cell's
     'eval overflow' label sat on the right edge, half outside."""
@@ -134,9 +141,7 @@ def test_a_long_title_stays_inside_the_figure():
     first = row("zeros", 113.3)
     first.update(seeds=[0, 1], verdicts=["learns", "learns"], fails=[False, False], P1_std=1.4)
     fig = study_figure("E2", [first, row("reflect", 66.1)], "E2-precise-bn-cpu-sweep")
-    canvas = FigureCanvasAgg(fig)
-    canvas.draw()
-    box = fig.axes[0].title.get_window_extent(canvas.get_renderer())
+    box = title_box(fig)
     assert 0 <= box.x0 and box.x1 <= fig.bbox.width, (box, fig.bbox.width)
 
 
@@ -146,9 +151,7 @@ def test_a_three_group_seeds_note_stays_inside_the_figure():
     rows[1].update(seeds=[0, 1, 2], verdicts=["learns"] * 3, fails=[False] * 3, P1_std=1.0)
     rows[2].update(seeds=[0, 1], verdicts=["learns"] * 2, fails=[False] * 2, P1_std=1.0)
     fig = study_figure("E2", rows, "E2-backbone-cpu-sweep")
-    canvas = FigureCanvasAgg(fig)
-    canvas.draw()
-    box = fig.axes[0].title.get_window_extent(canvas.get_renderer())
+    box = title_box(fig)
     assert 0 <= box.x0 and box.x1 <= fig.bbox.width, (box, fig.bbox.width)
     assert fig.axes[0].get_title().count("\n") == 2
 
