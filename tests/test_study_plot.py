@@ -18,11 +18,16 @@ def row(col: str, p1: float | None, fails: bool = False, verdict: str | None = N
                                      else "learns")] if done else []}
 
 
-def title_box(fig):
-    """Where the first axes' title lands in the drawn figure, in pixels."""
+def drawn(fig):
+    """The renderer of `fig` drawn once, for asking where its artists landed, in pixels."""
     canvas = FigureCanvasAgg(fig)
     canvas.draw()
-    return fig.axes[0].title.get_window_extent(canvas.get_renderer())
+    return canvas.get_renderer()
+
+
+def title_box(fig):
+    """Where the first axes' title lands in the drawn figure, in pixels."""
+    return fig.axes[0].title.get_window_extent(drawn(fig))
 
 
 def test_an_overflowed_last_cell_keeps_its_slot_and_label_inside_the_axes():
@@ -201,11 +206,10 @@ def test_the_legend_covers_no_bar():
     rows += [row("random-zeros", 66.1), row("random-reflect", 141.6, True, "fails"), row("random-replicate", 108.1),
              row("random-circular", 150.8, True, "fails")]
     fig = study_figure("E1", rows, "E1-backbone-cpu-sweep")
-    canvas = FigureCanvasAgg(fig)
-    canvas.draw()
+    renderer = drawn(fig)
     ax = fig.axes[0]
-    legend = ax.get_legend().get_window_extent(canvas.get_renderer())
-    bars = [p.get_window_extent(canvas.get_renderer()) for p in ax.patches if p.get_height() > 0]
+    legend = ax.get_legend().get_window_extent(renderer)
+    bars = [p.get_window_extent(renderer) for p in ax.patches if p.get_height() > 0]
     assert len(bars) == 4
     assert not [b for b in bars if b.overlaps(legend)], legend
     assert 0 <= legend.x0 and legend.x1 <= fig.bbox.width and legend.y1 <= fig.bbox.height
