@@ -320,6 +320,10 @@ class HourglassBackbone(nn.Module):
             self.random_maps = RandomMaps(
                 random_input_seed(config.seed, "train"), config.random_dist, config.random_share
             )
+        if config.norm_shift_init:
+            for layer in self.modules():
+                if isinstance(layer, (nn.BatchNorm2d, nn.GroupNorm)) and layer.bias is not None:
+                    nn.init.constant_(layer.bias, config.norm_shift_init)
         # oneDNN convolutions, norms and pools run markedly faster on NHWC maps on CPU (measured
         # ~1.3x on this backbone's training step), so weights and activations are kept channels_last.
         self.to(memory_format=torch.channels_last)

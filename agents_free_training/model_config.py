@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from .errors import StudyError
@@ -44,6 +45,12 @@ class ModelConfig:
     """How norms compute: "native" (PyTorch's BatchNorm2d/GroupNorm kernels) or "exact" (shifted-data statistics and
     the mean subtracted before scaling, so a constant map normalises to exactly beta and passes exactly zero gradient
     through the ReLU after it). Same parameters and buffers either way; "exact" is slower."""
+
+    norm_shift_init: float = 0.0
+    """Initial shift (beta) of every BatchNorm and GroupNorm in the backbone; 0.0 is the published initialisation.
+    Under exact numerics a constant map normalises to exactly this value, so a positive shift lets it and its gradient
+    through the ReLU that follows: a controlled break of the constant-input fixed point, where native numerics leave
+    that break to rounding. Any finite number."""
 
     hourglass_input: str = "visual"
     """What the hourglass module receives: visual (stem output), zeros, ones, fixed_random, random."""
@@ -150,6 +157,9 @@ class ModelConfig:
             )
         if not isinstance(self.hourglass_bias, bool):
             raise StudyError(f"hourglass_bias={self.hourglass_bias!r}: must be True or False")
+        shift = self.norm_shift_init
+        if not isinstance(shift, (int, float)) or isinstance(shift, bool) or not math.isfinite(shift):
+            raise StudyError(f"norm_shift_init={shift!r}: must be a finite number (0.0 is the published initialisation)")
         if not isinstance(self.seed, int) or isinstance(self.seed, bool):
             raise StudyError(f"seed={self.seed!r}: must be an integer")
         multiple = self.size_multiple

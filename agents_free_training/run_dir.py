@@ -39,6 +39,8 @@ def cell_name(cfg: TrainConfig) -> str:
              "bias" if m.hourglass_bias else "nobias", m.norm]
     defaults = {"norm_numerics": "native", "random_share": "frame", "random_dist": "normal", "padding_scope": "hourglass"}
     parts += [str(getattr(m, k)) for k, default in defaults.items() if getattr(m, k, default) != default]
+    if m.norm_shift_init:
+        parts.append(f"shift{m.norm_shift_init:g}")
     return "-".join([*parts, cfg.protocol])
 
 

@@ -368,15 +368,18 @@ def _counted(counts: dict[str, int], sep: str) -> str:
     return sep.join(f"{value} ({n} run{'s' if n > 1 else ''})" for value, n in counts.items())
 
 
-# The settings a study may vary outside its grid, as the report names them: (label, value of one run).
+# The settings a study may vary outside its grid, as the report names them: (label, value of one run, the value at
+# which the label is left out when every run has it, or None to always show it). Settings added after the study's
+# first reports are left out at their default, so those reports read as before.
 RUN_SETTINGS = (
-    ("precision", lambda run: run.config.precision),
-    ("numerics", lambda run: run.config.model.norm_numerics),
-    ("random_share", lambda run: run.config.model.random_share),
-    ("random_dist", lambda run: run.config.model.random_dist),
-    ("padding scope", lambda run: run.config.model.padding_scope),
+    ("precision", lambda run: run.config.precision, None),
+    ("numerics", lambda run: run.config.model.norm_numerics, None),
+    ("random_share", lambda run: run.config.model.random_share, None),
+    ("random_dist", lambda run: run.config.model.random_dist, None),
+    ("padding scope", lambda run: run.config.model.padding_scope, None),
+    ("norm shift init", lambda run: f"{run.config.model.norm_shift_init:g}", "0"),
     ("eval BatchNorm statistics", lambda run: f"precise over {run.results['precise_bn_batches']} batches"
-     if run.results.get("precise_bn_batches") else "running"),
+     if run.results.get("precise_bn_batches") else "running", None),
 )
 
 
@@ -384,8 +387,10 @@ def run_settings(runs: list[FinishedRun]) -> str:
     """The settings outside the grid, with how many runs have each value where the runs differ: a follow-up study's
     report (exact numerics, another random reading) must say what it ran, not leave it to its folder's name."""
     parts = []
-    for label, value_of in RUN_SETTINGS:
+    for label, value_of, omitted in RUN_SETTINGS:
         counts = _tally(str(value_of(run)) for run in runs)
+        if omitted is not None and list(counts) == [omitted]:
+            continue
         parts.append(f"{label} " + (next(iter(counts)) if len(counts) == 1 else _counted(counts, ", ")))
     return "; ".join(parts)
 
