@@ -197,6 +197,8 @@ class FeatureMapPicture(NamedTuple):
     """(input, mode) -> the model that drew it: 'trained N steps' or 'initialisation, batch statistics'."""
     flat: dict[tuple[str, str], list[str | None]]
     """(input, mode) -> flat_map_note of each channel drawn."""
+    title: str = ""
+    """The figure's title, as drawn."""
 
 
 def flat_map_note(channel: torch.Tensor) -> str | None:
@@ -256,12 +258,16 @@ def feature_map_picture(out: str | Path, preset: str = "simb", runs_dir: str | P
                     ax.set_title(f"{mode} ({src})", fontsize=8)
             axes[i, 0].set_ylabel(hin, fontsize=8)
     kinds = sorted(set(sources.values()))
-    fig.suptitle(f"Hourglass output on {preset} (seed {seed}: {', '.join(kinds)}); {channels} most varying channels per cell "
-                 f"(columns: padding mode; rows: hourglass input); red: ball boxes / 4", fontsize=9)
+    # Knobs given beside the grid change what every panel shows, so the title says them (the grid's own are the axes).
+    knobs = {k: v for k, v in (model_overrides or {}).items() if k not in ("hourglass_input", "padding_mode", "hourglass_bias")}
+    given = ("\n" + ", ".join(f"{k}={v}" for k, v in knobs.items())) if knobs else ""
+    title = (f"Hourglass output on {preset} (seed {seed}: {', '.join(kinds)}); {channels} most varying channels per cell "
+             f"(columns: padding mode; rows: hourglass input); red: ball boxes / 4{given}")
+    fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     out = Path(out)
     save_figure(fig, out, dpi=110)
-    return FeatureMapPicture(out, sources, flat)
+    return FeatureMapPicture(out, sources, flat, title)
 
 
 BALL_COLOURS = ("#ff4040", "#40ff40", "#4090ff", "#ffd000", "#00e0e0", "#ff40ff")

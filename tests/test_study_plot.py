@@ -130,6 +130,18 @@ def test_untrained_feature_maps_use_batch_statistics_so_exact_constant_inputs_dr
         assert pic.flat[("visual", mode)] == [None] * 3 and pic.flat[("random", mode)] == [None] * 3
 
 
+def test_a_norm_shift_draws_the_zero_padding_border_of_constant_inputs_and_the_title_names_it(tmp_path):
+    """Under exact numerics a shifted constant input varies only where zero padding marks the border; the title must
+    name the knobs given beside the grid (a shifted picture read like a plain one before)."""
+    from agents_free_training.plots import feature_map_picture
+    pic = feature_map_picture(tmp_path / "maps.png", model_overrides={"norm_numerics": "exact", "norm_shift_init": 0.01})
+    for constant in ("zeros", "ones"):
+        assert pic.flat[(constant, "zeros")] == [None] * 3
+        for mode in ("reflect", "replicate", "circular"):
+            assert pic.flat[(constant, mode)] == ["constant"] * 3, (constant, mode)
+    assert "norm_numerics=exact, norm_shift_init=0.01" in pic.title
+
+
 def test_a_cell_whose_seeds_disagree_says_so_under_its_bar():
     """The defect: E1's zeros x zeros (seed 0 learns at 65.3, seed 1 fails at 153.5) was drawn as one blue bar with
     a wide error bar, nothing saying that one seed fails."""
