@@ -1,4 +1,4 @@
-"""scripts/gpu_check.sh (issue 13.4): its CPU mode runs every check at tiny sizes, so the script cannot rot on
+"""scripts/gpu_check.sh and its checks module: its CPU mode runs every check at tiny sizes, so the script cannot rot on
 machines without a GPU; without CUDA and without --cpu it says so in one line and runs nothing."""
 
 from __future__ import annotations
@@ -70,3 +70,31 @@ def test_a_python_that_cannot_run_the_checks_is_one_line(tmp_path):
     r = run("--cpu", "--bench=none", env={"GPU_CHECK_PYTHON": str(fake)})
     assert r.returncode == 1
     assert r.stdout.strip().splitlines()[-1] == f"gpu_check: {fake} cannot run the checks: ModuleNotFoundError: No module named warp"
+
+
+def test_the_checks_module_reports_a_failed_check_and_keeps_going(capsys, monkeypatch):
+    from agents_free_training import gpu_check
+
+    checks = gpu_check.Checks("cpu")
+    checks.kernels(presets=["simb"])
+    # A device whose bytes differ must fail its check by name, and the next check still runs.
+    real = checks._simulate
+    monkeypatch.setattr(checks, "_simulate", lambda cfg, device, *a, **k: {
+        key: (value + 1 if key == "position" and k.get("one_pass") is False else value)
+        for key, value in real(cfg, device, *a, **k).items()})
+    checks.kernels(presets=["simb-border"])
+    checks.env()
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[0].startswith("check kernels[simb]: ok: 2 scenes x 3 frames, cpu bytes == cpu bytes on every key")
+    assert lines[1].startswith("check kernels[simb-border]: FAILED: position: ") and "elements differ" in lines[1]
+    assert lines[2].startswith("check env: ok: rollout of 2 scenes x 3 steps on cpu")
+    assert checks.failed == ["kernels[simb-border]"]
+
+
+@pytest.mark.parametrize("argv", [[], ["gpu"], ["cpu", "cuda"]])
+def test_the_checks_module_refuses_a_bad_mode_in_one_line(argv, capsys):
+    from agents_free_training import gpu_check
+
+    assert gpu_check.main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "give one of cuda, cpu" in err[0]
