@@ -16,6 +16,16 @@ from typing import Iterable
 
 import torch
 
+from envs import BilliardsEnv, PassivePolicy
+from kernels import PRESETS, BilliardSim, split_stream
+from kernels.generate import render_videos
+
+from .errors import StudyError
+from .run_config import resolve_config
+from .run_dir import build_model
+from .seeds import random_input_seed
+from .trainer import make_optimizer, train_step
+
 MODES = ("cuda", "cpu")
 
 
@@ -66,8 +76,6 @@ class Checks:
 
     # 1. kernels: the same bytes on CUDA as on the CPU -------------------------------------------------------------
     def _simulate(self, cfg, device, scenes, frames, one_pass=None, seed=7) -> dict:
-        from kernels import BilliardSim, split_stream
-
         sim = BilliardSim(cfg, scenes, device=device, frames=frames, outputs=("pixels", "ball_mask"), one_pass=one_pass)
         sim.reset(seed, split_stream("test"), torch.arange(scenes))
         fb = sim.run()
@@ -78,8 +86,6 @@ class Checks:
         return {k: torch.as_tensor(v).detach().cpu().clone() for k, v in out.items()}
 
     def kernels(self, presets: Iterable[str] | None = None) -> None:
-        from kernels import PRESETS
-
         scenes, frames = (48, 16) if self.cuda else (2, 3)
         for name in presets or PRESETS:
             cfg = PRESETS[name]
@@ -105,8 +111,6 @@ class Checks:
 
     # 2. env on the device -------------------------------------------------------------------------------------------
     def env(self) -> None:
-        from envs import BilliardsEnv, PassivePolicy
-
         B, T = (256, 20) if self.cuda else (2, 3)
 
         def rollout(device):
@@ -144,15 +148,6 @@ class Checks:
 
     # 3. a training step on the device, fp32 and bf16 ----------------------------------------------------------------
     def train(self, precisions: Iterable[str] = ("fp32", "bf16")) -> None:
-        from kernels import PRESETS
-        from kernels.generate import render_videos
-
-        from .errors import StudyError
-        from .run_config import resolve_config
-        from .run_dir import build_model
-        from .seeds import random_input_seed
-        from .trainer import make_optimizer, train_step
-
         dev = self.device
         steps, warmup = (10, 3) if self.cuda else (2, 1)
         with tempfile.TemporaryDirectory() as tmp:
