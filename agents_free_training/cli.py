@@ -133,7 +133,7 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
     st.add_argument("--report-only", action="store_true", help="rebuild the report from finished runs")
     st.add_argument("--adopt-from", metavar="DIR",
                     help="first copy in another study's finished runs that are exactly runs of this one (same config "
-                         "field for field), e.g. E3 --adopt-from results/E1-cpu-sweep: E3's p = 1 row is E1's "
+                         "field for field), e.g. E3 --adopt-from results/E1/default: E3's p = 1 row is E1's "
                          "fixed_random row; with --report-only, adopt and report without training")
     st.add_argument("--executor", default="local", choices=STUDY_EXECUTORS,
                     help="local: one run after another here (default); ray: one Ray task per run (pip install -e "

@@ -145,7 +145,7 @@ def cmd_study(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     base = overrides_from_args(a)
     if a.runs and not Path(a.runs).is_dir():  # a mistyped folder would quietly draw untrained models
         raise StudyError(f"runs={a.runs!r}: no such directory; give a study's runs/ folder, e.g. "
-                         f"results/E1-cpu-sweep/runs")
+                         f"results/E1/default/runs")
     if a.adopt_from and a.experiment in ("maps", "curve"):
         raise StudyError(f"adopt_from={a.adopt_from!r}: only for the experiments {', '.join(EXPERIMENTS)} "
                          f"(experiment={a.experiment!r} trains nothing)")

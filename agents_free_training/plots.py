@@ -22,7 +22,7 @@ from .contacts import BALL_CLASSES
 from .evaluate import constant_by_dataset, every_seed_overflowed
 from .model_config import HOURGLASS_INPUTS, PADDING_MODES
 from .run_config import resolve_config
-from .run_dir import CHECKPOINT, build_model, load_trained_model, run_name
+from .run_dir import CHECKPOINT, build_model, load_trained_model, run_folder
 from .seeds import PICTURE_SCENE_SEED, random_input_seed
 from .windows import normalise_boxes, split_window, to_model_frames
 
@@ -46,9 +46,15 @@ def study_plot(experiment: str, rows: list[dict], path: Path) -> Path | None:
 
 
 def study_name(experiment: str, path: Path) -> str | None:
-    """The study folder's name for a figure saved in it (e.g. a follow-up's), None when it is just the experiment."""
-    name = Path(path).parent.name
-    return name if name and name != experiment else None
+    """The study folder's name for a figure saved in it, None when it is just the experiment: results/<experiment>/
+    <variant>/ reads `<experiment>/<variant>` (its default variant: None), results/curve/<variant>/ reads
+    `curve/<variant>`, another folder by its own name."""
+    folder = Path(path).parent
+    if folder.parent.name == experiment:
+        return None if folder.name == "default" else f"{experiment}/{folder.name}"
+    if folder.parent.parent.name == "results":
+        return f"{folder.parent.name}/{folder.name}"
+    return folder.name if folder.name and folder.name != experiment else None
 
 
 def save_figure(fig: Figure, path: Path, **savefig_kw) -> None:
@@ -226,7 +232,7 @@ def feature_map_picture(out: str | Path, preset: str = "simb", runs_dir: str | P
         for j, mode in enumerate(modes):
             knobs = {**(model_overrides or {}), "hourglass_input": hin, "padding_mode": mode, "hourglass_bias": bias}
             cfg = resolve_config({"preset": preset, "seed": seed, "protocol": protocol, "model": knobs})
-            run = Path(runs_dir) / run_name(cfg) if runs_dir else None
+            run = run_folder(runs_dir, cfg) if runs_dir else None
             if run is not None and (run / CHECKPOINT).exists():
                 model, _, step = load_trained_model(run)
                 sources[(hin, mode)] = f"trained {step} steps"

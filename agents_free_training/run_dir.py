@@ -29,22 +29,45 @@ RUN_FILES = (CHECKPOINT, CONFIG, METRICS, RESULTS)
 """Every file simb writes in a run directory (plus the lock file and *.tmp while writing)."""
 
 
+KNOB_LABELS = {"norm_numerics": ("numerics", "native"), "random_share": ("share", "frame"),
+               "random_dist": ("dist", "normal"), "padding_scope": ("scope", "hourglass")}
+"""Model knobs a run name carries only away from their default: field -> (the label its name part starts with, the
+default). A labelled part (`share-batch`) cannot be read as the norm (`batch`) or as another knob's value."""
+
+
 def cell_name(cfg: TrainConfig) -> str:
     """Everything that tells runs apart except the seed: preset, the study's knobs, norm and protocol.
 
-    Knobs at their defaults that older runs did not have are left out, so names stay short and stable.
-    """
+    Knobs at their defaults are left out, so names stay short and stable; the others read `<label>-<value>`."""
+    return _cell_name(cfg, labelled=True)
+
+
+def legacy_cell_name(cfg: TrainConfig) -> str:
+    """cell_name as runs were first named: the non-default knobs' bare values (`...-bias-batch-batch-...`). Folders
+    named so are still found (run_folder), so a study resumed in such a folder does not train its runs again."""
+    return _cell_name(cfg, labelled=False)
+
+
+def _cell_name(cfg: TrainConfig, labelled: bool) -> str:
     m = cfg.model
     parts = [cfg.preset, m.hourglass_input, m.padding_mode, f"p{m.padding_size}",
              "bias" if m.hourglass_bias else "nobias", m.norm]
-    defaults = {"norm_numerics": "native", "random_share": "frame", "random_dist": "normal", "padding_scope": "hourglass"}
-    parts += [str(getattr(m, k)) for k, default in defaults.items() if getattr(m, k, default) != default]
+    parts += [f"{label}-{getattr(m, k)}" if labelled else str(getattr(m, k))
+              for k, (label, default) in KNOB_LABELS.items() if getattr(m, k) != default]
+    # norm_shift_init: its name part (`shift<value>` when non-zero) belongs here, after the labelled knobs.
     return "-".join([*parts, cfg.protocol])
 
 
 def run_name(cfg: TrainConfig) -> str:
     """The run directory name of a config: the same in `simb train`, `simb study` and the pictures."""
     return f"{cell_name(cfg)}-s{cfg.seed}"
+
+
+def run_folder(parent: str | os.PathLike, cfg: TrainConfig) -> Path:
+    """The run directory of a config under parent: run_name's, or the legacy-named one where only that exists."""
+    parent = Path(parent)
+    legacy = parent / f"{legacy_cell_name(cfg)}-s{cfg.seed}"
+    return legacy if legacy.is_dir() and not (parent / run_name(cfg)).exists() else parent / run_name(cfg)
 
 
 def git_commit() -> str:

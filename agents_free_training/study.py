@@ -24,7 +24,7 @@ from .evaluate import VERDICTS, constant_by_dataset, every_seed_overflowed, nonf
 from .model_config import HOURGLASS_INPUTS, PADDING_MODES
 from .plots import by_ball_plot, study_plot
 from .run_config import TrainConfig, resolve_config, to_dict
-from .run_dir import CONFIG, RESULTS, config_of, read_json, read_run_config, run_name
+from .run_dir import CONFIG, RESULTS, config_of, read_json, read_run_config, run_folder
 from .study_executors import (JOBS_DIR, STATUSES, TASK_LOG, Job, LocalExecutor, Outcome, ensure_datasets, evaluated,
                               has_results)
 
@@ -143,7 +143,8 @@ def study_jobs(experiment: str, out: str | Path, seeds: list[int], base_override
     for c in todo:
         for s in seeds:
             cfg = c.config(base_overrides, s)
-            jobs.append(Job(cfg, out / "runs" / run_name(cfg), out / JOBS_DIR / run_name(cfg)))
+            run_dir = run_folder(out / "runs", cfg)  # a run named the legacy way is resumed there, not trained again
+            jobs.append(Job(cfg, run_dir, out / JOBS_DIR / run_dir.name))
     names = [j.name for j in jobs]
     if len(set(names)) != len(names):
         dup = next(n for n in names if names.count(n) > 1)
@@ -206,13 +207,13 @@ def adopt_runs(experiment: str, out: str | Path, seeds: list[int], base_override
     out, source = Path(out), Path(source)
     if not (source / "runs").is_dir():
         raise StudyError(f"adopt_from={str(source)!r}: has no runs/ folder; give another study's directory, e.g. "
-                         f"results/E1-cpu-sweep")
+                         f"results/E1/default")
     if out.exists() and source.resolve() == out.resolve():
         raise StudyError(f"adopt_from={str(source)!r}: is the study's own directory (out)")
     _, jobs = study_jobs(experiment, out, seeds, base_overrides, cells)
     adopted, skipped = [], []
     for job in jobs:
-        theirs = source / "runs" / job.name
+        theirs = run_folder(source / "runs", job.cfg)
         if job.run_dir.exists() or not has_results(theirs):
             continue
         mine_fields, their_fields = _flat(to_dict(job.cfg)), _flat(to_dict(read_run_config(theirs)))
@@ -230,7 +231,7 @@ def adopt_runs(experiment: str, out: str | Path, seeds: list[int], base_override
         try:
             if job.run_dir.exists():  # trained or adopted by another process since the check above
                 continue
-            _copy_run(theirs, source / JOBS_DIR / job.name, job, out)
+            _copy_run(theirs, source / JOBS_DIR / theirs.name, job, out)
         finally:
             lock.release()
         adopted.append(job.name)

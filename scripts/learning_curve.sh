@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The study's learning curve (issue 12.3): random x circular against visual x circular, cpu-sweep protocol at longer
 # schedules (one seed; evaluation as in cpu-sweep), each run committed when it finishes. The 400-step points are the
-# E1 cells of the same seed (results/E1-cpu-sweep). Each run has its own full schedule (warm-up, cosine decay and the
+# E1 cells of the same seed (results/E1/default). Each run has its own full schedule (warm-up, cosine decay and the
 # tau ramp all follow --steps), so a point is "trained for S steps", not an intermediate checkpoint of a longer run.
 #
 #   bash scripts/learning_curve.sh [STEPS...]          # default 1400 4000
@@ -13,7 +13,7 @@ set -uo pipefail
 cd "$(dirname "$0")/.."
 # shellcheck source=scripts/study_lib.sh
 . scripts/study_lib.sh
-OUT=${CURVE_OUT:-results/curve-cpu-sweep}
+OUT=${CURVE_OUT:-results/curve/default}
 SEED=${CURVE_SEED:-0}
 steps_list=${*:-1400 4000}
 mkdir -p "$OUT/logs"

@@ -2,7 +2,7 @@
 # The precise-BatchNorm follow-up (issue 12.2): evaluates finished study runs again with BatchNorm statistics
 # recomputed from N training batches, in a copy of each run, so the study's own results.json stays as trained.
 #
-#   SIMB_CODE=.study-code bash scripts/precise_bn_followup.sh E1 results/E1-cpu-sweep results/E1-precise-bn-cpu-sweep \
+#   SIMB_CODE=.study-code bash scripts/precise_bn_followup.sh E1 results/E1/default results/E1/precise-bn \
 #       50 simb-ones-zeros-p1-bias-batch-cpu-sweep-s0 ...       # EXPERIMENT SRC DST BATCHES RUN... (names under SRC/runs)
 #
 # BATCHES 0 keeps the running statistics: the copy is evaluated again as trained, by this checkout's evaluator when

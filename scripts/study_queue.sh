@@ -3,10 +3,10 @@
 # most the cell in progress (`simb study` resumes a killed cell from its last checkpoint and skips finished ones).
 #
 #   bash scripts/study_queue.sh E1:0 E2:0 E1:1 ...        # EXPERIMENT:SEED items, run in this order
-#   STUDY_FLAGS="--norm-numerics exact" STUDY_OUT=results/E1-exact-cpu-sweep bash scripts/study_queue.sh E1:0
+#   STUDY_FLAGS="--norm-numerics exact" STUDY_OUT=results/E1/exact bash scripts/study_queue.sh E1:0
 #
 # Each item runs every cell of the experiment at that seed with the cpu-sweep protocol, one torch thread (the other
-# core stays free for other work), into results/<EXPERIMENT>-cpu-sweep/ unless STUDY_OUT says otherwise.
+# core stays free for other work), into results/<EXPERIMENT>/default/ unless STUDY_OUT says otherwise.
 # STUDY_CELLS limits the cells (names as in the report). Commits touch only the study directory (git commit --
 # PATH), so other work in the same checkout is left alone; SIMB_STUDY_NO_COMMIT=1 skips committing.
 # SIMB_CODE=DIR runs the code of another checkout (e.g. `git worktree add --detach DIR COMMIT`), so a long study
@@ -26,7 +26,7 @@ cell_finished() {  # cell_finished OUT CELL SEED: whether the cell's run at that
 
 for item in "$@"; do
   exp=${item%%:*}; seed=${item##*:}
-  out=${STUDY_OUT:-results/${exp}-cpu-sweep}
+  out=${STUDY_OUT:-results/${exp}/default}
   mkdir -p "$out/logs"
   if [ -n "${STUDY_CELLS:-}" ]; then cells=$STUDY_CELLS; else
     cells=$("${PYX[@]}" -c "from agents_free_training.study import experiment_cells; print(' '.join(c.name for c in experiment_cells('$exp')))")

@@ -19,7 +19,7 @@ def sh(cwd: Path, script: str) -> str:
 def test_commit_leaves_out_runs_without_results(tmp_path):
     sh(tmp_path, "git init -q && git config user.email t@t && git config user.name t && "
                  "git commit -q --allow-empty -m root")
-    study = tmp_path / "results" / "E1-cpu-sweep"
+    study = tmp_path / "results" / "E1/default"
     for run, finished in (("cell-a-s0", True), ("cell-b-s0", False)):
         (study / "runs" / run).mkdir(parents=True)
         (study / "jobs" / run).mkdir(parents=True)
@@ -36,18 +36,18 @@ def test_commit_leaves_out_runs_without_results(tmp_path):
     (study / "logs" / "queue.log").write_text(f"{tmp_path}/x: done\n")
     (study / "report.md").write_text("# E1\n")
     lib = ROOT / "scripts" / "study_lib.sh"
-    sh(tmp_path, f". {lib} && commit results/E1-cpu-sweep 'cell a'")
+    sh(tmp_path, f". {lib} && commit results/E1/default 'cell a'")
     tracked = sh(tmp_path, "git ls-files").split()
-    assert "results/E1-cpu-sweep/runs/cell-a-s0/results.json" in tracked
-    assert "results/E1-cpu-sweep/jobs/cell-a-s0/task.log" in tracked
-    assert "results/E1-cpu-sweep/report.md" in tracked and "results/E1-cpu-sweep/logs/queue.log" in tracked
+    assert "results/E1/default/runs/cell-a-s0/results.json" in tracked
+    assert "results/E1/default/jobs/cell-a-s0/task.log" in tracked
+    assert "results/E1/default/report.md" in tracked and "results/E1/default/logs/queue.log" in tracked
     assert not [p for p in tracked if "cell-b" in p], tracked
-    assert "results/E1-cpu-sweep/runs/bf16/cell-c-s0/results.json" in tracked, tracked
+    assert "results/E1/default/runs/bf16/cell-c-s0/results.json" in tracked, tracked
     assert str(tmp_path) not in (study / "logs" / "queue.log").read_text()
 
     (study / "runs" / "cell-b-s0" / "results.json").write_text("{}")  # cell b finishes: the next commit takes it
-    sh(tmp_path, f". {lib} && commit results/E1-cpu-sweep 'cell b'")
+    sh(tmp_path, f". {lib} && commit results/E1/default 'cell b'")
     tracked = sh(tmp_path, "git ls-files").split()
-    assert {"results/E1-cpu-sweep/runs/cell-b-s0/metrics.jsonl", "results/E1-cpu-sweep/jobs/cell-b-s0/task.log"} \
+    assert {"results/E1/default/runs/cell-b-s0/metrics.jsonl", "results/E1/default/jobs/cell-b-s0/task.log"} \
         <= set(tracked)
     assert sh(tmp_path, "git status --porcelain") == ""

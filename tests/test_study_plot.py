@@ -4,10 +4,11 @@ study's folder (a follow-up's report must not read as the experiment's own)."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 
-from agents_free_training.plots import study_figure, study_plot
+from agents_free_training.plots import study_figure, study_name, study_plot
 
 
 def row(col: str, p1: float | None, fails: bool = False, verdict: str | None = None) -> dict:
@@ -50,6 +51,13 @@ def test_the_title_names_a_follow_up_folder(tmp_path):
     path = study_plot("E1", rows, tmp_path / "E1-precise-bn-cpu-sweep" / "E1_P1.png")
     assert path.stat().st_size > 0
     assert study_plot("E1", [row("zeros", None)], tmp_path / "x.png") is None and not (tmp_path / "x.png").exists()
+
+
+def test_a_results_variant_folder_is_named_with_its_experiment_and_the_default_variant_is_the_experiment():
+    assert study_name("E1", Path("results/E1/precise-bn/E1_P1.png")) == "E1/precise-bn"
+    assert study_name("E1", Path("results/E1/default/E1_P1.png")) is None
+    assert study_name("E1", Path("results/curve/by-ball-400/E1_P1.png")) == "curve/by-ball-400"
+    assert study_name("E1", Path("studies/E1/E1_P1.png")) is None
 
 
 def test_a_finite_eval_overflow_is_a_label_not_a_bar_that_flattens_the_rest():
