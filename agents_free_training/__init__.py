@@ -3,6 +3,7 @@
 Layout, lowest layer first (each module imports only from modules above it in this list, and from envs/kernels):
 - errors, seeds: the layer's error type; every random stream and how its seed is derived.
 - cli_choices: the options' fixed choice lists (import-light, for the parser).
+- study_tables: the study's table cells as text from summary.json rows (import-light, for the findings command).
 - model_config, model: RPCIN and the study's knobs.
 - run_config: TrainConfig (validates itself), the named protocols, resolve_config (the one path a knob takes).
 - windows: frames -> model input, box normalisation, flips, split_window.
@@ -13,7 +14,8 @@ Layout, lowest layer first (each module imports only from modules above it in th
 - trainer (train_step, Trainer), evaluate (P1/P2), probe (ridge read-out of position).
 - study_executors: one job per (cell, seed) under a lock, run in this process or as Ray tasks (optional extra).
 - plots: every figure.   study: E1-E5 cells and reports.   learning_curve: P1 against training steps.
-- demo: the README's quick job.
+- demo: the README's quick job.   findings: results/README.md's tables, index and study figure from the committed
+  files.
 - cli_args (flags from the config dataclasses), commands (what each subcommand does), cli (the parser: light
   imports only, so --help is instant; it imports commands once a command runs).
 """

@@ -4,9 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
-import statistics
 import time
 from pathlib import Path
 
@@ -43,23 +41,6 @@ VERDICTS = {
                      "the steps whose non-finite gradients were zeroed",
 }
 """What each verdict of a cell means (the evaluator gives one, the report prints it)."""
-
-
-def constant_by_dataset(rows: list[dict]) -> dict[str, float]:
-    """Dataset (preset) -> the constant predictor's P1 on its test set, over the rows that have one. Two presets'
-    test sets differ (SimB-Split's constant reads 129.3, SimB's 150.7), so one mean over both would be neither's."""
-    by: dict[str, list[float]] = {}
-    for r in rows:
-        if r["P1_constant"] is not None:
-            by.setdefault(r.get("dataset", "simb"), []).append(r["P1_constant"])
-    return {name: statistics.fmean(values) for name, values in by.items()}
-
-
-def every_seed_overflowed(row: dict) -> bool:
-    """True when a study row (study.collect) has no P1 to show: every seed's evaluation overflowed, or its P1 is not
-    finite. The report's table and its plot both print such a cell as 'eval overflow', never as a number."""
-    verdicts = row.get("verdicts") or []
-    return not math.isfinite(row["P1"]) or (bool(verdicts) and all(v == "eval overflow" for v in verdicts))
 
 
 def recalibrate_batchnorm(model: torch.nn.Module, cfg: TrainConfig, num_batches: int) -> int:

@@ -19,7 +19,7 @@ from kernels.scene_config import PRESETS
 
 from .batches import EvalWindows
 from .contacts import BALL_CLASSES
-from .evaluate import constant_by_dataset, every_seed_overflowed
+from .study_tables import constant_by_dataset, every_seed_overflowed
 from .model_config import HOURGLASS_INPUTS, PADDING_MODES
 from .run_config import resolve_config
 from .run_dir import CHECKPOINT, build_model, load_trained_model, run_folder

@@ -20,13 +20,14 @@ from kernels.simb_errors import SimbError
 from .cli_choices import EXPERIMENTS
 from .contacts import BALL_CLASSES
 from .errors import StudyError
-from .evaluate import VERDICTS, constant_by_dataset, every_seed_overflowed, nonfinite_grad_steps
+from .evaluate import VERDICTS, nonfinite_grad_steps
 from .model_config import HOURGLASS_INPUTS, PADDING_MODES
 from .plots import by_ball_plot, study_plot
 from .run_config import TrainConfig, resolve_config, to_dict
 from .run_dir import CONFIG, RESULTS, config_of, read_json, read_run_config, run_folder
 from .study_executors import (JOBS_DIR, STATUSES, TASK_LOG, Job, LocalExecutor, Outcome, ensure_datasets, evaluated,
                               has_results)
+from .study_tables import constant_by_dataset, table_markdown
 
 CONTEXT_PRESETS = ("simb-border", "simb-split")
 
@@ -395,7 +396,7 @@ def summarise_seeds(seeds: list[int], evals: list[dict]) -> dict:
     """One cell's seeds: mean and std of P1 and P2 over the seeds that have a reading, the constant predictor's over
     all. A seed whose evaluation overflowed has none (its P1 can be ~1e20 and finite, which would swamp the mean):
     it is left out and named in overflowed_seeds. Only when every seed overflowed are P1 and P2 over all of them;
-    the table and plot then print 'eval overflow' (evaluate.every_seed_overflowed), not the number."""
+    the table and plot then print 'eval overflow' (study_tables.every_seed_overflowed), not the number."""
     verdicts = [verdict_of(r) for r in evals]
     read = [k for k, v in enumerate(verdicts) if v != "eval overflow"]
     row = {"seeds": list(seeds), "read_seeds": [seeds[k] for k in read],
@@ -422,44 +423,6 @@ def verdict_of(results: dict) -> str:
     if results.get("diverged") or results.get("eval_overflow"):
         return "eval overflow"
     return "fails" if results["fails_to_encode_position"] else "learns"
-
-
-def _fmt(row: dict, key: str) -> str:
-    if row[key] is None:
-        return "–"
-    verdicts = row["verdicts"]
-    if every_seed_overflowed(row):
-        return f"eval overflow ✗ ({len(verdicts)}/{len(verdicts)} seeds)" if len(verdicts) > 1 else "eval overflow ✗"
-    read = [v for v in verdicts if v != "eval overflow"]
-    fail = " ✗" if all(v == "fails" for v in read) else ""
-    spread = f" ± {row[key + '_std']:.1f}" if len(read) > 1 else ""
-    notes = [f"{read.count('fails')}/{len(verdicts)} seeds fail"] if "fails" in read and "learns" in read else []
-    if len(read) < len(verdicts):
-        notes.append(f"{len(verdicts) - len(read)}/{len(verdicts)} seeds eval overflow")
-    return f"{row[key]:.1f}{spread}{fail}" + (f" ({'; '.join(notes)})" if notes else "")
-
-
-def _fmt_by_seed(row: dict) -> str:
-    """Each seed's P1 ('s0 65.2, s1 138.2 ✗'); an overflowed seed reads 'overflow', a failing one has ✗."""
-    if not row["seeds"]:
-        return "–"
-    parts = []
-    for seed, p1, v in zip(row["seeds"], row["P1_by_seed"], row["verdicts"]):
-        parts.append(f"s{seed} " + ("overflow" if v == "eval overflow" else f"{p1:.1f}" + (" ✗" if v == "fails" else "")))
-    return ", ".join(parts)
-
-
-def table_markdown(rows: list[dict], key: str) -> str:
-    """The experiment's grid (rows: hourglass input or preset, columns: padding); key 'P1', 'P2' or 'P1_by_seed'."""
-    fmt = _fmt_by_seed if key == "P1_by_seed" else (lambda row: _fmt(row, key))
-    row_labels = list(dict.fromkeys(r["row"] for r in rows))
-    col_labels = list(dict.fromkeys(r["col"] for r in rows))
-    by = {(r["row"], r["col"]): r for r in rows}
-    lines = ["| | " + " | ".join(col_labels) + " |", "|---" * (len(col_labels) + 1) + "|"]
-    for rl in row_labels:
-        cells = [fmt(by[(rl, cl)]) if (rl, cl) in by else "" for cl in col_labels]
-        lines.append(f"| {rl} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
 
 
 def by_ball_runs(runs: list[FinishedRun], cells: list[Cell]) -> list[tuple[Cell, FinishedRun]]:

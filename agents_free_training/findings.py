@@ -1,0 +1,317 @@
+"""results/README.md's generated parts, from the committed files alone: one table per question (from summary.json and
+curve.json), the index of every folder under results/, and the study figure (E1 and E2 grids by P1 / constant).
+
+    python -m agents_free_training.findings            # rewrite the marked regions and draw the figure
+    python -m agents_free_training.findings --check    # exit 1 naming each region that differs from what it writes
+
+Each generated region sits between `<!-- begin NAME -->` and `<!-- end NAME -->`; everything outside them is prose,
+edited by hand. Import-light (no torch): it reads JSON and Markdown, and imports matplotlib only to draw.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import shlex
+import sys
+from pathlib import Path
+
+from kernels.atomic_files import atomic_write
+
+from .study_tables import cell_text, constant_by_dataset, seeds_text, table_markdown
+
+RESULTS = Path(__file__).resolve().parents[1] / "results"
+README = "README.md"
+FIGURE = "study_overview.png"
+INPUTS = ("visual", "zeros", "ones", "fixed_random", "random")
+MODES = ("zeros", "reflect", "replicate", "circular")
+
+
+def summary(root: Path, folder: str) -> list[dict]:
+    """The summary.json rows of results/<folder> (study.collect's rows)."""
+    return json.loads((root / folder / "summary.json").read_text())
+
+
+def grid(root: Path, folder: str, key: str = "P1") -> str:
+    """The folder's own grid, as its report prints it (mean ± std over seeds, ✗ for a failing cell)."""
+    return table_markdown(summary(root, folder), key)
+
+
+def variants(root: Path, experiment: str, names: list[str], inputs: tuple[str, ...], label: str = "") -> str:
+    """One row per cell (input x padding) of `inputs`, one column per variant folder of the experiment: each seed's
+    P1 (sN: seed N; ✗ that seed fails; – not run). Seeds, not means: variants ran different seeds."""
+    by_variant = {v: {(r["row"], r["col"]): r for r in summary(root, f"{experiment}/{v}")} for v in names}
+    lines = [f"| {label or experiment} cell | " + " | ".join(f"`{v}`" for v in names) + " |",
+             "|---" * (len(names) + 1) + "|"]
+    for i in inputs:
+        for m in MODES:
+            cells = [seeds_text(by_variant[v][(i, m)]) if (i, m) in by_variant[v] else "–" for v in names]
+            lines.append(f"| {i} x {m} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def curve(root: Path, folders: list[str]) -> str:
+    """The learning curve's points (curve.json of each folder): P1, verdict and ratio to the constant, by steps."""
+    rows = [dict(r, seed=int(r["run"].rsplit("-s", 1)[1])) for f in folders
+            for r in json.loads((root / f / "curve.json").read_text())]
+    steps = sorted({r["steps"] for r in rows})
+    keys = sorted({(r["cell"], r["seed"]) for r in rows})
+    by = {(r["cell"], r["seed"], r["steps"]): r for r in rows}
+    lines = ["| cell | seed | " + " | ".join(f"{s:,} steps" for s in steps) + " |", "|---" * (len(steps) + 2) + "|"]
+    for cell, seed in keys:
+        parts = [f"{r['P1']:.1f} ({r['verdict']}, {r['P1'] / r['P1_constant']:.2f})" if r else "–"
+                 for r in (by.get((cell, seed, s)) for s in steps)]
+        lines.append(f"| {cell} | {seed} | " + " | ".join(parts) + " |")
+    return "\n".join(lines)
+
+
+def cross_machine(root: Path, experiment: str, check: str) -> str:
+    """Each cell the cross-machine folder retrained, beside the same run in the experiment's default folder."""
+    theirs = {(r["row"], r["col"]): r for r in summary(root, f"{experiment}/{check}") if r["seeds"]}
+    mine = {(r["row"], r["col"]): r for r in summary(root, f"{experiment}/default")}
+    lines = [f"| {experiment} cell | `default` (its seeds) | `{check}` |", "|---|---|---|"]
+    lines += [f"| {i} x {m} | {seeds_text(mine[(i, m)])} | {seeds_text(r)} |" for (i, m), r in theirs.items()]
+    return "\n".join(lines)
+
+
+TABLES = {
+    "E1": lambda root: grid(root, "E1/default"),
+    "E2": lambda root: grid(root, "E2/default"),
+    "E3": lambda root: grid(root, "E3/default"),
+    "E4": lambda root: grid(root, "E4/default"),
+    "E5": lambda root: grid(root, "E5/default"),
+    "numerics-E1": lambda root: variants(root, "E1", ["default", "precise-bn", "exact", "exact-precise-bn"],
+                                         ("zeros", "ones")),
+    "numerics-E2": lambda root: variants(root, "E2", ["default", "precise-bn", "exact", "exact-precise-bn"],
+                                         ("zeros", "ones")),
+    "random-E1": lambda root: variants(root, "E1", ["default", "random-share-sample", "random-share-batch",
+                                                    "random-uniform"], ("random",)),
+    "random-E2": lambda root: variants(root, "E2", ["default", "random-share-sample", "random-share-batch",
+                                                    "random-uniform"], ("random",)),
+    "scope-E1": lambda root: variants(root, "E1", ["default", "backbone"], ("random", "zeros", "ones")),
+    "scope-E2": lambda root: variants(root, "E2", ["default", "backbone"], ("random", "zeros", "ones")),
+    "budget": lambda root: curve(root, ["curve/default", "curve/s1"]),
+    "machine": lambda root: cross_machine(root, "E1", "cross-machine") + "\n\n" + cross_machine(root, "E2", "cross-machine"),
+}
+"""Region name -> the table it holds, written from the committed files under root."""
+
+
+def study_folders(root: Path) -> list[Path]:
+    """Every results/<experiment>/<variant>/ folder, sorted; a folder straight under results/ with files of its
+    own (not the rule) is listed too, so the index cannot leave one out."""
+    found = []
+    for top in sorted(p for p in root.iterdir() if p.is_dir()):
+        subs = sorted(p for p in top.iterdir() if p.is_dir())
+        if any(f.is_file() for f in top.iterdir()) or not subs:
+            found.append(top)
+        else:
+            found += subs
+    return found
+
+
+def _first_sentence(text: str, limit: int = 180) -> str:
+    """A paragraph's first sentence (to its first full stop or colon), without issue references, cut to limit."""
+    text = re.sub(r" \(issue [^)]*\)", "", " ".join(text.split()))
+    m = re.match(r"(.+?)[.:](\s|$)", text)
+    text = m.group(1) if m else text
+    return text if len(text) <= limit else text[:limit].rsplit(" ", 1)[0] + " ..."
+
+
+def folder_what(folder: Path) -> str:
+    """What a folder is: its NOTE.md's heading, or the first sentence after a heading that only says 'what these
+    runs are'; else its report's title."""
+    note = folder / "NOTE.md"
+    if note.exists():
+        blocks = [b.strip() for b in note.read_text().split("\n\n") if b.strip()]
+        heading = blocks[0].lstrip("# ").strip() if blocks and blocks[0].startswith("#") else ""
+        if heading and not re.match(r"what (these|this) \w+ (is|are)|a note on", heading, re.I):
+            return _first_sentence(re.split(r": (how|where|why)\b", heading)[0])
+        return _first_sentence(next((b for b in blocks[1 if heading else 0:] if not b.startswith(("#", "    "))), ""))
+    report = folder / "report.md"
+    return report.read_text().splitlines()[0].lstrip("# ") if report.exists() else "(no NOTE.md or report.md)"
+
+
+STUDY_FLAGS_DROPPED = {"--cells": 1, "--seeds": None, "--out": 1, "--quiet": 0, "--threads": 1, "--data-root": 1}
+"""Flags of one queued cell's recorded `simb study` call that the folder's command gives for all of it (or leaves to
+their defaults): flag -> how many values follow (None: every value up to the next flag)."""
+
+
+def study_command(folder: Path, argv: list[str], seeds: list[int]) -> str:
+    """The `simb study` command that makes (or resumes) the whole folder, from one run's recorded argv: every seed
+    the folder has, its own --out, and the recorded flags that are not one cell's."""
+    kept, k = [], 2
+    while k < len(argv):
+        flag, k = argv[k], k + 1
+        if flag not in STUDY_FLAGS_DROPPED:
+            kept.append(flag)
+        elif STUDY_FLAGS_DROPPED[flag] is None:
+            while k < len(argv) and not argv[k].startswith("--"):
+                k += 1
+        else:
+            k += STUDY_FLAGS_DROPPED[flag]
+    return shlex.join(["simb", "study", *kept, "--seeds", *map(str, seeds), "--out", f"results/{folder.name}"
+                       if folder.parent.name == "results" else f"results/{folder.parent.name}/{folder.name}"])
+
+
+def folder_command(folder: Path) -> str:
+    """The command that made a folder: the command its NOTE.md quotes first (an indented block), else, for a study
+    folder, the `simb study` call its runs record (study_command); else `–`."""
+    note = folder / "NOTE.md"
+    if note.exists():
+        block = []
+        for line in note.read_text().splitlines():
+            if line.startswith("    ") and line.strip() and not line.strip().startswith("|"):
+                block.append(line.strip().rstrip("\\").strip())
+                if not line.rstrip().endswith("\\"):
+                    return " ".join(block)
+            elif block:
+                return " ".join(block)
+    configs = sorted(c for c in folder.glob("runs/*/config.json") if not (c.parent / "adopted.json").exists())
+    batches = {json.loads((c.parent / "results.json").read_text()).get("eval", {}).get("precise_bn_batches")
+               for c in configs if (c.parent / "results.json").exists()}
+    if batches - {None, 0}:  # evaluated again: the study command in its config trained the run it copies
+        return f"simb eval RUN --precise-bn-batches {max(batches - {None})} (on copies of trained runs)"
+    argv = json.loads(configs[0].read_text()).get("argv") if configs else None
+    if argv and len(argv) > 1 and argv[1] == "study":
+        seeds = sorted({json.loads(c.read_text())["config"]["seed"] for c in configs})
+        return study_command(folder, argv, seeds)
+    return "–"
+
+
+def folder_status(folder: Path) -> str:
+    """How many runs it holds and how many of those have results; which report files it has."""
+    runs = [c.parent for c in folder.rglob("config.json")]
+    done = sum((r / "results.json").exists() for r in runs)
+    parts = [f"{done} of {len(runs)} runs evaluated" if runs else "no runs"]
+    parts += [name for name in ("report.md", "summary.json", "curve.json") if (folder / name).exists()]
+    pictures = sorted(p.name for p in folder.rglob("*.png"))
+    if pictures:
+        parts.append(f"{len(pictures)} picture{'s' if len(pictures) > 1 else ''}")
+    return ", ".join(parts)
+
+
+def index(root: Path) -> str:
+    """The index table: every folder under results/, what it is, the command that made it, its status."""
+    lines = ["| folder | what it is | made by | status |", "|---|---|---|---|"]
+    for folder in study_folders(root):
+        rel = folder.relative_to(root).as_posix()
+        cells = [f"[`{rel}/`]({rel}/)", folder_what(folder), f"`{folder_command(folder)}`", folder_status(folder)]
+        lines.append("| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |")
+    return "\n".join(lines)
+
+
+def regions(root: Path) -> dict[str, str]:
+    """Region name -> its generated text."""
+    return {**{name: make(root) for name, make in TABLES.items()}, "index": index(root)}
+
+
+REGION = re.compile(r"(<!-- begin (?P<name>[\w-]+) -->\n)(?P<body>.*?)\n?(<!-- end (?P=name) -->)", re.S)
+
+
+def rewrite(text: str, generated: dict[str, str]) -> tuple[str, list[str]]:
+    """text with each marked region replaced by its generated table; and the names of the regions that changed.
+    A region the text lacks, or one it has that nothing generates, is an error (a typo would hide a table)."""
+    found = [m.group("name") for m in REGION.finditer(text)]
+    missing, unknown = sorted(set(generated) - set(found)), sorted(set(found) - set(generated))
+    if missing or unknown:
+        raise SystemExit(f"findings: README regions missing {missing}, unknown {unknown}")
+    changed = [m.group("name") for m in REGION.finditer(text) if m.group("body") != generated[m.group("name")]]
+    return REGION.sub(lambda m: m.group(1) + generated[m.group("name")] + "\n" + m.group(4), text), changed
+
+
+def overview_cells(root: Path) -> dict[str, list[dict]]:
+    """E1's and E2's default rows, the figure's two grids."""
+    return {exp: summary(root, f"{exp}/default") for exp in ("E1", "E2")}
+
+
+def draw_overview(root: Path, path: Path) -> Path:
+    """The study at a glance: E1 and E2 as input x padding grids, each cell coloured by its P1 over the constant
+    predictor's (overflowed cells grey), marked learns / fails / eval overflow, with its seed count."""
+    import matplotlib
+    matplotlib.use("Agg")
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import LinearSegmentedColormap, Normalize
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Patch, Rectangle
+
+    # Greens up to the 0.9 line (learns), reds above it (fails): the colour jumps where the verdict does, so a cell
+    # just under the line never looks like one just over it. Ratios above 1.2 (the constant cells' blow-ups) are
+    # the darkest red and print their value.
+    top, line = 1.2, 0.9
+    cmap = LinearSegmentedColormap.from_list("p1", [(0.0, "#00441b"), (line / top - 1e-3, "#d9f0d3"),
+                                                    (line / top, "#fcbba1"), (1.0, "#99000d")])
+    norm = Normalize(vmin=0.0, vmax=top)
+    box = dict(boxstyle="round,pad=0.15", facecolor="white", edgecolor="none", alpha=0.85)
+    fig = Figure(figsize=(12.5, 5.6))
+    axes = fig.subplots(1, 2)
+    for ax, (exp, rows) in zip(axes, overview_cells(root).items()):
+        by = {(r["row"], r["col"]): r for r in rows}
+        constant = next(iter(constant_by_dataset(rows).values()))
+        for y, i in enumerate(INPUTS):
+            for x, m in enumerate(MODES):
+                r = by[(i, m)]
+                verdicts, n = r["verdicts"], len(r["seeds"])
+                read = [v for v in verdicts if v != "eval overflow"]
+                seeds = f"{n} seed{'s' if n != 1 else ''}"
+                if not read:
+                    ax.add_patch(Rectangle((x, y), 1, 1, facecolor="#bdbdbd", edgecolor="black", lw=0.8, hatch="///"))
+                    ax.text(x + 0.5, y + 0.5, f"eval overflow\n{seeds}", ha="center", va="center", fontsize=9,
+                            bbox=box)
+                    continue
+                ratio = r["P1"] / constant
+                ax.add_patch(Rectangle((x, y), 1, 1, facecolor=cmap(norm(min(ratio, top))), edgecolor="black", lw=0.8))
+                fails, learns = read.count("fails"), read.count("learns")
+                mark = "FAILS" if not learns else "learns" if not fails else f"{learns} learn, {fails} fail"
+                if len(read) < n:
+                    mark += f", {n - len(read)} overflow"
+                dark = ratio < 0.3 or ratio > 1.05
+                ax.text(x + 0.5, y + 0.4, f"{ratio:.2f}" if ratio < 10 else f"{ratio:.0f}x", ha="center",
+                        va="center", fontsize=13, fontweight="bold", color="white" if dark else "black")
+                ax.text(x + 0.5, y + 0.74, f"{mark}\n{seeds}", ha="center", va="center", fontsize=8,
+                        color="white" if dark else "black")
+        ax.set_xlim(0, len(MODES))
+        ax.set_ylim(len(INPUTS), 0)
+        ax.set_xticks([x + 0.5 for x in range(len(MODES))], MODES)
+        ax.set_yticks([y + 0.5 for y in range(len(INPUTS))], INPUTS)
+        ax.tick_params(length=0)
+        ax.set_xlabel("padding mode (hourglass module)")
+        bias = "with hourglass bias" if exp == "E1" else "no hourglass bias"
+        ax.set_title(f"{exp}, {bias}\n(constant predictor's P1 {constant:.1f})", fontsize=11)
+    axes[0].set_ylabel("hourglass input")
+    cax = fig.add_axes([0.89, 0.2, 0.016, 0.56])
+    bar = fig.colorbar(ScalarMappable(norm=norm, cmap=cmap), cax=cax, ticks=[0, 0.3, 0.6, 0.9, 1.2])
+    bar.ax.set_yticklabels(["0", "0.3", "0.6", "0.9 line", "≥ 1.2"])
+    bar.set_label("green: learns, red: fails")
+    fig.legend(handles=[Patch(facecolor="#bdbdbd", hatch="///", edgecolor="black",
+                              label="every seed's evaluation overflowed: no P1")], loc="lower left", fontsize=9,
+               frameon=False)
+    fig.suptitle("Which cells encode position: SimB, 400 training steps of batch 32, native numerics\n"
+                 "each number: mean P1 over the seeds with a reading, divided by the constant predictor's P1",
+                 fontsize=11)
+    fig.subplots_adjust(left=0.11, right=0.87, bottom=0.15, top=0.8, wspace=0.28)
+    atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=110))
+    return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m agents_free_training.findings", description=__doc__.splitlines()[0])
+    p.add_argument("--root", default=str(RESULTS), help="the results folder (default: this checkout's results/)")
+    p.add_argument("--check", action="store_true", help="write nothing; exit 1 if a region differs from the files")
+    a = p.parse_args(argv)
+    root = Path(a.root)
+    readme = root / README
+    new, changed = rewrite(readme.read_text(), regions(root))
+    if a.check:
+        for name in changed:
+            print(f"findings: region {name!r} of {readme} differs from what the committed files give; run "
+                  f"`python -m agents_free_training.findings` to rewrite it", file=sys.stderr)
+        return 1 if changed else 0
+    readme.write_text(new)
+    draw_overview(root, root / FIGURE)
+    print(f"wrote {readme} ({len(changed)} regions changed) and {root / FIGURE}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
