@@ -1,0 +1,74 @@
+"""The committed results tree stays readable by the study code: every summary.json and report.md is what the report
+code rebuilds from the runs beside it, every learning curve what the curve code rebuilds, and no run folder is named
+with a bare knob value (results/<experiment>/<variant>/runs/<run_name>)."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import pytest
+
+import agents_free_training.learning_curve as curve_mod
+import agents_free_training.study as study_mod
+from agents_free_training.learning_curve import CURVE_CELLS
+from agents_free_training.run_dir import legacy_cell_name, read_run_config, run_name
+
+RESULTS = Path(__file__).resolve().parents[1] / "results"
+STAMP = re.compile(r"Written \d{4}-\d\d-\d\d \d\d:\d\d; ")
+STUDIES = sorted(p.parent.relative_to(RESULTS).as_posix() for p in RESULTS.rglob("summary.json"))
+CURVES = {"curve/default": 0, "curve/s1": 1}
+"""Curve folder -> its seed; its 400-step points are E1's runs of that seed."""
+
+
+@pytest.fixture
+def captured(monkeypatch):
+    """What the report code writes, kept in memory, and its pictures not drawn (the committed ones stand)."""
+    written = {}
+    for module in (study_mod, curve_mod):
+        monkeypatch.setattr(module, "atomic_write_text", lambda p, text: written.__setitem__(Path(p), text))
+    monkeypatch.setattr(study_mod, "study_plot", lambda experiment, rows, path: path if path.exists() else None)
+    monkeypatch.setattr(study_mod, "by_ball_plot", lambda items, path, experiment: path if items else None)
+    monkeypatch.setattr(curve_mod, "learning_curve_plot", lambda *args: args[2])
+    return written
+
+
+@pytest.mark.parametrize("folder", STUDIES)
+def test_a_study_folder_is_what_its_runs_give(folder, captured):
+    out = RESULTS / folder
+    rows = json.loads((out / "summary.json").read_text())
+    committed = (out / "report.md").read_text()
+    experiment = re.match(r"# (E\d)", committed).group(1)
+    study_mod.write_report(experiment, out, study_mod.select_cells(experiment, [r["cell"] for r in rows]))
+    assert json.loads(captured[out / "summary.json"]) == rows
+    assert STAMP.sub("", captured[out / "report.md"]) == STAMP.sub("", committed)
+
+
+@pytest.mark.parametrize("folder", sorted(CURVES))
+def test_a_curve_folder_is_what_its_runs_give(folder, captured):
+    out = RESULTS / folder
+    curve_mod.learning_curve_report(out, [out / "runs", RESULTS / "E1" / "default" / "runs"], CURVE_CELLS,
+                                    seed=CURVES[folder])
+    assert json.loads(captured[out / "curve.json"]) == json.loads((out / "curve.json").read_text())
+    assert STAMP.sub("", captured[out / "report.md"]) == STAMP.sub("", (out / "report.md").read_text())
+
+
+def test_no_run_folder_is_named_with_a_bare_knob_value():
+    """Folders of a variant still being written by older code (its name holds `shift`) are left as they come."""
+    bare = []
+    for config in RESULTS.rglob("config.json"):
+        run = config.parent
+        if "shift" in run.relative_to(RESULTS).parts[1]:
+            continue
+        cfg = read_run_config(run)
+        if run.name == f"{legacy_cell_name(cfg)}-s{cfg.seed}" != run_name(cfg):
+            bare.append(run.relative_to(RESULTS).as_posix())
+    assert not bare, bare[:5]
+
+
+def test_every_folder_follows_experiment_slash_variant():
+    tops = {p.name for p in RESULTS.iterdir() if p.is_dir()}
+    assert tops <= {"E1", "E2", "E3", "E4", "E5", "curve", "maps"}, tops
+    loose = [p.name for p in RESULTS.iterdir() if p.is_file() and p.name not in ("README.md", "study_overview.png")]
+    assert not loose, loose
