@@ -13,7 +13,7 @@ from agents_free_training.errors import StudyError
 from agents_free_training.model import RPCIN
 from agents_free_training.model_config import ModelConfig
 from agents_free_training.run_config import resolve_config
-from agents_free_training.run_dir import run_name
+from agents_free_training.run_dir import legacy_cell_name, run_name
 from test_norm_numerics import (backbone_parameters_before_the_last_norm, build, constant_input_gradients,
                                 spatially_constant)
 
@@ -99,7 +99,11 @@ def test_the_run_name_carries_a_non_zero_shift_only() -> None:
     plain = resolve_config({"protocol": "tiny", "model": {"hourglass_input": "ones"}})
     shifted = resolve_config({"protocol": "tiny", "model": {"hourglass_input": "ones", "norm_shift_init": 0.01}})
     assert "shift" not in run_name(plain)
-    assert run_name(shifted) == run_name(plain).replace("-batch-", "-batch-shift0.01-")
+    assert run_name(shifted) == run_name(plain).replace("-batch-", "-batch-shift-0.01-")
+    # Runs first named with the bare value are still found, so a resumed study does not train them again.
+    exact = resolve_config({"protocol": "tiny", "model": {"hourglass_input": "ones", "norm_shift_init": 0.01,
+                                                          "norm_numerics": "exact"}})
+    assert legacy_cell_name(exact).endswith("-batch-exact-shift0.01-tiny")
 
 
 def test_a_config_without_the_field_loads_at_the_published_initialisation() -> None:
