@@ -69,16 +69,20 @@ def recalibrate_batchnorm(model: torch.nn.Module, cfg: TrainConfig, num_batches:
         return 0
     device = next(model.parameters()).device
 
-    def run_batches() -> None:
+    def windows():
         model.reseed_random_input(random_input_seed(cfg.seed, "eval"))
         batches = TrainBatches(dataclasses.replace(cfg, steps=num_batches, data_workers=0), progress=False)
-        for _, (pixels, boxes) in batches.iterate(0):
-            window = split_window(pixels.to(device), boxes.to(device), cfg.t_ref)
-            with autocast(cfg):
-                model.encode(window.frames, window.ref_boxes)  # the backbone is where every BatchNorm is
-        batches.close()
+        try:
+            for _, (pixels, boxes) in batches.iterate(0):
+                yield split_window(pixels.to(device), boxes.to(device), cfg.t_ref)
+        finally:
+            batches.close()
 
-    return recompute_batchnorm_statistics(model, run_batches)
+    def encode(window) -> None:
+        with autocast(cfg):
+            model.encode(window.frames, window.ref_boxes)  # the backbone is where every BatchNorm is
+
+    return recompute_batchnorm_statistics(model, windows(), encode)
 
 
 def box_errors(pred: Tensor, target: Tensor) -> tuple[Tensor, Tensor]:

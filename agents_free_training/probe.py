@@ -236,14 +236,10 @@ def probe_position(
         frames = make_frames(count, generator).to(device)  # [count, 3, H, W]
         return probed.feature_maps(frames)[source]  # [count, C, H/4, W/4]
 
-    def calibration_batches() -> None:
-        generator = torch.Generator().manual_seed(seed + 1)  # other frames than the probed ones
-        for _ in range(CALIBRATION_BATCHES):
-            feature_fn(batch, generator)
-
     try:
         if norm_statistics == "calibrated":
-            recompute_batchnorm_statistics(probed, calibration_batches)
+            generator = torch.Generator().manual_seed(seed + 1)  # other frames than the probed ones
+            recompute_batchnorm_statistics(probed, range(CALIBRATION_BATCHES), lambda _: feature_fn(batch, generator))
         probed.eval()
         with torch.no_grad():
             result = probe_from_feature_fn(

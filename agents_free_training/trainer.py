@@ -20,7 +20,7 @@ from .batches import TrainBatches
 from .distributed import World
 from .errors import StudyError
 from .model import RPCIN, count_parameters
-from .objective import lr_at, prediction_loss, tau_at, time_weights
+from .objective import WarmupCosineLR, lr_at, prediction_loss, tau_at, time_weights
 from .run_config import TrainConfig, autocast, config_json, to_dict, with_defaults
 from .run_dir import (CHECKPOINT, CONFIG, METRICS, RESULTS, atomic_torch_save, build_model, git_commit, load_checkpoint,
                       read_json, run_meta)
@@ -60,7 +60,8 @@ class StepReport:
 
 
 def train_step(model: RPCIN, opt: torch.optim.Optimizer, cfg: TrainConfig, step: int, pixels: torch.Tensor,
-               boxes: torch.Tensor, loss_mean=None) -> StepReport:
+               boxes: torch.Tensor, loss_mean=None, schedule: torch.optim.lr_scheduler.LRScheduler | None = None
+               ) -> StepReport:
     """One step of the reference's schedule on one batch: pixels uint8 [B, L, H, W, 3], boxes [B, L, N, 4] px.
 
     With cfg.precision "bf16" the forward pass runs under bf16 autocast; the predictions are cast back to float32,
@@ -68,9 +69,10 @@ def train_step(model: RPCIN, opt: torch.optim.Optimizer, cfg: TrainConfig, step:
 
     loss_mean: on one of K processes (distributed.World.mean_loss), the loss tensor -> the global batch's loss, so
     every rank reports, and stops on, the same value.
+
+    schedule: the run's learning-rate scheduler (objective.WarmupCosineLR), stepped after the update so the next step runs at
+    its rate; None keeps the optimiser's rate as it is (the benchmarks time steps at the peak rate).
     """
-    for g in opt.param_groups:
-        g["lr"] = lr_at(cfg, step)
     device = next(model.parameters()).device
     window = split_window(pixels.to(device, non_blocking=True), boxes.to(device, non_blocking=True), cfg.t_ref)
     with autocast(cfg):
@@ -85,12 +87,26 @@ def train_step(model: RPCIN, opt: torch.optim.Optimizer, cfg: TrainConfig, step:
     if bad and cfg.nonfinite_grads == "stop":
         return StepReport(value, bad, stepped=False)
     opt.step()
+    if schedule is not None:
+        schedule.step()
     return StepReport(value, bad, stepped=True)
 
 
 def make_optimizer(model: RPCIN, cfg: TrainConfig) -> torch.optim.Adam:
     """Adam with the reference's L2 penalty added to the gradient (not decoupled)."""
     return torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+
+
+def restore_training_state(model: RPCIN, opt: torch.optim.Optimizer, schedule: WarmupCosineLR, ckpt: dict) -> None:
+    """Weights, optimiser and schedule where a checkpoint left them. The optimiser's state holds the rate of the next
+    step; the scheduler's, its position. A checkpoint without scheduler state (written before the schedule was an
+    lr_scheduler) puts the schedule at its step."""
+    model.load_state_dict(ckpt["model"])
+    opt.load_state_dict(ckpt["optimizer"])
+    if "scheduler" in ckpt:
+        schedule.load_state_dict(ckpt["scheduler"])
+    else:
+        schedule.seek(int(ckpt["step"]))
 
 
 def check_device(device: str) -> None:
@@ -200,11 +216,11 @@ class Trainer:
         else:
             model = world.prepare(build_model(cfg)).to(world.device)
         opt = make_optimizer(model, cfg)
+        schedule = WarmupCosineLR(opt, cfg)  # made before the optimiser's state is loaded: that state has the rate
         start, wall, wait = 0, 0.0, 0.0
         model.reseed_random_input(random_input_seed(cfg.seed, "train"))
         if ckpt is not None:
-            model.load_state_dict(ckpt["model"])
-            opt.load_state_dict(ckpt["optimizer"])
+            restore_training_state(model, opt, schedule, ckpt)
             start, wall, wait = ckpt["step"], ckpt["train_time_s"], ckpt["data_wait_s"]
         if start >= cfg.steps:
             if world is not None and self.main:
@@ -239,7 +255,7 @@ class Trainer:
             for step, (pixels, boxes) in batches.iterate(start):
                 t0 = time.perf_counter()
                 wait_step = batches.last_wait_s
-                report = train_step(step_model, opt, cfg, step, pixels, boxes, **step_kw)
+                report = train_step(step_model, opt, cfg, step, pixels, boxes, schedule=schedule, **step_kw)
                 if not report.stepped:
                     what = (f"non-finite loss ({report.loss})" if report.nonfinite_grad_params == [] else
                             f"non-finite gradients in {len(report.nonfinite_grad_params)} parameter tensors "
@@ -270,7 +286,7 @@ class Trainer:
                     log_record(logger, rec)
                     t_log, n_log, wait_log = now, 0, 0.0
                 if self.main and (done % cfg.checkpoint_every == 0 or done == cfg.steps):
-                    self._save(model, opt, done, wall, wait, last_loss)
+                    self._save(model, opt, schedule, done, wall, wait, last_loss)
                 bar.set_postfix(loss=f"{last_loss:.4g}", refresh=False)
                 bar.update(1)
         finally:
@@ -295,9 +311,10 @@ class Trainer:
         p = self.run_dir / CHECKPOINT
         return int(load_checkpoint(p)["step"]) if p.exists() else 0
 
-    def _save(self, model, opt, step, wall, wait, last_loss) -> None:
+    def _save(self, model, opt, schedule, step, wall, wait, last_loss) -> None:
         atomic_torch_save(
-            {"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step, "train_time_s": wall,
+            {"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": schedule.state_dict(),
+             "step": step, "train_time_s": wall,
              "data_wait_s": wait, "last_loss": last_loss, "config": to_dict(self.cfg)},
             self.run_dir / CHECKPOINT,
         )

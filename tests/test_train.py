@@ -182,6 +182,37 @@ def test_resume_reaches_the_same_parameters(tmp_path, data_root, monkeypatch):
     assert steps == sorted(set(steps))  # the log reads as one run
 
 
+def test_the_schedule_is_a_torch_scheduler_saved_with_the_checkpoint(tmp_path, data_root, monkeypatch):
+    # A checkpoint written before the schedule was an lr_scheduler has no "scheduler" entry: it resumes on schedule.
+    cfg = tiny(data_root, steps=6, checkpoint_every=3, warmup_steps=2, log_every=1)
+    Trainer(cfg, tmp_path / "full", progress=False).run()
+    full = torch.load(tmp_path / "full" / "checkpoint.pt", weights_only=True)
+    assert full["scheduler"]["last_epoch"] == 6 and full["optimizer"]["param_groups"][0]["lr"] == lr_at(cfg, 6)
+    lrs = [json.loads(x)["lr"] for x in (tmp_path / "full" / "metrics.jsonl").read_text().splitlines()]
+    assert lrs == [lr_at(cfg, s) for s in range(6)]
+    real, calls = train_mod.prediction_loss, {"n": 0}
+
+    def dies_in_step_4(*a):
+        calls["n"] += 1
+        if calls["n"] == 5:
+            raise KeyboardInterrupt
+        return real(*a)
+
+    monkeypatch.setattr(train_mod, "prediction_loss", dies_in_step_4)
+    with pytest.raises(KeyboardInterrupt):
+        Trainer(cfg, tmp_path / "old", progress=False).run()
+    monkeypatch.setattr(train_mod, "prediction_loss", real)
+    old = torch.load(tmp_path / "old" / "checkpoint.pt", weights_only=True)
+    assert old["step"] == 3
+    del old["scheduler"]
+    old["optimizer"]["param_groups"][0]["lr"] = lr_at(cfg, 2)  # what the hand-set schedule left in the optimiser
+    torch.save(old, tmp_path / "old" / "checkpoint.pt")
+    Trainer(cfg, tmp_path / "old", progress=False).run()
+    resumed = torch.load(tmp_path / "old" / "checkpoint.pt", weights_only=True)
+    for k in full["model"]:
+        assert same_value(full["model"][k], resumed["model"][k]), k
+
+
 def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, data_root, monkeypatch):
     cfg = tiny(data_root, steps=12, checkpoint_every=4)
     real = train_mod.prediction_loss
