@@ -23,6 +23,7 @@ LIBRARY_FIELD_FLAGS = {
     "verify": {"root": ""},
     "train": {"run_dir": "--run-dir"},
     "eval": {"run_dir": ""},
+    "export": {"root": "", "out": "", "chunk_videos": "--chunk-videos"},
 }
 """Library field names that are not a flag's dest, by command ("" for a positional argument: the name is dropped)."""
 
@@ -182,7 +183,20 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
     d.add_argument("--train-videos", type=int, metavar="N", help="training videos (default 200)")
     d.add_argument("--test-videos", type=int, metavar="N", help="test videos (default 20)")
     _add_quiet(d)
+    add_export_parser(sub)
     return p, dict(sub.choices)
+
+
+def add_export_parser(sub) -> None:
+    x = sub.add_parser("export", help="write a dataset in another code base's layout (rpin: the published RPIN's SimB)")
+    x.add_argument("dataset", help="a generated dataset directory")
+    x.add_argument("out", help="output directory (rpin: OUT/<split>.hkl, OUT/<split>/<video>/, OUT/<split>/<video>.pkl)")
+    x.add_argument("--format", required=True, choices=("rpin",),
+                   help="rpin: the hickle file and box annotations RPIN's SimB loader reads (pip install -e .[rpin])")
+    x.add_argument("--split", metavar="NAME", help="split name of the files (default: the dataset's split)")
+    x.add_argument("--chunk-videos", type=int, metavar="N",
+                   help="videos converted at a time; memory grows with it (default: ~64 MB of frames)")
+    x.add_argument("--force", action="store_true", help="replace an earlier export of the split")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -229,7 +229,16 @@ def cmd_bench(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     return subprocess.call([sys.executable, str(script), *(["--quick"] if a.quick else [])])
 
 
+def cmd_export(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from kernels.export_rpin import export_rpin  # hickle and h5py: an optional extra, imported when exporting
+
+    hkl = export_rpin(a.dataset, a.out, split=a.split, chunk_videos=a.chunk_videos, force=a.force)
+    print(f"wrote {hkl} and {hkl.with_suffix('')}/ (RPIN SimB layout)")
+    return 0
+
+
 COMMANDS = {"generate": cmd_generate, "verify": cmd_verify, "show": cmd_show, "train": cmd_train, "eval": cmd_eval,
+            "export": cmd_export,
             "study": cmd_study, "probe": cmd_probe, "demo": cmd_demo, "bench": cmd_bench}
 """Subcommand name -> its function, called with the parsed flags and the subcommand's own parser (train re-emits
 its flags from it for the processes of --nproc)."""

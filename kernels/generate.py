@@ -995,25 +995,42 @@ def _read_rows(root: Path, key: str, shape, dtype, start: int, stop: int, sink=N
 def read_video(root: str | os.PathLike, video: int, keys=("pixels", "boxes")) -> dict[str, np.ndarray]:
     """keys of one video as arrays, read-only; SimbError when the video is not there (out of range, never
     generated, or in a truncated file)."""
+    V = _dataset_meta(Path(root))["videos"]
+    if isinstance(video, bool) or not isinstance(video, int) or not 0 <= video < V:
+        raise SimbError(f"video={video!r}: the dataset holds videos 0..{V - 1}")
+    return {k: v[0] for k, v in read_videos(root, video, video + 1, keys, what=f"video={video}").items()}
+
+
+def read_videos(root: str | os.PathLike, start: int, stop: int, keys=("pixels", "boxes"),
+                what: str | None = None) -> dict[str, np.ndarray]:
+    """keys of videos start..stop-1 as arrays [stop - start, ...], by plain reads (no mapping: the memory used is
+    what is returned); SimbError, starting with `what` (default the range), when one of them is not there."""
     root = Path(root)
     meta = _dataset_meta(root)
     V, cs = meta["videos"], meta["chunk_size"]
-    if isinstance(video, bool) or not isinstance(video, int) or not 0 <= video < V:
-        raise SimbError(f"video={video!r}: the dataset holds videos 0..{V - 1}")
+    what = what or f"videos={start}..{stop - 1}"
+    if not 0 <= start < stop <= V:
+        raise SimbError(f"{what}: the dataset holds videos 0..{V - 1}")
     problems = [p for p in _file_problems(root, meta) if p.split(".memmap")[0] in keys]
     if problems:
-        raise SimbError(f"video={video}: cannot be read: in {str(root)!r}, {'; '.join(problems)} (the dataset is "
+        raise SimbError(f"{what}: cannot be read: in {str(root)!r}, {'; '.join(problems)} (the dataset is "
                         f"damaged; regenerate it with force=True)")
-    chunk, n_chunks = video // cs, -(-V // cs)
+    n_chunks = -(-V // cs)
     done = _finished_chunks(root, meta)
-    if chunk not in done:
-        raise SimbError(f"video={video}: not generated yet: {str(root)!r} is incomplete ({len(done)} of {n_chunks} "
+    if any(c not in done for c in range(start // cs, (stop - 1) // cs + 1)):
+        raise SimbError(f"{what}: not generated yet: {str(root)!r} is incomplete ({len(done)} of {n_chunks} "
                         f"chunk(s) finished); rerun the same generate command to finish it")
     fields = _meta_fields(meta)
     try:
-        return {k: _read_rows(root, k, *fields[k], video, video + 1)[0] for k in keys}
+        return {k: _read_rows(root, k, *fields[k], start, stop) for k in keys}
     except OSError as e:
-        raise SimbError(f"root={str(root)!r}: cannot read video {video} ({e.strerror or e})") from None
+        raise SimbError(f"root={str(root)!r}: cannot read {what} ({e.strerror or e})") from None
+
+
+def dataset_meta(root: str | os.PathLike) -> dict:
+    """simb's metadata of a dataset directory (scene_config, preset, split, videos, frames, complete, ...);
+    SimbError where root is not a simb dataset."""
+    return _dataset_meta(Path(root))
 
 
 def chunk_status(root: str | os.PathLike) -> tuple[int, int, bool]:
