@@ -103,8 +103,8 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
                    help="start from this config (a run's config.json re-runs that run); flags given still override")
     t.add_argument("--print-config", action="store_true", help="print the resolved config as JSON and run nothing")
     t.add_argument("--logger", default="none", choices=LOGGERS,
-                   help="also mirror metrics.jsonl and the config into a TorchRL logger under RUN/logs (csv needs no "
-                        "extra; tensorboard, wandb, mlflow: pip install -e .[NAME]) (default none)")
+                   help="also mirror metrics.jsonl, the config and the evaluation (eval/P1, ...) into a TorchRL logger "
+                        "under RUN/logs (csv needs no extra; tensorboard, wandb, mlflow: pip install -e .[NAME]) (default none)")
     t.add_argument("--eval", action=argparse.BooleanOptionalAction, default=True,
                    help="evaluate the last checkpoint at the end (default: yes)")
     t.add_argument("--nproc", type=int, metavar="K",
@@ -120,6 +120,8 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
     e.add_argument("--eval-window-stride", type=int, metavar="K", help="every k-th window start (default: the run's)")
     e.add_argument("--precise-bn-batches", type=int, metavar="N",
                    help="recompute BatchNorm statistics from N training batches first (default: the run's, usually 0)")
+    e.add_argument("--logger", default="none", choices=LOGGERS,
+                   help="also log the numbers as eval/<name> into a TorchRL logger under RUN/logs (default none)")
     _add_quiet(e)
 
     st = sub.add_parser("study", help="run an experiment of the study (E1..E5) or draw feature maps (maps)")

@@ -124,7 +124,7 @@ def cmd_train(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     print(f"{run_dir}: {result.steps} steps, final loss {result.final_loss:.5g}, "
           f"{result.samples_per_s:.1f} samples/s, data wait {100 * result.data_wait_fraction:.1f}% of step time")
     if a.eval:
-        print(f"{run_dir}: " + one_line(evaluate_run(run_dir, progress=not a.quiet)))
+        print(f"{run_dir}: " + one_line(evaluate_run(run_dir, progress=not a.quiet, logger=a.logger)))
     return 0
 
 
@@ -133,7 +133,7 @@ def cmd_eval(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         raise StudyError(f"run_dir={a.run_dir!r}: no {CHECKPOINT} there (not a training run directory)")
     given = dict(test_data=a.test_data, eval_window_stride=a.eval_window_stride, precise_bn_batches=a.precise_bn_batches)
     overrides = {k: v for k, v in given.items() if v is not None}
-    results = evaluate_run(a.run_dir, progress=not a.quiet, overrides=overrides)
+    results = evaluate_run(a.run_dir, progress=not a.quiet, overrides=overrides, logger=a.logger)
     print(f"{a.run_dir}: " + one_line(results))
     if "P1_by_ball" in results:
         print("  " + by_ball_line(results["P1_by_ball"]))

@@ -19,7 +19,8 @@ from kernels.atomic_files import atomic_write_text
 from .batches import EvalWindows, TrainBatches
 from .contacts import ball_classes, p1_by_class
 from .norm_statistics import recompute_batchnorm_statistics
-from .run_config import TrainConfig, autocast
+from .run_config import TrainConfig, autocast, config_json
+from .run_logger import check_logger, log_evaluation
 from .run_dir import METRICS, RESULTS, dataset_provenance, load_trained_model_and_checkpoint, read_json
 from .seeds import random_input_seed
 from .windows import split_window
@@ -162,8 +163,11 @@ def evaluate_model(model, cfg: TrainConfig, progress: bool = True) -> dict:
     return results
 
 
-def evaluate_run(run_dir: str | os.PathLike, progress: bool = True, overrides: dict | None = None) -> dict:
-    """Evaluate a run's last checkpoint and write results.json beside it."""
+def evaluate_run(run_dir: str | os.PathLike, progress: bool = True, overrides: dict | None = None,
+                 logger: str = "none") -> dict:
+    """Evaluate a run's last checkpoint and write results.json beside it; with a logger (csv, tensorboard, wandb,
+    mlflow) also log the numbers there, as eval/<name> at the checkpoint's step (run_logger.log_evaluation)."""
+    check_logger(logger)
     run_dir = Path(run_dir)
     model, cfg, ckpt = load_trained_model_and_checkpoint(run_dir)
     step = int(ckpt["step"])
@@ -178,6 +182,7 @@ def evaluate_run(run_dir: str | os.PathLike, progress: bool = True, overrides: d
     old = read_json(run_dir / RESULTS, "results file") if (run_dir / RESULTS).exists() else {}
     old.update({"eval": results})
     atomic_write_text(run_dir / RESULTS, json.dumps(old, indent=1))
+    log_evaluation(logger, run_dir, results, json.loads(config_json(cfg)))
     return results
 
 

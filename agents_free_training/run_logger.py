@@ -52,3 +52,13 @@ def log_record(logger: Logger | None, record: dict) -> None:
     for name, value in record.items():
         if name != "step" and isinstance(value, (int, float)) and not isinstance(value, bool):
             logger.log_scalar(name, float(value), step=record["step"])
+
+
+def log_evaluation(kind: str, run_dir: Path, results: dict, hparams: dict) -> None:
+    """An evaluation's numbers (P1, P2, S1, S2, the constant predictor's, P1 by ball class, ...) as scalars named
+    eval/<name> (eval/P1_by_ball.<class>.P1 for the split) at the checkpoint's step, in the run's logger."""
+    logger = make_logger(kind, Path(run_dir), hparams)
+    if logger is None:
+        return
+    scalars = {f"eval/{k}": v for k, v in flatten(results).items() if k != "step"}
+    log_record(logger, {**scalars, "step": int(results["step"])})

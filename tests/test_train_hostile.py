@@ -292,6 +292,20 @@ def test_a_csv_logger_mirrors_the_metrics_log_and_resumes_are_recorded(tmp_path,
     assert not (tmp_path / "r2").exists()  # refused before anything was written
 
 
+def test_a_csv_logger_gets_the_evaluation_too(tmp_path, data_root, capsys):
+    from agents_free_training.run_logger import flatten
+
+    run = tmp_path / "r"
+    code, _, err = run_cli(capsys, "train", "--protocol", "tiny", "--steps", "2", "--data-root", data_root,
+                           "--threads", "1", "--run-dir", run, "--logger", "csv", "--quiet")
+    assert code == 0, err
+    results = flatten(json.loads((run / "results.json").read_text())["eval"])
+    scalars = run / "logs" / "r" / "scalars" / "eval"
+    for name in ("P1", "P2", "S1", "S2", "P1_constant", "P1_by_ball.contact.share"):
+        lines = (scalars / f"{name}.csv").read_text().splitlines()
+        assert lines == [f"2,{float(results[name])}"], (name, lines)
+
+
 def test_absurdly_large_finite_predictions_are_an_eval_overflow(data_root):
     """A 50-step native ones+replicate run evaluated to P1 7.6e33 with every prediction finite: a blow-up, not a
     prediction, and it used to read as an ordinary 'fails'."""
