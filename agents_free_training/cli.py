@@ -24,6 +24,7 @@ LIBRARY_FIELD_FLAGS = {
     "train": {"run_dir": "--run-dir"},
     "eval": {"run_dir": ""},
     "export": {"root": "", "out": "", "chunk_videos": "--chunk-videos"},
+    "predict": {"run_dir": "", "test_data": "--data", "eval_t_pred": "--steps", "eval_window_stride": "--window-stride"},
 }
 """Library field names that are not a flag's dest, by command ("" for a positional argument: the name is dropped)."""
 
@@ -186,7 +187,18 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
     d.add_argument("--test-videos", type=int, metavar="N", help="test videos (default 20)")
     _add_quiet(d)
     add_export_parser(sub)
+    add_predict_parser(sub)
     return p, dict(sub.choices)
+
+
+def add_predict_parser(sub) -> None:
+    x = sub.add_parser("predict", help="a run's predicted pixel trajectories for a dataset's windows (.npz)")
+    x.add_argument("run", help="a training run directory")
+    x.add_argument("--data", required=True, metavar="DIR", help="dataset directory whose windows are predicted")
+    x.add_argument("--out", required=True, metavar="FILE",
+                   help="a .npz of boxes [W, T, N, 4] and centres [W, T, N, 2] px, true_boxes, video, start")
+    x.add_argument("--steps", type=int, metavar="N", help="predicted steps per window (default: the run's eval_t_pred)")
+    x.add_argument("--window-stride", type=int, metavar="K", help="every k-th window start (default: the run's)")
 
 
 def add_export_parser(sub) -> None:

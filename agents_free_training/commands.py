@@ -237,8 +237,16 @@ def cmd_export(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     return 0
 
 
+def cmd_predict(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from .predict import load_run, predict_dataset
+
+    result = predict_dataset(load_run(a.run), a.data, a.out, num_steps=a.steps, window_stride=a.window_stride)
+    print(f"{a.out}: {result['boxes'].shape[0]} windows x {result['boxes'].shape[1]} steps of pixel boxes and centres")
+    return 0
+
+
 COMMANDS = {"generate": cmd_generate, "verify": cmd_verify, "show": cmd_show, "train": cmd_train, "eval": cmd_eval,
-            "export": cmd_export,
+            "export": cmd_export, "predict": cmd_predict,
             "study": cmd_study, "probe": cmd_probe, "demo": cmd_demo, "bench": cmd_bench}
 """Subcommand name -> its function, called with the parsed flags and the subcommand's own parser (train re-emits
 its flags from it for the processes of --nproc)."""
