@@ -59,9 +59,20 @@ def _add_quiet(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
+def package_version() -> str:
+    """The installed simb's version (pyproject.toml's), or "unknown" when run from a tree that was never installed."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("simb")
+    except PackageNotFoundError:
+        return "unknown (not installed: pip install -e .)"
+
+
 def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParser]]:
     """The `simb` parser and its subcommands' parsers by name (for naming flags in error messages)."""
     p = OneLineParser(prog="simb", description="Billiard scenes, TorchRL envs and the RPCIN position study")
+    p.add_argument("--version", action="version", version=f"simb {package_version()}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     g = sub.add_parser("generate", help="generate a dataset (tensordict memmap directory)")

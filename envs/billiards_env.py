@@ -502,8 +502,8 @@ class PassivePolicy(TensorDictModuleBase):
     """Writes zero impulses: the agents-free policy, under which a BilliardsEnv follows the plain SimB dynamics.
 
     Agents-free rollouts are `env.rollout(T, policy=PassivePolicy(env))`. Do not drop the policy: with
-    `policy=None`, TorchRL's rollout and collectors draw random actions from the action spec, i.e. N(0, 1)
-    impulses on every ball at every step.
+    `policy=None`, TorchRL's rollout and collectors draw random actions from the action spec, i.e. impulses
+    uniform in [-max_impulse, max_impulse] on every ball at every step.
 
     Holds only the action's shape, dtype and device (not the env), so it pickles cheaply to collector workers.
 

@@ -59,3 +59,12 @@ def test_kernels_package_still_exports_the_simulator():
     assert BilliardSim is simulator.BilliardSim and kernels.OUTPUTS is simulator.OUTPUTS
     with pytest.raises(AttributeError, match="no_such_name"):
         kernels.no_such_name  # noqa: B018
+
+
+def test_simb_version_prints_the_package_version(capsys):
+    from importlib.metadata import version
+
+    from agents_free_training.cli import main
+
+    assert main(["--version"]) == 0
+    assert capsys.readouterr().out == f"simb {version('simb')}\n"
