@@ -238,7 +238,7 @@ def cmd_export(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
 
 def cmd_predict(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    from .predict import load_run, predict_dataset
+    from .predict import load_run, predict_dataset  # loaded by this command only: the others never need it
 
     result = predict_dataset(load_run(a.run), a.data, a.out, num_steps=a.steps, window_stride=a.window_stride)
     print(f"{a.out}: {result['boxes'].shape[0]} windows x {result['boxes'].shape[1]} steps of pixel boxes and centres")
