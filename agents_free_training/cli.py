@@ -23,6 +23,8 @@ LIBRARY_FIELD_FLAGS = {
     "verify": {"root": ""},
     "train": {"run_dir": "--run-dir"},
     "eval": {"run_dir": ""},
+    "export": {"root": "", "out": "", "chunk_videos": "--chunk-videos"},
+    "predict": {"run_dir": "", "test_data": "--data", "eval_t_pred": "--steps", "eval_window_stride": "--window-stride"},
 }
 """Library field names that are not a flag's dest, by command ("" for a positional argument: the name is dropped)."""
 
@@ -57,9 +59,20 @@ def _add_quiet(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
+def package_version() -> str:
+    """The installed simb's version (pyproject.toml's), or "unknown" when run from a tree that was never installed."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("simb")
+    except PackageNotFoundError:
+        return "unknown (not installed: pip install -e .)"
+
+
 def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParser]]:
     """The `simb` parser and its subcommands' parsers by name (for naming flags in error messages)."""
     p = OneLineParser(prog="simb", description="Billiard scenes, TorchRL envs and the RPCIN position study")
+    p.add_argument("--version", action="version", version=f"simb {package_version()}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     g = sub.add_parser("generate", help="generate a dataset (tensordict memmap directory)")
@@ -102,8 +115,8 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
                    help="start from this config (a run's config.json re-runs that run); flags given still override")
     t.add_argument("--print-config", action="store_true", help="print the resolved config as JSON and run nothing")
     t.add_argument("--logger", default="none", choices=LOGGERS,
-                   help="also mirror metrics.jsonl and the config into a TorchRL logger under RUN/logs (csv needs no "
-                        "extra; tensorboard, wandb, mlflow: pip install -e .[NAME]) (default none)")
+                   help="also mirror metrics.jsonl, the config and the evaluation (eval/P1, ...) into a TorchRL logger "
+                        "under RUN/logs (csv needs no extra; tensorboard, wandb, mlflow: pip install -e .[NAME]) (default none)")
     t.add_argument("--eval", action=argparse.BooleanOptionalAction, default=True,
                    help="evaluate the last checkpoint at the end (default: yes)")
     t.add_argument("--nproc", type=int, metavar="K",
@@ -119,6 +132,8 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
     e.add_argument("--eval-window-stride", type=int, metavar="K", help="every k-th window start (default: the run's)")
     e.add_argument("--precise-bn-batches", type=int, metavar="N",
                    help="recompute BatchNorm statistics from N training batches first (default: the run's, usually 0)")
+    e.add_argument("--logger", default="none", choices=LOGGERS,
+                   help="also log the numbers as eval/<name> into a TorchRL logger under RUN/logs (default none)")
     _add_quiet(e)
 
     st = sub.add_parser("study", help="run an experiment of the study (E1..E5) or draw feature maps (maps)")
@@ -182,7 +197,31 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
     d.add_argument("--train-videos", type=int, metavar="N", help="training videos (default 200)")
     d.add_argument("--test-videos", type=int, metavar="N", help="test videos (default 20)")
     _add_quiet(d)
+    add_export_parser(sub)
+    add_predict_parser(sub)
     return p, dict(sub.choices)
+
+
+def add_predict_parser(sub) -> None:
+    x = sub.add_parser("predict", help="a run's predicted pixel trajectories for a dataset's windows (.npz)")
+    x.add_argument("run", help="a training run directory")
+    x.add_argument("--data", required=True, metavar="DIR", help="dataset directory whose windows are predicted")
+    x.add_argument("--out", required=True, metavar="FILE",
+                   help="a .npz of boxes [W, T, N, 4] and centres [W, T, N, 2] px, true_boxes, video, start")
+    x.add_argument("--steps", type=int, metavar="N", help="predicted steps per window (default: the run's eval_t_pred)")
+    x.add_argument("--window-stride", type=int, metavar="K", help="every k-th window start (default: the run's)")
+
+
+def add_export_parser(sub) -> None:
+    x = sub.add_parser("export", help="write a dataset in another code base's layout (rpin: the published RPIN's SimB)")
+    x.add_argument("dataset", help="a generated dataset directory")
+    x.add_argument("out", help="output directory (rpin: OUT/<split>.hkl, OUT/<split>/<video>/, OUT/<split>/<video>.pkl)")
+    x.add_argument("--format", required=True, choices=("rpin",),
+                   help="rpin: the hickle file and box annotations RPIN's SimB loader reads (pip install -e .[rpin])")
+    x.add_argument("--split", metavar="NAME", help="split name of the files (default: the dataset's split)")
+    x.add_argument("--chunk-videos", type=int, metavar="N",
+                   help="videos converted at a time; memory grows with it (default: ~64 MB of frames)")
+    x.add_argument("--force", action="store_true", help="replace an earlier export of the split")
 
 
 def main(argv: list[str] | None = None) -> int:

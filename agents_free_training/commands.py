@@ -124,7 +124,7 @@ def cmd_train(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     print(f"{run_dir}: {result.steps} steps, final loss {result.final_loss:.5g}, "
           f"{result.samples_per_s:.1f} samples/s, data wait {100 * result.data_wait_fraction:.1f}% of step time")
     if a.eval:
-        print(f"{run_dir}: " + one_line(evaluate_run(run_dir, progress=not a.quiet)))
+        print(f"{run_dir}: " + one_line(evaluate_run(run_dir, progress=not a.quiet, logger=a.logger)))
     return 0
 
 
@@ -133,7 +133,7 @@ def cmd_eval(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         raise StudyError(f"run_dir={a.run_dir!r}: no {CHECKPOINT} there (not a training run directory)")
     given = dict(test_data=a.test_data, eval_window_stride=a.eval_window_stride, precise_bn_batches=a.precise_bn_batches)
     overrides = {k: v for k, v in given.items() if v is not None}
-    results = evaluate_run(a.run_dir, progress=not a.quiet, overrides=overrides)
+    results = evaluate_run(a.run_dir, progress=not a.quiet, overrides=overrides, logger=a.logger)
     print(f"{a.run_dir}: " + one_line(results))
     if "P1_by_ball" in results:
         print("  " + by_ball_line(results["P1_by_ball"]))
@@ -229,7 +229,24 @@ def cmd_bench(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     return subprocess.call([sys.executable, str(script), *(["--quick"] if a.quick else [])])
 
 
+def cmd_export(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from kernels.export_rpin import export_rpin  # hickle and h5py: an optional extra, imported when exporting
+
+    hkl = export_rpin(a.dataset, a.out, split=a.split, chunk_videos=a.chunk_videos, force=a.force)
+    print(f"wrote {hkl} and {hkl.with_suffix('')}/ (RPIN SimB layout)")
+    return 0
+
+
+def cmd_predict(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from .predict import load_run, predict_dataset  # loaded by this command only: the others never need it
+
+    result = predict_dataset(load_run(a.run), a.data, a.out, num_steps=a.steps, window_stride=a.window_stride)
+    print(f"{a.out}: {result['boxes'].shape[0]} windows x {result['boxes'].shape[1]} steps of pixel boxes and centres")
+    return 0
+
+
 COMMANDS = {"generate": cmd_generate, "verify": cmd_verify, "show": cmd_show, "train": cmd_train, "eval": cmd_eval,
+            "export": cmd_export, "predict": cmd_predict,
             "study": cmd_study, "probe": cmd_probe, "demo": cmd_demo, "bench": cmd_bench}
 """Subcommand name -> its function, called with the parsed flags and the subcommand's own parser (train re-emits
 its flags from it for the processes of --nproc)."""
