@@ -3,12 +3,16 @@
 # Quiet: one line per step; pip's own output goes to .venv/setup.log and is shown in full only when a step fails.
 #   bash scripts/setup.sh             the core packages (requirements.lock)
 #   bash scripts/setup.sh --cluster   also the optional cluster extra, Ray (requirements-cluster.lock; tests use it)
+#   bash scripts/setup.sh --rpin      also the optional rpin extra, h5py and hickle (requirements-rpin.lock), for
+#                                     `simb export --format rpin`
 set -euo pipefail
 cluster=0
+rpin=0
 for arg in "$@"; do
   case $arg in
     --cluster) cluster=1 ;;
-    *) echo "setup: unknown argument '$arg' (allowed: --cluster)" >&2; exit 2 ;;
+    --rpin) rpin=1 ;;
+    *) echo "setup: unknown argument '$arg' (allowed: --cluster, --rpin)" >&2; exit 2 ;;
   esac
 done
 cd "$(dirname "$0")/.."
@@ -44,6 +48,13 @@ if [ "$cluster" = 1 ] && { [ ! -f "$cluster_stamp" ] || ! cmp -s requirements-cl
   echo "setup: installing the cluster extra (Ray, about 80 MB download, 250 MB installed; log in $log)"
   step "installing the cluster extra" python -m pip install -q --disable-pip-version-check -r requirements-cluster.lock
   cp requirements-cluster.lock "$cluster_stamp"
+fi
+rpin_stamp=.venv/.simb-requirements-rpin
+if [ "$rpin" = 1 ] && { [ ! -f "$rpin_stamp" ] || ! cmp -s requirements-rpin.lock "$rpin_stamp"; }; then
+  echo "setup: installing the rpin extra (h5py, hickle; log in $log)"
+  # -c: the extra must not move a pinned core package (numpy above all).
+  step "installing the rpin extra" python -m pip install -q --disable-pip-version-check -r requirements-rpin.lock -c requirements.lock
+  cp requirements-rpin.lock "$rpin_stamp"
 fi
 step "installing simb (editable)" python -m pip install -q --disable-pip-version-check --no-deps --no-build-isolation -e .
 echo "setup: .venv ready"
