@@ -1,8 +1,13 @@
-"""The Python quick start (examples/quickstart.py) and `simb predict`: train, evaluate, predict pixel trajectories."""
+"""The README's Python quick start runs as written (rollout, training, evaluation, prediction and its plot), and
+`simb predict` writes the same pixel trajectories as the Python function."""
 
 from __future__ import annotations
 
-import importlib.util
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -10,6 +15,9 @@ import torch
 from agents_free_training.cli import main
 from agents_free_training.predict import load_run, pixel_boxes, predict_trajectories
 from agents_free_training.windows import normalise_boxes
+from kernels.generate import read_video
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_pixel_boxes_invert_the_models_normalisation():
@@ -17,21 +25,24 @@ def test_pixel_boxes_invert_the_models_normalisation():
     assert torch.allclose(pixel_boxes(normalise_boxes(px, 64, 96), 64, 96), px, atol=1e-5)
 
 
-def test_the_quickstart_trains_evaluates_predicts_and_plots(tmp_path, repo_root, capsys):
-    spec = importlib.util.spec_from_file_location("quickstart", repo_root / "examples" / "quickstart.py")
-    quickstart = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(quickstart)
-    out = quickstart.quickstart(str(tmp_path), steps=4)
-    assert "P1 " in capsys.readouterr().out and out["plot"].stat().st_size > 1000
-    assert out["prediction"].centres.shape == (1, 20, 3, 2)
-    # The command writes the same numbers for the dataset's windows as the function gives.
+def test_the_readme_quick_start_runs_and_predict_agrees_with_it(tmp_path):
+    blocks = re.findall(r"```python\n(.*?)```", (ROOT / "README.md").read_text(), re.S)
+    assert len(blocks) == 3, "the quick start's rollout, training and prediction blocks"
+    code = "import matplotlib\nmatplotlib.use('Agg')\n" + "\n".join(blocks)
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "TQDM_DISABLE": "1"}
+    r = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    run_dir = tmp_path / "runs" / "quick"
+    assert (run_dir / "results.json").exists() and (tmp_path / "prediction.png").stat().st_size > 5_000
+    # The command writes, for the dataset's first window (video 0's first frames), what the function gives.
     test_data = next((tmp_path / "data").glob("*test*"))
-    assert main(["predict", str(tmp_path / "run"), "--data", str(test_data), "--out", str(tmp_path / "p.npz"),
-                 "--steps", "20"]) == 0
+    assert main(["predict", str(run_dir), "--data", str(test_data), "--out", str(tmp_path / "p.npz"), "--steps", "20"]) == 0
     saved = np.load(tmp_path / "p.npz")
     assert saved["boxes"].shape == saved["true_boxes"].shape and saved["centres"].shape[1:] == (20, 3, 2)
     assert saved["video"][0] == 0 and saved["start"][0] == 0
-    np.testing.assert_allclose(saved["centres"][0], out["prediction"].centres[0].numpy(), rtol=0, atol=1e-5)
-    run = load_run(tmp_path / "run")
-    first = predict_trajectories(run, torch.zeros(2, 4, 64, 64, 3, dtype=torch.uint8), torch.full((2, 4, 3, 4), 8.0), 5)
-    assert first.boxes.shape == (2, 5, 3, 4)
+    run = load_run(run_dir)
+    t_ref = run.config.t_ref
+    video = read_video(test_data, 0)
+    pred = predict_trajectories(run, torch.from_numpy(video["pixels"][None, :t_ref].copy()),
+                                torch.from_numpy(video["boxes"][None, :t_ref].copy()), 20)
+    np.testing.assert_allclose(saved["centres"][0], pred.centres[0].numpy(), rtol=0, atol=1e-5)
