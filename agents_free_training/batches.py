@@ -12,7 +12,7 @@ from torch import Tensor
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from envs.window_sources import DatasetWindows, EnvWindows
-from kernels.generate import dataset_mismatch, generate_dataset, read_meta
+from kernels.generate import check_dataset_files, dataset_mismatch, generate_dataset, read_meta
 from kernels.scene_config import PRESETS
 
 from .errors import StudyError
@@ -45,11 +45,13 @@ def ensure_dataset(cfg: TrainConfig, split: str, progress: bool = True, workers:
                                  num_balls=model.num_balls, frames=cfg.frames, fingerprint=False)
         if diffs:
             raise StudyError(f"{split}_data={given!r}: does not fit the run ({'; '.join(diffs)})")
+        check_dataset_files(root, f"{split}_data")  # before anything maps it, and before any work
         return root
     videos = cfg.train_videos if split == "train" else cfg.test_videos
     diffs = dataset_mismatch(meta, preset=cfg.preset, scene_config=PRESETS[cfg.preset], frames=cfg.frames,
                              videos=videos, split=split, seed=cfg.data_seed)
     if not diffs:
+        check_dataset_files(root, "data_root")
         return root
     # The cache directory is simb's own: anything in it that does not fit is remade, an unfinished one resumed.
     stale = meta is not None and any(not d.startswith("complete:") for d in diffs)

@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 from kernels.atomic_files import atomic_write_text
-from kernels.generate import generate_dataset, parse_shard, verify_dataset
+from kernels.generate import check_dataset_files, generate_dataset, parse_shard, verify_dataset
 from kernels.scene_config import PRESETS, preset
 from kernels.show import show_video
 from kernels.simb_errors import SimbError
@@ -77,6 +77,7 @@ def cmd_generate(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
 
 def cmd_verify(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    check_dataset_files(a.dir, "dir")  # files of other sizes than recorded: refused (exit 2), as by every reader
     report = verify_dataset(a.dir)
     print(report.message)
     return 0 if report.ok else 1

@@ -11,10 +11,10 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage, ReplayBuffer, SliceSampler
 
 from kernels import SceneConfig
-from kernels.generate import read_meta
+from kernels.generate import FORMAT, check_dataset_files, read_meta
 
 from .billiards_env import BilliardsEnv, PassivePolicy
-from .env_errors import is_int, need
+from .env_errors import EnvError, is_int, need
 
 WINDOW_KEYS = ("pixels", "boxes")
 """The sample format shared by every source: pixels uint8 [..., L, H, W, 3] and boxes float32 [..., L, N, 4]."""
@@ -72,13 +72,20 @@ class DatasetWindows(torch.utils.data.Dataset):
         self.keys = _check_keys(keys)
         self.root = Path(root)
         need((self.root / "meta.json").is_file(), f"root={str(root)!r}: not a tensordict memmap dataset (no meta.json)")
-        self.data = TensorDict.load_memmap(self.root)
+        self.meta = read_meta(self.root) or {}
+        if self.meta.get("format") == FORMAT:
+            check_dataset_files(self.root)  # a file of another size than recorded is refused before it is mapped
+        try:
+            # Read-only (copy-on-write) mappings: nothing a reader does reaches the files, and a short file is an
+            # error here instead of being extended with zeros.
+            self.data = TensorDict.load_memmap(self.root, mode="r")
+        except (RuntimeError, OSError, ValueError, KeyError) as e:
+            raise EnvError(f"root={str(root)!r}: cannot be mapped ({' '.join(str(e).split())})") from None
         missing = [k for k in self.keys if k not in self.data.keys()]
         need(not missing, f"keys={list(self.keys)!r}: {missing} not in the dataset at {str(root)!r} (it has {', '.join(sorted(self.data.keys()))})")
         self.videos, self.frames = self.data[self.keys[0]].shape[:2]
         need(L <= self.frames, f"t_ref={t_ref}, t_pred={t_pred}: t_ref + t_pred = {L} is longer than the dataset's {self.frames} frames per video")
         self.starts_per_video = self.frames - L + 1
-        self.meta = read_meta(self.root) or {}
         # Videos and frames flattened into one row axis: a window is L consecutive rows, gathered by index_select.
         self._rows = {k: self.data[k].reshape(self.videos * self.frames, *self.data[k].shape[2:]) for k in self.keys}
         self._offsets = torch.arange(L, dtype=torch.int64)  # [L]

@@ -946,20 +946,36 @@ def _dataset_meta(root: Path) -> dict:
 
 
 def _file_problems(root: Path, meta: dict) -> list[str]:
-    """Missing, truncated or overlong memmap files (their sizes against the metadata)."""
+    """Missing, truncated or overlong memmap files (their sizes against the metadata), each naming its path."""
     problems = []
     for k, (shape, dt) in _meta_fields(meta).items():
         expected = shape[0] * _row_bytes(shape, dt)
+        path = root / f"{k}.memmap"
         try:
-            size = (root / f"{k}.memmap").stat().st_size
+            size = path.stat().st_size
         except FileNotFoundError:
-            problems.append(f"{k}.memmap is missing")
+            problems.append(f"{path} is missing")
             continue
         if size < expected:
-            problems.append(f"{k}.memmap is truncated ({size} of {expected} bytes)")
+            problems.append(f"{path} is truncated ({size} of {expected} bytes)")
         elif size > expected:
-            problems.append(f"{k}.memmap is too long ({size} bytes, expected {expected})")
+            problems.append(f"{path} is too long ({size} bytes, expected {expected})")
     return problems
+
+
+DAMAGED_HINT = "the dataset is damaged; regenerate it with simb generate --force"
+"""How every reader ends a refusal of a dataset whose files do not have the sizes its metadata records."""
+
+
+def check_dataset_files(root: str | os.PathLike, name: str = "root") -> None:
+    """SimbError, in one line naming each file and its size against the metadata's, unless every memmap file of the
+    dataset at root has exactly the size its metadata records (checked by stat alone, before anything maps a file:
+    a shared mapping of a short file would extend it with zeros). `name` is the argument the caller was given."""
+    root = Path(root)
+    meta = _dataset_meta(root)
+    problems = _file_problems(root, meta)
+    if problems:
+        raise SimbError(f"{name}={str(root)!r}: {'; '.join(problems)}: {DAMAGED_HINT}")
 
 
 def _finished_chunks(root: Path, meta: dict) -> dict[int, str]:
@@ -1000,10 +1016,9 @@ def read_video(root: str | os.PathLike, video: int, keys=("pixels", "boxes")) ->
     V, cs = meta["videos"], meta["chunk_size"]
     if isinstance(video, bool) or not isinstance(video, int) or not 0 <= video < V:
         raise SimbError(f"video={video!r}: the dataset holds videos 0..{V - 1}")
-    problems = [p for p in _file_problems(root, meta) if p.split(".memmap")[0] in keys]
+    problems = [p for p in _file_problems(root, meta) if Path(p.split(".memmap")[0]).name in keys]
     if problems:
-        raise SimbError(f"video={video}: cannot be read: in {str(root)!r}, {'; '.join(problems)} (the dataset is "
-                        f"damaged; regenerate it with force=True)")
+        raise SimbError(f"video={video}: cannot be read: {'; '.join(problems)}: {DAMAGED_HINT}")
     chunk, n_chunks = video // cs, -(-V // cs)
     done = _finished_chunks(root, meta)
     if chunk not in done:
@@ -1041,8 +1056,7 @@ def verify_dataset(root: str | os.PathLike) -> VerifyReport:
     complete = bool(meta.get("complete"))
     problems = _file_problems(root, meta)
     if problems:
-        return VerifyReport(False, complete, [], f"{root}: {'; '.join(problems)}: the data is damaged; regenerate it "
-                                                 f"with force=True")
+        return VerifyReport(False, complete, [], f"{root}: {'; '.join(problems)}: {DAMAGED_HINT}")
     recorded = _finished_chunks(root, meta)
     fields = _meta_fields(meta)
     bad = []
@@ -1076,6 +1090,7 @@ def verify_dataset(root: str | os.PathLike) -> VerifyReport:
 __all__ = [
     "generate_dataset",
     "verify_dataset",
+    "check_dataset_files",
     "render_videos",
     "read_meta",
     "read_video",

@@ -192,7 +192,7 @@ def test_verify_and_show_on_a_read_only_mount(tmp_path, capsys):
         root = small(mnt / "d")
         os.truncate(root / "boxes.memmap", 10)
         subprocess.run(["mount", "-o", "remount,ro", str(mnt)], check=True)
-        assert main(["verify", str(root)]) == 1
+        assert main(["verify", str(root)]) == 2  # damaged files: refused, as by every reader
         cap = capsys.readouterr()
         lines = (cap.out + cap.err).strip().splitlines()
         assert len(lines) == 1 and "boxes.memmap" in lines[0] and "truncated" in lines[0], lines
