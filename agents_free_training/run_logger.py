@@ -7,6 +7,8 @@ from pathlib import Path
 
 from torchrl.record.loggers import Logger, get_logger
 
+from kernels.atomic_files import atomic_write_text
+
 from .cli_choices import LOGGERS
 from .errors import StudyError
 
@@ -24,14 +26,35 @@ def check_logger(kind: str) -> None:
         raise StudyError(f"logger={kind!r}: needs the {package} package (pip install -e .[{kind}])")
 
 
-def make_logger(kind: str, run_dir: Path, hparams: dict) -> Logger | None:
-    """A TorchRL logger writing under run_dir/logs (experiment = the run's name), hparams logged once; None for none."""
+def make_logger(kind: str, run_dir: Path, hparams: dict, resume_step: int = 0) -> Logger | None:
+    """A TorchRL logger writing under run_dir/logs (experiment = the run's name), hparams logged once; None for none.
+
+    resume_step: the step the run goes on from; rows a csv logger wrote after it (by a run killed before its next
+    checkpoint) are dropped first, so that its files hold each step once, as metrics.jsonl does."""
     check_logger(kind)
     if kind == "none":
         return None
+    if kind == "csv":
+        drop_csv_rows_after(run_dir / "logs" / run_dir.name / "scalars", resume_step)
     logger = get_logger(kind, logger_name=str(run_dir / "logs"), experiment_name=run_dir.name)
     logger.log_hparams(flatten(hparams))
     return logger
+
+
+def drop_csv_rows_after(scalars_dir: Path, step: int) -> None:
+    """Keep only the `step,value` rows up to `step` in each csv file of a csv logger (a row cut by a kill, and what
+    follows it, goes too)."""
+    for path in sorted(scalars_dir.glob("*.csv")) if scalars_dir.is_dir() else []:
+        keep = []
+        for line in path.read_text().splitlines():
+            try:
+                if int(line.split(",")[0]) > step or len(line.split(",")) != 2:
+                    break
+                float(line.split(",")[1])
+            except ValueError:
+                break
+            keep.append(line)
+        atomic_write_text(path, "".join(ln + "\n" for ln in keep))
 
 
 def flatten(d: dict, prefix: str = "") -> dict:

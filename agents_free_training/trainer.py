@@ -222,7 +222,7 @@ class Trainer:
                 self._record_resume(start)
             if world is not None:
                 world.announce_setup(ckpt)
-        logger = make_logger(self.logger, self.run_dir, json.loads(config_json(cfg))) if self.main else None
+        logger = make_logger(self.logger, self.run_dir, json.loads(config_json(cfg)), start) if self.main else None
         if self.main:
             self._truncate_metrics(start)
         if self.progress:

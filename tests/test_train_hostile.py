@@ -292,6 +292,24 @@ def test_a_csv_logger_mirrors_the_metrics_log_and_resumes_are_recorded(tmp_path,
     assert not (tmp_path / "r2").exists()  # refused before anything was written
 
 
+def test_a_csv_logger_holds_each_step_once_after_a_kill_before_any_checkpoint(tmp_path, data_root, monkeypatch):
+    """The csv files used to keep the killed run's rows, and the resumed run appended the same steps again."""
+    cfg = tiny(data_root, steps=6, log_every=1, checkpoint_every=100)
+    real = kill_at_call(monkeypatch, 5)
+    with pytest.raises(KeyboardInterrupt):
+        Trainer(cfg, tmp_path / "r", progress=False, logger="csv").run()
+    scalars = tmp_path / "r" / "logs" / "r" / "scalars"
+    with open(scalars / "loss.csv", "a") as f:
+        f.write("5,0.12")  # a row cut by the kill
+    monkeypatch.setattr(train_mod, "train_step", real)
+    Trainer(cfg, tmp_path / "r", progress=False, logger="csv").run()
+    metrics = [json.loads(line) for line in (tmp_path / "r" / "metrics.jsonl").read_text().splitlines()]
+    for name in ("loss", "lr", "wall_time_s"):
+        rows = [line.split(",") for line in (scalars / f"{name}.csv").read_text().splitlines()]
+        assert [(int(s), float(v)) for s, v in rows] == [(m["step"], float(m[name])) for m in metrics], name
+    assert [m["step"] for m in metrics] == [1, 2, 3, 4, 5, 6]
+
+
 def test_absurdly_large_finite_predictions_are_an_eval_overflow(data_root):
     """A 50-step native ones+replicate run evaluated to P1 7.6e33 with every prediction finite: a blow-up, not a
     prediction, and it used to read as an ordinary 'fails'."""
