@@ -143,6 +143,8 @@ def cmd_eval(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
 def cmd_study(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     out = Path(a.out) if a.out else Path("studies") / a.experiment
+    if out.exists() and not out.is_dir():
+        raise StudyError(f"out={str(out)!r}: exists and is not a directory; give a study directory")
     base = overrides_from_args(a)
     if a.runs and not Path(a.runs).is_dir():  # a mistyped folder would quietly draw untrained models
         raise StudyError(f"runs={a.runs!r}: no such directory; give a study's runs/ folder, e.g. "

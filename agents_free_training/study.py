@@ -193,6 +193,15 @@ def _flat(d: dict, prefix: str = "") -> dict:
     return flat
 
 
+PATH_FIELDS = ("data_root", "train_data", "test_data")
+"""Config fields that name a folder: two spellings of one folder (relative and absolute, or through a link) are one."""
+
+
+def _same_paths(flat: dict) -> dict:
+    """flat with each path field as the folder it names, from the current directory."""
+    return {k: os.path.realpath(v) if k in PATH_FIELDS and isinstance(v, str) else v for k, v in flat.items()}
+
+
 def adopt_runs(experiment: str, out: str | Path, seeds: list[int], base_overrides: dict, source: str | Path,
                cells: list[str] | None = None) -> tuple[list[str], list[str]]:
     """Copy into out/runs each finished run of another study directory that is exactly a run this study would train
@@ -215,7 +224,7 @@ def adopt_runs(experiment: str, out: str | Path, seeds: list[int], base_override
         theirs = source / "runs" / job.name
         if job.run_dir.exists() or not has_results(theirs):
             continue
-        mine_fields, their_fields = _flat(to_dict(job.cfg)), _flat(to_dict(read_run_config(theirs)))
+        mine_fields, their_fields = (_same_paths(_flat(to_dict(c))) for c in (job.cfg, read_run_config(theirs)))
         fields = sorted(k for k in mine_fields.keys() | their_fields.keys() if mine_fields.get(k) != their_fields.get(k))
         if fields:  # e.g. another --data-root or --threads: not the run this study would train
             skipped.append(f"{job.name}: its config differs: " + ", ".join(
@@ -497,6 +506,9 @@ def by_ball_section(split: list[tuple[Cell, FinishedRun]], plot: Path | None = N
 def write_report(experiment: str, out: Path, cells: list[Cell] | None = None) -> Path:
     """report.md (P1 and P2 tables, mean ± std over seeds, ✗ = fails to encode position), summary.json, a plot."""
     out = Path(out)
+    if not out.is_dir():
+        raise StudyError(f"out={str(out)!r}: {'is not a directory' if out.exists() else 'no such directory'}: no "
+                         f"study there to report on (run the study first, or give the --out it wrote)")
     runs = finished_runs(out)
     rows = collect(experiment, out, cells, runs)
     atomic_write_text(out / "summary.json", json.dumps(rows, indent=1))

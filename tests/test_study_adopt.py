@@ -168,3 +168,28 @@ def test_an_adopter_sigkilled_mid_copy_leaves_no_run_and_the_next_one_adopts(tmp
     copy = e3 / "runs" / name
     assert sorted(p.name for p in copy.iterdir()) == ["adopted.json", "config.json", "metrics.jsonl", "results.json"]
     assert [r.folder for r in finished_runs(e3)] == [name]
+
+
+def test_a_relative_and_an_absolute_data_root_naming_one_folder_are_one_run(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    e1, e3 = Path("E1-x"), Path("E3-x")
+    name = fake_run(e1, "simb-fixed_random-zeros-p1-bias", 0, base={**BASE, "data_root": "data"})
+    adopted, differ = adopt_runs("E3", e3, [0], {**BASE, "data_root": str(tmp_path / "data")}, e1)
+    assert adopted == [name] and differ == [], differ
+
+
+@pytest.mark.parametrize("case", ["report-only", "adopts-nothing", "out-is-a-file"])
+def test_a_study_with_nothing_to_report_or_a_file_for_out_is_one_line(case, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    fake_run(Path("E1-x"), "simb-fixed_random-zeros-p1-bias", 0, base={**BASE, "threads": 2})  # not this study's
+    args = ["study", "--experiment", "E3", "--protocol", "tiny", "--data-root", "data", "--threads", "1", "--seeds",
+            "0", "--quiet", "--report-only", "--out", "new"]
+    if case == "adopts-nothing":
+        args += ["--adopt-from", "E1-x"]
+    if case == "out-is-a-file":
+        Path("new").write_text("x")
+        args.remove("--report-only")
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert [line for line in err if "error" in line] == err[-1:] and err[-1].startswith("simb study: error: --out 'new'")
+    assert "Traceback" not in "".join(err) and (case == "out-is-a-file") == Path("new").exists()
