@@ -95,7 +95,7 @@ def train_overrides(a: argparse.Namespace) -> dict:
         return given
     saved = read_json(Path(a.config), "config file")
     saved = saved.get("config", saved)
-    if not isinstance(saved.get("model"), dict):
+    if not isinstance(saved, dict) or not isinstance(saved.get("model"), dict):
         raise StudyError(f"config={a.config!r}: needs a dict of TrainConfig fields with a 'model' dict")
     return {**saved, **given, "model": {**saved["model"], **given.get("model", {})}}
 
@@ -194,7 +194,19 @@ def cmd_study(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     return summary.exit_status
 
 
+def check_out_file(out: str | None) -> None:
+    """StudyError unless `out` (an --out FILE) can be written: checked before the work whose result it keeps."""
+    if out is None:
+        return
+    path = Path(out)
+    if path.is_dir():
+        raise StudyError(f"out={out!r}: is a directory; give a file name, e.g. {str(path / 'probe.json')!r}")
+    if not path.parent.is_dir():
+        raise StudyError(f"out={out!r}: its folder {str(path.parent)!r} does not exist; create it first")
+
+
 def cmd_probe(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    check_out_file(a.out)
     t0 = time.perf_counter()
     kw = dict(num_boxes=a.num_boxes, seed=a.seed, source=a.source, norm_statistics=a.norm_statistics)
     if a.run:

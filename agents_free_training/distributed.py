@@ -254,7 +254,7 @@ def _die_with_parent() -> None:
     except (OSError, AttributeError):
         return
     launcher = os.environ.get(LAUNCHER_PID_ENV)
-    if launcher and launcher.isdigit() and os.getppid() != int(launcher):
+    if launcher and launcher.isascii() and launcher.isdigit() and os.getppid() != int(launcher):
         os._exit(1)  # the launcher died before the request took effect
 
 

@@ -18,6 +18,7 @@ from kernels.atomic_files import atomic_write_text
 
 from .batches import EvalWindows, TrainBatches
 from .contacts import ball_classes, p1_by_class
+from .errors import StudyError
 from .norm_statistics import recompute_batchnorm_statistics
 from .run_config import TrainConfig, autocast
 from .run_dir import METRICS, RESULTS, dataset_provenance, load_trained_model_and_checkpoint, read_json
@@ -165,10 +166,11 @@ def evaluate_run(run_dir: str | os.PathLike, progress: bool = True, overrides: d
     step = int(ckpt["step"])
     if overrides:
         cfg = dataclasses.replace(cfg, **overrides)  # validated like every TrainConfig
+    nonfinite = nonfinite_grad_steps(run_dir)  # a damaged log is refused before the evaluation, not after it
     # The run's directory name, not its path: results stay true when the directory moves.
     results = {"run": run_dir.name, "step": step, "protocol": cfg.protocol, "seed": cfg.seed,
                **evaluate_model(model, cfg, progress=progress),
-               "nonfinite_grad_steps": nonfinite_grad_steps(run_dir),
+               "nonfinite_grad_steps": nonfinite,
                # Training's own clock (summed over resumes, as the checkpoint keeps it); eval_time_s is evaluation's.
                "train_wall_time_s": round(float(ckpt.get("train_time_s", float("nan"))), 3)}
     old = read_json(run_dir / RESULTS, "results file") if (run_dir / RESULTS).exists() else {}
@@ -182,7 +184,25 @@ def nonfinite_grad_steps(run_dir: Path) -> int:
     path = Path(run_dir) / METRICS
     if not path.exists():
         return 0
-    return sum(json.loads(line).get("nonfinite_grad_steps", 0) for line in path.read_text().splitlines() if line)
+    total = 0
+    try:
+        lines = path.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as e:
+        raise StudyError(f"{str(path)!r}: not a readable metrics log ({type(e).__name__}: {e})") from None
+    for n, line in enumerate(lines, 1):
+        if not line:
+            continue
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            rec = None
+        count = rec.get("nonfinite_grad_steps", 0) if isinstance(rec, dict) else None
+        if not isinstance(count, int) or isinstance(count, bool):
+            raise StudyError(f"{str(path)!r}: line {n} is not a metrics record (a JSON object with an integer "
+                             f"nonfinite_grad_steps, where given): restore the log, or remove that line (a kill "
+                             f"mid-write cuts the last one)")
+        total += count
+    return total
 
 
 def one_line(results: dict) -> str:

@@ -255,14 +255,16 @@ def resolve_config(overrides: dict) -> TrainConfig:
     """Protocol defaults, then explicit overrides (model knobs under "model"); the model's image size, ball count,
     t_ref and seed follow the scenes and the run. This is the one path by which any knob reaches a model."""
     protocol = overrides.get("protocol", TrainConfig.protocol)
-    if protocol not in PROTOCOLS:
+    if not isinstance(protocol, str) or protocol not in PROTOCOLS:
         raise StudyError(f"protocol={protocol!r}: not one of {', '.join(PROTOCOLS)}")
     values = {**PROTOCOLS[protocol], **{k: v for k, v in overrides.items() if k != "model"}, "protocol": protocol}
     _known(TrainConfig, values, "overrides")
     preset_name = values.get("preset", TrainConfig.preset)
-    if preset_name not in PRESETS:
+    if not isinstance(preset_name, str) or preset_name not in PRESETS:
         raise StudyError(f"preset={preset_name!r}: not one of {', '.join(PRESETS)}")
     scene = PRESETS[preset_name]
+    if not isinstance(overrides.get("model", {}), dict):
+        raise StudyError(f"model={overrides['model']!r}: must be a dict of ModelConfig fields")
     model_kw = _known(ModelConfig, dict(overrides.get("model", {})), "model overrides")
     model_kw.update(image_height=scene.height, image_width=scene.width, num_balls=scene.num_balls,
                     seed=values.get("seed", TrainConfig.seed), t_ref=values.get("t_ref", TrainConfig.t_ref))

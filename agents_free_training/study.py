@@ -23,7 +23,7 @@ from .errors import StudyError
 from .evaluate import VERDICTS, constant_by_dataset, every_seed_overflowed, nonfinite_grad_steps
 from .model_config import HOURGLASS_INPUTS, PADDING_MODES
 from .plots import by_ball_plot, study_plot
-from .run_config import TrainConfig, resolve_config, to_dict
+from .run_config import LOCATION_FIELDS, TrainConfig, resolve_config, to_dict
 from .run_dir import CONFIG, RESULTS, config_of, read_json, read_run_config, run_name
 from .study_executors import (JOBS_DIR, STATUSES, TASK_LOG, Job, LocalExecutor, Outcome, ensure_datasets, evaluated,
                               has_results)
@@ -193,13 +193,10 @@ def _flat(d: dict, prefix: str = "") -> dict:
     return flat
 
 
-PATH_FIELDS = ("data_root", "train_data", "test_data")
-"""Config fields that name a folder: two spellings of one folder (relative and absolute, or through a link) are one."""
-
-
 def _same_paths(flat: dict) -> dict:
-    """flat with each path field as the folder it names, from the current directory."""
-    return {k: os.path.realpath(v) if k in PATH_FIELDS and isinstance(v, str) else v for k, v in flat.items()}
+    """flat with each data location as the folder it names, from the current directory: two spellings of one folder
+    (relative and absolute, or through a link) are one run."""
+    return {k: os.path.realpath(v) if k in LOCATION_FIELDS and isinstance(v, str) else v for k, v in flat.items()}
 
 
 def adopt_runs(experiment: str, out: str | Path, seeds: list[int], base_overrides: dict, source: str | Path,

@@ -342,7 +342,7 @@ def check_ray_address(address: object, timeout_s: float = 5.0) -> None:
     hostport = address[len("ray://"):] if address.startswith("ray://") else address
     host, _, port = hostport.rpartition(":")
     host = host.strip("[]")  # [::1]:6379
-    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+    if not host or not (port.isascii() and port.isdigit()) or not 0 < int(port) < 65536:
         raise StudyError(f"address={address!r}: not host:port (e.g. 10.0.0.5:6379, the head node's `ray start "
                          f"--head` address), ray://host:port, or auto")
     try:

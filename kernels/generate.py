@@ -447,7 +447,7 @@ _SHARD_RULE = "must be I/N, shard I of N, with whole numbers 1 <= I <= N (like 1
 def parse_shard(text: str) -> tuple[int, int]:
     """'I/N' (as `simb generate --shard` takes it) -> (I, N); SimbError naming the text otherwise."""
     parts = str(text).strip().split("/")
-    if len(parts) == 2 and all(p.strip().isdigit() for p in parts):
+    if len(parts) == 2 and all(p.strip().isascii() and p.strip().isdigit() for p in parts):
         i, n = int(parts[0]), int(parts[1])
         if 1 <= i <= n:
             return i, n
