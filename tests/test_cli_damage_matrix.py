@@ -110,3 +110,20 @@ def test_dataset_windows_map_the_files_read_only(sets):
     windows.data["pixels"][0, 0] = 7  # a stray in-place write stays in this process
     windows.data["boxes"][0, 0] = -1.0
     assert fingerprint(sets["test"]) == before
+
+
+@pytest.mark.parametrize("tail", ['{"step": 3, "lo', "5", '{"step": 3, "nonfinite_grad_steps": "x"}'])
+def test_eval_refuses_a_damaged_metrics_log_before_evaluating(tail, sets, tmp_path, capsys, monkeypatch):
+    import agents_free_training.evaluate as evaluate
+
+    run = tmp_path / "run"
+    shutil.copytree(sets["run"], run)
+    bad_line = len((run / "metrics.jsonl").read_text().splitlines()) + 1
+    with open(run / "metrics.jsonl", "a") as f:
+        f.write(tail + "\n")
+    before = fingerprint(run)
+    monkeypatch.setattr(evaluate, "evaluate_model", lambda *a, **kw: pytest.fail("evaluated a run with a bad log"))
+    assert main(["eval", str(run), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "metrics.jsonl" in err[0] and f"line {bad_line} is not a metrics record" in err[0], err
+    assert fingerprint(run) == before
