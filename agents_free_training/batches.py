@@ -3,6 +3,7 @@ prepared in worker processes) and the evaluation windows."""
 
 from __future__ import annotations
 
+import signal
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -129,6 +130,27 @@ class StepBatches(IterableDataset):
             yield step, pixels.contiguous(), boxes.contiguous()
 
 
+DATA_WORKER_LOST_STATUS = 4
+"""Exit status of a run whose data-loader worker died (the OOM killer's SIGKILL, say); rerunning it resumes."""
+
+
+def dead_workers(loader_iter) -> list[str]:
+    """'worker W (pid P) was killed by SIGNAL' (or 'exited with status S') for each dead worker of a DataLoader
+    iterator; [] when none is known to have died."""
+    out = []
+    for w, proc in enumerate(getattr(loader_iter, "_workers", [])):  # DataLoader keeps no public list of them
+        code = proc.exitcode
+        if code is None or code == 0:
+            continue
+        if code < 0:
+            name = signal.Signals(-code).name
+            hint = " (what the OOM killer sends when memory runs out)" if -code == signal.SIGKILL else ""
+            out.append(f"worker {w} (pid {proc.pid}) was killed by {name}{hint}")
+        else:
+            out.append(f"worker {w} (pid {proc.pid}) exited with status {code}")
+    return out
+
+
 class TrainBatches:
     """The training batches of a run from step `start` on, prepared `data_workers` processes ahead (shard: see
     StepBatches)."""
@@ -139,6 +161,7 @@ class TrainBatches:
         self.root = ensure_dataset(cfg, "train", progress=progress) if cfg.source == "dataset" else None
         self.last_wait_s = 0.0
         self._loader = None
+        self._iter = None
 
     def iterate(self, start: int) -> Iterator[tuple[int, tuple[Tensor, Tensor]]]:
         cfg = self.cfg
@@ -150,7 +173,7 @@ class TrainBatches:
                                       generator=torch.Generator().manual_seed(cfg.seed))
         else:
             self._loader = ds
-        it = iter(self._loader)
+        it = self._iter = iter(self._loader)
         expected = start
         while True:
             t0 = time.perf_counter()
@@ -165,8 +188,19 @@ class TrainBatches:
             self.last_wait_s = time.perf_counter() - t0
             yield step, (pixels, boxes)
 
+    def lost_worker(self, done: int) -> StudyError | None:
+        """The one-line error for a data-loader worker that died (DataLoader then raises a RuntimeError in this
+        process, from its SIGCHLD handler wherever the main thread is, or from the next fetch); None if none did."""
+        dead = dead_workers(self._iter)
+        if not dead:
+            return None
+        where = "" if self.shard is None else f" of rank {self.shard[0]}"
+        return StudyError(f"data_workers={self.cfg.data_workers}: data-loader {'; '.join(dead)}{where} after "
+                          f"{done} steps; the run stopped: rerun the same command to resume from its last checkpoint",
+                          exit_status=DATA_WORKER_LOST_STATUS)
+
     def close(self) -> None:
-        self._loader = None
+        self._loader = self._iter = None
 
 
 def _one_thread(_worker_id: int) -> None:

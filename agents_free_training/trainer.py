@@ -235,6 +235,7 @@ class Trainer:
         last_loss = float("nan")
         nonfinite_steps, nonfinite_params = 0, 0
         t_log, n_log, wait_log = time.perf_counter(), 0, 0.0
+        done = start  # steps finished
         try:
             for step, (pixels, boxes) in batches.iterate(start):
                 t0 = time.perf_counter()
@@ -273,6 +274,11 @@ class Trainer:
                     self._save(model, opt, done, wall, wait, last_loss)
                 bar.set_postfix(loss=f"{last_loss:.4g}", refresh=False)
                 bar.update(1)
+        except RuntimeError:
+            lost = batches.lost_worker(done)
+            if lost is None:
+                raise
+            raise lost from None
         finally:
             bar.close()
             batches.close()
