@@ -4,6 +4,7 @@ prepared in worker processes) and the evaluation windows."""
 from __future__ import annotations
 
 import signal
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -134,11 +135,19 @@ DATA_WORKER_LOST_STATUS = 4
 """Exit status of a run whose data-loader worker died (the OOM killer's SIGKILL, say); rerunning it resumes."""
 
 
-def dead_workers(loader_iter) -> list[str]:
+def dead_workers(loader_iter, wait_s: float = 2.0) -> list[str]:
     """'worker W (pid P) was killed by SIGNAL' (or 'exited with status S') for each dead worker of a DataLoader
-    iterator; [] when none is known to have died."""
+    iterator; [] when none has died within wait_s seconds (a killed worker's pipe closes before it can be reaped, so
+    the error that sends us here can come first)."""
+    workers = getattr(loader_iter, "_workers", [])  # DataLoader keeps no public list of them
+    deadline = time.monotonic() + wait_s
+    while not any(p.exitcode for p in workers) and time.monotonic() < deadline:
+        try:
+            time.sleep(0.02)
+        except RuntimeError:  # DataLoader's SIGCHLD handler saying what we are waiting to read
+            pass
     out = []
-    for w, proc in enumerate(getattr(loader_iter, "_workers", [])):  # DataLoader keeps no public list of them
+    for w, proc in enumerate(workers):
         code = proc.exitcode
         if code is None or code == 0:
             continue
@@ -205,6 +214,14 @@ class TrainBatches:
 
 def _one_thread(_worker_id: int) -> None:
     torch.set_num_threads(1)
+    threading.excepthook = _quiet_when_the_reader_is_gone
+
+
+def _quiet_when_the_reader_is_gone(args: threading.ExceptHookArgs) -> None:
+    """A worker's thread that hands batches to its process fails with a closed connection when that process died
+    (killed); that death is reported where it is seen, so this thread's traceback is left out."""
+    if not issubclass(args.exc_type, (ConnectionError, EOFError)):
+        threading.__excepthook__(args)
 
 
 # --------------------------------------------------------------------------------------------------

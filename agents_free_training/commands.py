@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
@@ -23,7 +24,9 @@ from .cli_args import overrides_from_args
 from .cli_choices import EXPERIMENTS
 from .contacts import by_ball_line
 from .demo import format_side_by_side, run_demo
-from .distributed import World, check_processes, launch, torchrun_world_size, worker_argv
+from .batches import DATA_WORKER_LOST_STATUS
+from .distributed import (LAUNCHER_PID_ENV, PEER_LOST_STATUS, World, check_processes, launch, lost_peer,
+                          torchrun_world_size, worker_argv)
 from .errors import StudyError
 from .evaluate import evaluate_run, one_line
 from .learning_curve import CURVE_CELLS, learning_curve_report
@@ -115,9 +118,17 @@ def cmd_train(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
                 result = Trainer(cfg, run_dir, progress=world.is_main and not a.quiet, force=a.force,
                                  logger=a.logger, world=world).run()
             except SimbError as e:
-                if world.is_main:
+                status = getattr(e, "exit_status", 2)
+                if world.is_main or status == DATA_WORKER_LOST_STATUS:  # this rank's own worker: only it knows
                     raise
-                return getattr(e, "exit_status", 2)  # rank 0 prints the one line
+                return status  # rank 0 prints the one line
+            except RuntimeError as e:
+                if not lost_peer(e):
+                    raise
+                if os.environ.get(LAUNCHER_PID_ENV) is None:  # under --nproc the launcher names the rank that died
+                    print(f"simb train: error: rank {world.rank} of {world.size}: another rank went away mid-run "
+                          f"({' '.join(str(e).split())[:200]}); the run stopped", file=sys.stderr)
+                return PEER_LOST_STATUS
         if not world.is_main:
             return 0
     else:

@@ -38,6 +38,7 @@ from torch.nn.parallel import DistributedDataParallel
 
 from kernels.simb_errors import SimbError
 
+from .batches import DATA_WORKER_LOST_STATUS
 from .errors import StudyError
 from .model import ExactBatchNorm2d, RandomMaps
 from .run_config import TrainConfig
@@ -53,6 +54,12 @@ LAUNCHER_PID_ENV = "SIMB_TORCHRUN_PID"
 """Set by `simb train --nproc`: the launcher's pid, so a worker that finds itself orphaned at start exits."""
 
 TORCHRUN_ENV = ("RANK", "WORLD_SIZE", "LOCAL_RANK")
+
+PEER_LOST_STATUS = 5
+"""Exit status of a rank whose collective failed because another rank died: the dead rank is the one to name."""
+
+OWN_STOP_STATUSES = (2, 3, DATA_WORKER_LOST_STATUS)
+"""Exit statuses of a rank that stopped itself and printed why (bad input, a non-finite loss, a lost data worker)."""
 
 
 # --------------------------------------------------------------------------------------------------
@@ -400,12 +407,32 @@ def worker_argv(parser: argparse.ArgumentParser, args: argparse.Namespace, drop:
     return out
 
 
-def _exit_code(failures: dict) -> tuple[int, int]:
-    """(rank, status) of the failure to report: the lowest rank that exited by itself, else the first."""
-    own = sorted(r for r, f in failures.items() if f.exitcode > 0)
-    rank = own[0] if own else min(failures)
+def lost_peer(exc: BaseException) -> bool:
+    """Whether a collective failed because another rank went away (its connection closed or reset)."""
+    return isinstance(exc, dist.DistError) or (isinstance(exc, RuntimeError) and "gloo" in str(exc))
+
+
+def _blamed(failures: dict) -> int:
+    """The rank whose failure stopped the run: one killed by a signal the launcher does not send (SIGKILL, SIGSEGV,
+    ...), else the lowest that exited by itself, else the lowest (the launcher SIGTERMs the others once one fails,
+    and a rank whose peer died exits with PEER_LOST_STATUS)."""
+    killed = sorted(r for r, f in failures.items() if f.exitcode < 0 and -f.exitcode != signal.SIGTERM)
+    own = sorted(r for r, f in failures.items() if f.exitcode > 0 and f.exitcode != PEER_LOST_STATUS)
+    return (killed or own or sorted(failures))[0]
+
+
+def failure_report(failures: dict, nproc: int) -> tuple[str | None, int]:
+    """(the line to print, or None where the rank printed its own; the exit status) of a failed K-process run."""
+    rank = _blamed(failures)
     code = failures[rank].exitcode
-    return rank, code if code > 0 else 128 - code
+    if code < 0:
+        name = signal.Signals(-code).name
+        hint = " (what the OOM killer sends when memory runs out)" if -code == signal.SIGKILL else ""
+        return (f"rank {rank} of {nproc} was killed by {name}{hint}; the run stopped: rerun the same command to "
+                f"resume from its last checkpoint"), 128 - code
+    if code in OWN_STOP_STATUSES:
+        return None, code
+    return f"rank {rank} of {nproc} exited with status {code} (its output is above); the run stopped", code
 
 
 def launch(nproc: int, command: list[str], threads: int) -> int:
@@ -416,18 +443,22 @@ def launch(nproc: int, command: list[str], threads: int) -> int:
     from torch.distributed.elastic.multiprocessing.errors import ChildFailedError
     from torch.distributed.run import get_args_parser, run
 
+    timeout_s()  # a bad SIMB_DIST_TIMEOUT_S is refused once, here, not by each rank
     os.environ[LAUNCHER_PID_ENV] = str(os.getpid())
     os.environ.setdefault("OMP_NUM_THREADS", str(threads))  # each rank sets its own threads; this stops a warning
+    # A killed rank's multiprocessing resource tracker frees what the rank left and warns about it on our stderr;
+    # the launcher's one line already says the rank died.
+    os.environ["PYTHONWARNINGS"] = ",".join(filter(None, [os.environ.get("PYTHONWARNINGS"),
+                                                          "ignore::UserWarning:multiprocessing.resource_tracker"]))
     logging.getLogger("torch.distributed.elastic").setLevel(logging.CRITICAL)  # failures are reported below
     args = get_args_parser().parse_args(["--standalone", "--nproc-per-node", str(nproc), "--max-restarts", "0",
                                          "--module", "agents_free_training.cli", *command])
     try:
         run(args)
     except ChildFailedError as e:
-        rank, code = _exit_code(e.failures)
-        if code not in (2, 3):  # 2 and 3 are simb's own stops: rank 0 has printed why
-            print(f"simb train: error: rank {rank} of {nproc} exited with status {code} (its output is above); "
-                  f"the run stopped", file=sys.stderr)
+        line, code = failure_report(e.failures, nproc)
+        if line:
+            print(f"simb train: error: {line}", file=sys.stderr)
         return code
     except SignalException as e:
         print(f"simb train: interrupted ({e.sigval.name}); rerun the same command to resume", file=sys.stderr)

@@ -274,7 +274,7 @@ class Trainer:
                     self._save(model, opt, done, wall, wait, last_loss)
                 bar.set_postfix(loss=f"{last_loss:.4g}", refresh=False)
                 bar.update(1)
-        except RuntimeError:
+        except (RuntimeError, OSError, EOFError):  # DataLoader's own error, or the dead worker's pipe reset
             lost = batches.lost_worker(done)
             if lost is None:
                 raise
