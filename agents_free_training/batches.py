@@ -3,6 +3,8 @@ prepared in worker processes) and the evaluation windows."""
 
 from __future__ import annotations
 
+import signal
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -12,7 +14,7 @@ from torch import Tensor
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from envs.window_sources import DatasetWindows, EnvWindows
-from kernels.generate import dataset_mismatch, generate_dataset, read_meta
+from kernels.generate import check_dataset_files, dataset_mismatch, generate_dataset, read_meta
 from kernels.scene_config import PRESETS
 
 from .errors import StudyError
@@ -45,11 +47,13 @@ def ensure_dataset(cfg: TrainConfig, split: str, progress: bool = True, workers:
                                  num_balls=model.num_balls, frames=cfg.frames, fingerprint=False)
         if diffs:
             raise StudyError(f"{split}_data={given!r}: does not fit the run ({'; '.join(diffs)})")
+        check_dataset_files(root, f"{split}_data")  # before anything maps it, and before any work
         return root
     videos = cfg.train_videos if split == "train" else cfg.test_videos
     diffs = dataset_mismatch(meta, preset=cfg.preset, scene_config=PRESETS[cfg.preset], frames=cfg.frames,
                              videos=videos, split=split, seed=cfg.data_seed)
     if not diffs:
+        check_dataset_files(root, "data_root")
         return root
     # The cache directory is simb's own: anything in it that does not fit is remade, an unfinished one resumed.
     stale = meta is not None and any(not d.startswith("complete:") for d in diffs)
@@ -127,6 +131,35 @@ class StepBatches(IterableDataset):
             yield step, pixels.contiguous(), boxes.contiguous()
 
 
+DATA_WORKER_LOST_STATUS = 4
+"""Exit status of a run whose data-loader worker died (the OOM killer's SIGKILL, say); rerunning it resumes."""
+
+
+def dead_workers(loader_iter, wait_s: float = 2.0) -> list[str]:
+    """'worker W (pid P) was killed by SIGNAL' (or 'exited with status S') for each dead worker of a DataLoader
+    iterator; [] when none has died within wait_s seconds (a killed worker's pipe closes before it can be reaped, so
+    the error that sends us here can come first)."""
+    workers = getattr(loader_iter, "_workers", [])  # DataLoader keeps no public list of them
+    deadline = time.monotonic() + wait_s
+    while not any(p.exitcode for p in workers) and time.monotonic() < deadline:
+        try:
+            time.sleep(0.02)
+        except RuntimeError:  # DataLoader's SIGCHLD handler saying what we are waiting to read
+            pass
+    out = []
+    for w, proc in enumerate(workers):
+        code = proc.exitcode
+        if code is None or code == 0:
+            continue
+        if code < 0:
+            name = signal.Signals(-code).name
+            hint = " (what the OOM killer sends when memory runs out)" if -code == signal.SIGKILL else ""
+            out.append(f"worker {w} (pid {proc.pid}) was killed by {name}{hint}")
+        else:
+            out.append(f"worker {w} (pid {proc.pid}) exited with status {code}")
+    return out
+
+
 class TrainBatches:
     """The training batches of a run from step `start` on, prepared `data_workers` processes ahead (shard: see
     StepBatches)."""
@@ -137,6 +170,7 @@ class TrainBatches:
         self.root = ensure_dataset(cfg, "train", progress=progress) if cfg.source == "dataset" else None
         self.last_wait_s = 0.0
         self._loader = None
+        self._iter = None
 
     def iterate(self, start: int) -> Iterator[tuple[int, tuple[Tensor, Tensor]]]:
         cfg = self.cfg
@@ -148,7 +182,7 @@ class TrainBatches:
                                       generator=torch.Generator().manual_seed(cfg.seed))
         else:
             self._loader = ds
-        it = iter(self._loader)
+        it = self._iter = iter(self._loader)
         expected = start
         while True:
             t0 = time.perf_counter()
@@ -163,12 +197,31 @@ class TrainBatches:
             self.last_wait_s = time.perf_counter() - t0
             yield step, (pixels, boxes)
 
+    def lost_worker(self, done: int) -> StudyError | None:
+        """The one-line error for a data-loader worker that died (DataLoader then raises a RuntimeError in this
+        process, from its SIGCHLD handler wherever the main thread is, or from the next fetch); None if none did."""
+        dead = dead_workers(self._iter)
+        if not dead:
+            return None
+        where = "" if self.shard is None else f" of rank {self.shard[0]}"
+        return StudyError(f"data_workers={self.cfg.data_workers}: data-loader {'; '.join(dead)}{where} after "
+                          f"{done} steps; the run stopped: rerun the same command to resume from its last checkpoint",
+                          exit_status=DATA_WORKER_LOST_STATUS)
+
     def close(self) -> None:
-        self._loader = None
+        self._loader = self._iter = None
 
 
 def _one_thread(_worker_id: int) -> None:
     torch.set_num_threads(1)
+    threading.excepthook = _quiet_when_the_reader_is_gone
+
+
+def _quiet_when_the_reader_is_gone(args: threading.ExceptHookArgs) -> None:
+    """A worker's thread that hands batches to its process fails with a closed connection when that process died
+    (killed); that death is reported where it is seen, so this thread's traceback is left out."""
+    if not issubclass(args.exc_type, (ConnectionError, EOFError)):
+        threading.__excepthook__(args)
 
 
 # --------------------------------------------------------------------------------------------------

@@ -8,13 +8,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 from kernels.atomic_files import atomic_write_text
-from kernels.generate import generate_dataset, parse_shard, verify_dataset
+from kernels.generate import check_dataset_files, generate_dataset, parse_shard, verify_dataset
 from kernels.scene_config import PRESETS, preset
 from kernels.show import show_video
 from kernels.simb_errors import SimbError
@@ -23,7 +24,9 @@ from .cli_args import overrides_from_args
 from .cli_choices import EXPERIMENTS
 from .contacts import by_ball_line
 from .demo import format_side_by_side, run_demo
-from .distributed import World, check_processes, launch, torchrun_world_size, worker_argv
+from .batches import DATA_WORKER_LOST_STATUS
+from .distributed import (LAUNCHER_PID_ENV, PEER_LOST_STATUS, World, check_processes, launch, lost_peer,
+                          torchrun_world_size, worker_argv)
 from .errors import StudyError
 from .evaluate import evaluate_run, one_line
 from .learning_curve import CURVE_CELLS, learning_curve_report
@@ -77,6 +80,7 @@ def cmd_generate(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
 
 def cmd_verify(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    check_dataset_files(a.dir, "dir")  # files of other sizes than recorded: refused (exit 2), as by every reader
     report = verify_dataset(a.dir)
     print(report.message)
     return 0 if report.ok else 1
@@ -94,7 +98,7 @@ def train_overrides(a: argparse.Namespace) -> dict:
         return given
     saved = read_json(Path(a.config), "config file")
     saved = saved.get("config", saved)
-    if not isinstance(saved.get("model"), dict):
+    if not isinstance(saved, dict) or not isinstance(saved.get("model"), dict):
         raise StudyError(f"config={a.config!r}: needs a dict of TrainConfig fields with a 'model' dict")
     return {**saved, **given, "model": {**saved["model"], **given.get("model", {})}}
 
@@ -114,9 +118,17 @@ def cmd_train(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
                 result = Trainer(cfg, run_dir, progress=world.is_main and not a.quiet, force=a.force,
                                  logger=a.logger, world=world).run()
             except SimbError as e:
-                if world.is_main:
+                status = getattr(e, "exit_status", 2)
+                if world.is_main or status == DATA_WORKER_LOST_STATUS:  # this rank's own worker: only it knows
                     raise
-                return getattr(e, "exit_status", 2)  # rank 0 prints the one line
+                return status  # rank 0 prints the one line
+            except RuntimeError as e:
+                if not lost_peer(e):
+                    raise
+                if os.environ.get(LAUNCHER_PID_ENV) is None:  # under --nproc the launcher names the rank that died
+                    print(f"simb train: error: rank {world.rank} of {world.size}: another rank went away mid-run "
+                          f"({' '.join(str(e).split())[:200]}); the run stopped", file=sys.stderr)
+                return PEER_LOST_STATUS
         if not world.is_main:
             return 0
     else:
@@ -142,6 +154,8 @@ def cmd_eval(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
 def cmd_study(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     out = Path(a.out) if a.out else Path("studies") / a.experiment
+    if out.exists() and not out.is_dir():
+        raise StudyError(f"out={str(out)!r}: exists and is not a directory; give a study directory")
     base = overrides_from_args(a)
     if a.runs and not Path(a.runs).is_dir():  # a mistyped folder would quietly draw untrained models
         raise StudyError(f"runs={a.runs!r}: no such directory; give a study's runs/ folder, e.g. "
@@ -191,7 +205,19 @@ def cmd_study(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     return summary.exit_status
 
 
+def check_out_file(out: str | None) -> None:
+    """StudyError unless `out` (an --out FILE) can be written: checked before the work whose result it keeps."""
+    if out is None:
+        return
+    path = Path(out)
+    if path.is_dir():
+        raise StudyError(f"out={out!r}: is a directory; give a file name, e.g. {str(path / 'probe.json')!r}")
+    if not path.parent.is_dir():
+        raise StudyError(f"out={out!r}: its folder {str(path.parent)!r} does not exist; create it first")
+
+
 def cmd_probe(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    check_out_file(a.out)
     t0 = time.perf_counter()
     kw = dict(num_boxes=a.num_boxes, seed=a.seed, source=a.source, norm_statistics=a.norm_statistics)
     if a.run:

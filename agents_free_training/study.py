@@ -23,7 +23,7 @@ from .errors import StudyError
 from .evaluate import VERDICTS, nonfinite_grad_steps
 from .model_config import HOURGLASS_INPUTS, PADDING_MODES
 from .plots import by_ball_plot, study_plot
-from .run_config import TrainConfig, resolve_config, to_dict
+from .run_config import LOCATION_FIELDS, TrainConfig, resolve_config, to_dict
 from .run_dir import CONFIG, RESULTS, config_of, read_json, read_run_config, run_folder
 from .study_executors import (JOBS_DIR, STATUSES, TASK_LOG, Job, LocalExecutor, Outcome, ensure_datasets, evaluated,
                               has_results)
@@ -195,6 +195,12 @@ def _flat(d: dict, prefix: str = "") -> dict:
     return flat
 
 
+def _same_paths(flat: dict) -> dict:
+    """flat with each data location as the folder it names, from the current directory: two spellings of one folder
+    (relative and absolute, or through a link) are one run."""
+    return {k: os.path.realpath(v) if k in LOCATION_FIELDS and isinstance(v, str) else v for k, v in flat.items()}
+
+
 def adopt_runs(experiment: str, out: str | Path, seeds: list[int], base_overrides: dict, source: str | Path,
                cells: list[str] | None = None) -> tuple[list[str], list[str]]:
     """Copy into out/runs each finished run of another study directory that is exactly a run this study would train
@@ -217,7 +223,7 @@ def adopt_runs(experiment: str, out: str | Path, seeds: list[int], base_override
         theirs = run_folder(source / "runs", job.cfg)
         if job.run_dir.exists() or not has_results(theirs):
             continue
-        mine_fields, their_fields = _flat(to_dict(job.cfg)), _flat(to_dict(read_run_config(theirs)))
+        mine_fields, their_fields = (_same_paths(_flat(to_dict(c))) for c in (job.cfg, read_run_config(theirs)))
         fields = sorted(k for k in mine_fields.keys() | their_fields.keys() if mine_fields.get(k) != their_fields.get(k))
         if fields:  # e.g. another --data-root or --threads: not the run this study would train
             skipped.append(f"{job.name}: its config differs: " + ", ".join(
@@ -466,6 +472,9 @@ def by_ball_section(split: list[tuple[Cell, FinishedRun]], plot: Path | None = N
 def write_report(experiment: str, out: Path, cells: list[Cell] | None = None) -> Path:
     """report.md (P1 and P2 tables, mean ± std over seeds, ✗ = fails to encode position), summary.json, a plot."""
     out = Path(out)
+    if not out.is_dir():
+        raise StudyError(f"out={str(out)!r}: {'is not a directory' if out.exists() else 'no such directory'}: no "
+                         f"study there to report on (run the study first, or give the --out it wrote)")
     runs = finished_runs(out)
     rows = collect(experiment, out, cells, runs)
     atomic_write_text(out / "summary.json", json.dumps(rows, indent=1))

@@ -238,7 +238,7 @@ class Trainer:
                 self._record_resume(start)
             if world is not None:
                 world.announce_setup(ckpt)
-        logger = make_logger(self.logger, self.run_dir, json.loads(config_json(cfg))) if self.main else None
+        logger = make_logger(self.logger, self.run_dir, json.loads(config_json(cfg)), start) if self.main else None
         if self.main:
             self._truncate_metrics(start)
         if self.progress:
@@ -251,6 +251,7 @@ class Trainer:
         last_loss = float("nan")
         nonfinite_steps, nonfinite_params = 0, 0
         t_log, n_log, wait_log = time.perf_counter(), 0, 0.0
+        done = start  # steps finished
         try:
             for step, (pixels, boxes) in batches.iterate(start):
                 t0 = time.perf_counter()
@@ -289,6 +290,11 @@ class Trainer:
                     self._save(model, opt, schedule, done, wall, wait, last_loss)
                 bar.set_postfix(loss=f"{last_loss:.4g}", refresh=False)
                 bar.update(1)
+        except (RuntimeError, OSError, EOFError):  # DataLoader's own error, or the dead worker's pipe reset
+            lost = batches.lost_worker(done)
+            if lost is None:
+                raise
+            raise lost from None
         finally:
             bar.close()
             batches.close()

@@ -153,6 +153,8 @@ COMMANDS = {
     "bench": ["generate", "--quick"],
 }
 OUT_OF_RANGE = {int: "-5", float: "-5.0", str: "bogus"}
+OUT_OF_RANGE_FOR = {"norm_shift_init": "nan"}
+"""Flags for which the kind's out-of-range value is allowed (any finite shift is): the value they refuse instead."""
 SKIP = {"help", "quiet", "force", "no_eval", "report_only", "eval", "quick", "out", "run_dir", "runs", "run",
         "data_root", "train_data", "test_data"}
 """Flags without a value to get wrong (switches) or paths (their failures are the file tests above)."""
@@ -169,7 +171,8 @@ def flag_cases():
                 continue
             flag = longs[0]
             kind = action.type if action.type in (int, float) else str
-            yield pytest.param(name, flag, OUT_OF_RANGE[kind], id=f"{name}{flag}=range")
+            bad = OUT_OF_RANGE_FOR.get(action.dest.split("__")[-1], OUT_OF_RANGE[kind])
+            yield pytest.param(name, flag, bad, id=f"{name}{flag}=range")
             if kind is not str:
                 yield pytest.param(name, flag, "x1", id=f"{name}{flag}=type")
             yield pytest.param(name, flag, None, id=f"{name}{flag}=missing")
@@ -304,6 +307,24 @@ def test_a_csv_logger_gets_the_evaluation_too(tmp_path, data_root, capsys):
     for name in ("P1", "P2", "S1", "S2", "P1_constant", "P1_by_ball.contact.share"):
         lines = (scalars / f"{name}.csv").read_text().splitlines()
         assert lines == [f"2,{float(results[name])}"], (name, lines)
+
+
+def test_a_csv_logger_holds_each_step_once_after_a_kill_before_any_checkpoint(tmp_path, data_root, monkeypatch):
+    """The csv files used to keep the killed run's rows, and the resumed run appended the same steps again."""
+    cfg = tiny(data_root, steps=6, log_every=1, checkpoint_every=100)
+    real = kill_at_call(monkeypatch, 5)
+    with pytest.raises(KeyboardInterrupt):
+        Trainer(cfg, tmp_path / "r", progress=False, logger="csv").run()
+    scalars = tmp_path / "r" / "logs" / "r" / "scalars"
+    with open(scalars / "loss.csv", "a") as f:
+        f.write("5,0.12")  # a row cut by the kill
+    monkeypatch.setattr(train_mod, "train_step", real)
+    Trainer(cfg, tmp_path / "r", progress=False, logger="csv").run()
+    metrics = [json.loads(line) for line in (tmp_path / "r" / "metrics.jsonl").read_text().splitlines()]
+    for name in ("loss", "lr", "wall_time_s"):
+        rows = [line.split(",") for line in (scalars / f"{name}.csv").read_text().splitlines()]
+        assert [(int(s), float(v)) for s, v in rows] == [(m["step"], float(m[name])) for m in metrics], name
+    assert [m["step"] for m in metrics] == [1, 2, 3, 4, 5, 6]
 
 
 def test_absurdly_large_finite_predictions_are_an_eval_overflow(data_root):
