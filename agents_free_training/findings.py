@@ -41,7 +41,9 @@ def grid(root: Path, folder: str, key: str = "P1") -> str:
 def variants(root: Path, experiment: str, names: list[str], inputs: tuple[str, ...], label: str = "") -> str:
     """One row per cell (input x padding) of `inputs`, one column per variant folder of the experiment: each seed's
     P1 (sN: seed N; ✗ that seed fails; – not run). Seeds, not means: variants ran different seeds."""
-    by_variant = {v: {(r["row"], r["col"]): r for r in summary(root, f"{experiment}/{v}")} for v in names}
+    # A variant still running has no summary.json yet: its column reads – until its first cell is reported.
+    by_variant = {v: {(r["row"], r["col"]): r for r in summary(root, f"{experiment}/{v}")}
+                  if (root / experiment / v / "summary.json").exists() else {} for v in names}
     lines = [f"| {label or experiment} cell | " + " | ".join(f"`{v}`" for v in names) + " |",
              "|---" * (len(names) + 1) + "|"]
     for i in inputs:
@@ -85,6 +87,9 @@ TABLES = {
                                          ("zeros", "ones")),
     "numerics-E2": lambda root: variants(root, "E2", ["default", "precise-bn", "exact", "exact-precise-bn"],
                                          ("zeros", "ones")),
+    "symmetry-E1": lambda root: variants(root, "E1", ["exact-precise-bn", "exact-shift-1e-2", "exact-shift-1e-2-precise-bn",
+                                                      "backbone-exact-shift-1e-2", "backbone-exact-shift-1e-2-precise-bn",
+                                                      "precise-bn"], ("zeros", "ones")),
     "random-E1": lambda root: variants(root, "E1", ["default", "random-share-sample", "random-share-batch",
                                                     "random-uniform"], ("random",)),
     "random-E2": lambda root: variants(root, "E2", ["default", "random-share-sample", "random-share-batch",
