@@ -475,6 +475,16 @@ class BilliardsEnv(EnvBase):
         self._episode = torch.full_like(self._episode, episode - 1)
         self._initialised = False
 
+    def cuda(self, device=None) -> BilliardsEnv:
+        """As `to("cuda")` (or `to("cuda:i")`): refused like it, unless the env is already there."""
+        if isinstance(device, int) and not isinstance(device, bool):
+            device = f"cuda:{device}"
+        return self.to("cuda" if device is None else device)
+
+    def cpu(self) -> BilliardsEnv:
+        """As `to("cpu")`."""
+        return self.to("cpu")
+
     def to(self, device) -> BilliardsEnv:
         """No-op for the env's own device; EnvError for any other (the simulator stays where it was built).
 

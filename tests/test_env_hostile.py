@@ -170,6 +170,25 @@ def test_to_cuda_without_cuda_is_a_one_line_error():
     assert env.device == torch.device("cpu") and env.action_spec.device == torch.device("cpu")
 
 
+@pytest.mark.parametrize("call, device", [(lambda e: e.cuda(), "cuda"), (lambda e: e.cuda(0), "cuda:0"),
+                                          (lambda e: e.cuda(torch.device("cuda")), "cuda")])
+def test_cuda_is_refused_as_to_cuda_is(call, device):
+    """env.cuda() used to return the env unchanged, still on the CPU, while env.to("cuda") was refused."""
+    env = BilliardsEnv("simb", num_scenes=2)
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA: the refusal on a CUDA-less machine is not reachable")
+    with pytest.raises(EnvError, match=rf"^device='{device}': CUDA is not available on this machine; use device='cpu'$"):
+        call(env)
+    assert env.device == torch.device("cpu") and env.cpu() is env
+
+
+def test_cuda_on_a_cpu_env_refuses_like_to(fake_cuda):
+    env = BilliardsEnv("simb", num_scenes=2)
+    with pytest.raises(EnvError, match=r"^device='cuda': a BilliardsEnv stays on the device it was built on \(cpu\)"):
+        env.cuda()
+    assert env.sim.state_position.device == torch.device("cpu")
+
+
 def test_to_another_device_refuses_and_leaves_simulator_and_specs(fake_cuda):
     env = BilliardsEnv("simb", num_scenes=2)
     td = env.reset()
