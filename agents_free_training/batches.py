@@ -42,9 +42,11 @@ def ensure_dataset(cfg: TrainConfig, split: str, progress: bool = True, workers:
     meta = read_meta(root) if root.exists() else None
     model = cfg.model
     if given is not None:
-        # A dataset the user names: its scenes must be the run's, whatever code made them.
-        diffs = dataset_mismatch(meta, preset=cfg.preset, height=model.image_height, width=model.image_width,
-                                 num_balls=model.num_balls, frames=cfg.frames, fingerprint=False)
+        # A dataset the user names: its scenes must be the run's (every scene parameter its metadata records), whatever
+        # code made them.
+        diffs = dataset_mismatch(meta, preset=cfg.preset, scene_config=PRESETS[cfg.preset], height=model.image_height,
+                                 width=model.image_width, num_balls=model.num_balls, frames=cfg.frames,
+                                 fingerprint=False)
         if diffs:
             raise StudyError(f"{split}_data={given!r}: does not fit the run ({'; '.join(diffs)})")
         check_dataset_files(root, f"{split}_data")  # before anything maps it, and before any work

@@ -127,3 +127,14 @@ def test_eval_refuses_a_damaged_metrics_log_before_evaluating(tail, sets, tmp_pa
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "metrics.jsonl" in err[0] and f"line {bad_line} is not a metrics record" in err[0], err
     assert fingerprint(run) == before
+
+
+def test_a_dataset_of_other_scene_parameters_is_refused_naming_each(sets, tmp_path, capsys):
+    """Only the preset name, image size and ball count used to be checked: a --radius 3 dataset trained a simb run."""
+    other = generate_dataset(tmp_path / "r3", preset("simb", radius=3.0, speeds=(2.0, 4.0)), "simb", "train", 2,
+                             FRAMES, 0, progress=False)
+    assert main(["train", *tiny_args(other, sets["test"]), "--run-dir", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--train-data" in err and "does not fit the run" in err, err
+    assert "radius: dataset has 3.0, expected 2.0" in err and "speeds: dataset has [2.0, 4.0]" in err, err
+    assert not (tmp_path / "run").exists()
