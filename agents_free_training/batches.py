@@ -16,6 +16,7 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 from envs.window_sources import DatasetWindows, EnvWindows
 from kernels.generate import check_dataset_files, dataset_mismatch, generate_dataset, read_meta
 from kernels.scene_config import PRESETS
+from kernels.simb_errors import SimbError
 
 from .errors import StudyError
 from .run_config import TrainConfig
@@ -59,8 +60,16 @@ def ensure_dataset(cfg: TrainConfig, split: str, progress: bool = True, workers:
         return root
     # The cache directory is simb's own: anything in it that does not fit is remade, an unfinished one resumed.
     stale = meta is not None and any(not d.startswith("complete:") for d in diffs)
-    return generate_dataset(root, PRESETS[cfg.preset], cfg.preset, split, videos, cfg.frames, cfg.data_seed,
-                            workers=workers, progress=progress, force=stale)
+    try:
+        return generate_dataset(root, PRESETS[cfg.preset], cfg.preset, split, videos, cfg.frames, cfg.data_seed,
+                                workers=workers, progress=progress, force=stale)
+    except SimbError as e:
+        # The cache's own directory is the run's --data-root, not a generate flag: say so.
+        text = str(e)
+        if not text.startswith("out_dir="):
+            raise
+        raise StudyError(f"data_root={cfg.data_root!r}: cannot hold the dataset cache "
+                         f"({text[len('out_dir='):]})", exit_status=getattr(e, "exit_status", 2)) from None
 
 
 # --------------------------------------------------------------------------------------------------

@@ -177,7 +177,10 @@ def cmd_study(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     if a.experiment == "curve":
         if len(a.seeds) != 1:
             raise StudyError(f"seeds={a.seeds}: the curve is drawn for one seed; give one, e.g. --seeds 0")
-        runs = [out / "runs"] + ([Path(a.runs)] if a.runs else [])
+        runs = [p for p in [out / "runs"] if p.is_dir()] + ([Path(a.runs)] if a.runs else [])
+        if not runs:
+            raise StudyError(f"out={str(out)!r}: has no runs/ folder, and no --runs was given: nothing to draw the "
+                             f"curve from; give a study's runs/ folder with --runs, e.g. results/E1-cpu-sweep/runs")
         report = learning_curve_report(out, runs, CURVE_CELLS, seed=a.seeds[0], protocol=base.get("protocol", "cpu-sweep"))
         print(report.read_text())
         print(f"wrote {report}")

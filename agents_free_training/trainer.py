@@ -176,7 +176,7 @@ class Trainer:
                 old = read_json(d / CONFIG, "run config").get("config", {})
             except StudyError as e:
                 if not self.force:
-                    raise StudyError(f"{e}; restore it, or start over there with force") from None
+                    raise StudyError(f"{e}; restore it, or start over there with force=True") from None
                 old = None  # unreadable: with force it is replaced like any other config
             if old is not None:
                 old = with_defaults(old)  # fields added since the run started read at their defaults
@@ -186,7 +186,7 @@ class Trainer:
                     diff = [f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in sorted(set(old) | set(new))
                             if old.get(k) != new.get(k)]
                     raise StudyError(f"run_dir={str(d)!r}: holds a run with another configuration ({'; '.join(diff)}); "
-                                     f"use another run directory or force to start over there")
+                                     f"use another run directory, or force=True to start over there")
                 for p in (CHECKPOINT, METRICS, RESULTS, CONFIG):
                     (d / p).unlink(missing_ok=True)
         return load_checkpoint(d / CHECKPOINT) if (d / CHECKPOINT).exists() else None

@@ -795,7 +795,7 @@ def _generate_locked(root, where, space_at, cfg, preset_name, split, videos, fra
                             f"force=True to regenerate it")
         if existing.get("complete"):
             if progress:
-                print(f"{root}: already complete ({videos} videos); force=True regenerates it")
+                print(f"{root}: already complete ({videos} videos); force=True (simb generate --force) regenerates it")
             return root
         target = _Target(root, where, req, req.identity())
         pending = target.pending()

@@ -52,3 +52,28 @@ def test_a_shard_in_other_digits_than_ascii_is_one_line(shard, tmp_path, capsys)
     assert main(["generate", "--shard", shard, "--videos", "2", "--frames", "3", "--out", str(tmp_path / "d")]) == 2
     assert f"--shard {shard!r}: must be I/N" in one_error_line(capsys, "generate")
     assert not (tmp_path / "d").exists()
+
+
+def test_messages_name_the_flags_typed_not_library_fields(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "afile").write_text("x")
+    tiny = ["--protocol", "tiny", "--threads", "1", "--steps", "1", "--quiet"]
+    assert main(["train", *tiny, "--data-root", "afile", "--run-dir", "r"]) == 2
+    line = one_error_line(capsys, "train")
+    assert line.startswith("simb train: error: --data-root 'afile': cannot hold the dataset cache") and "out_dir" not in line
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"config": {"protocol": "tiny", "steps": 99}}))
+    assert main(["train", *tiny, "--data-root", "data", "--run-dir", str(run)]) == 2
+    line = one_error_line(capsys, "train")
+    assert "holds a run with another configuration" in line and line.endswith("or --force to start over there"), line
+    (run / "config.json").write_text("{cut")
+    assert main(["train", *tiny, "--data-root", "data", "--run-dir", str(run)]) == 2
+    line = one_error_line(capsys, "train")
+    assert line.endswith("restore it, or start over there with --force") and "force=True" not in line, line
+
+    (tmp_path / "study").mkdir()
+    assert main(["study", "--experiment", "curve", "--out", "study", "--seeds", "0", "--protocol", "tiny"]) == 2
+    line = one_error_line(capsys, "study")
+    assert line.startswith("simb study: error: --out 'study': has no runs/ folder, and no --runs was given"), line
