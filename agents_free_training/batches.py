@@ -146,8 +146,8 @@ DATA_WORKER_LOST_STATUS = 4
 """Exit status of a run whose data-loader worker died (the OOM killer's SIGKILL, say); rerunning it resumes."""
 
 
-def dead_workers(loader_iter, wait_s: float = 2.0) -> list[str]:
-    """'worker W (pid P) was killed by SIGNAL' (or 'exited with status S') for each dead worker of a DataLoader
+def dead_workers(loader_iter, owner: str = "", wait_s: float = 2.0) -> list[str]:
+    """'worker W<owner> (pid P) was killed by SIGNAL' (or 'exited with status S') for each dead worker of a DataLoader
     iterator; [] when none has died within wait_s seconds (a killed worker's pipe closes before it can be reaped, so
     the error that sends us here can come first)."""
     workers = getattr(loader_iter, "_workers", [])  # DataLoader keeps no public list of them
@@ -165,9 +165,9 @@ def dead_workers(loader_iter, wait_s: float = 2.0) -> list[str]:
         if code < 0:
             name = signal.Signals(-code).name
             hint = " (what the OOM killer sends when memory runs out)" if -code == signal.SIGKILL else ""
-            out.append(f"worker {w} (pid {proc.pid}) was killed by {name}{hint}")
+            out.append(f"worker {w}{owner} (pid {proc.pid}) was killed by {name}{hint}")
         else:
-            out.append(f"worker {w} (pid {proc.pid}) exited with status {code}")
+            out.append(f"worker {w}{owner} (pid {proc.pid}) exited with status {code}")
     return out
 
 
@@ -211,11 +211,10 @@ class TrainBatches:
     def lost_worker(self, done: int) -> StudyError | None:
         """The one-line error for a data-loader worker that died (DataLoader then raises a RuntimeError in this
         process, from its SIGCHLD handler wherever the main thread is, or from the next fetch); None if none did."""
-        dead = dead_workers(self._iter)
+        dead = dead_workers(self._iter, "" if self.shard is None else f" of rank {self.shard[0]}")
         if not dead:
             return None
-        where = "" if self.shard is None else f" of rank {self.shard[0]}"
-        return StudyError(f"data_workers={self.cfg.data_workers}: data-loader {'; '.join(dead)}{where} after "
+        return StudyError(f"data_workers={self.cfg.data_workers}: data-loader {'; '.join(dead)} after "
                           f"{done} steps; the run stopped: rerun the same command to resume from its last checkpoint",
                           exit_status=DATA_WORKER_LOST_STATUS)
 

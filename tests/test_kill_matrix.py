@@ -15,35 +15,26 @@ import pytest
 from torch.utils.data import get_worker_info
 
 import agents_free_training.batches as batches
-from agents_free_training.batches import ensure_dataset
 from agents_free_training.cli import main
-from agents_free_training.run_config import resolve_config
-
-SMALL_MODEL = ["--stem-channels", "8", "--hourglass-planes", "8", "--hourglass-depth", "2", "--feature-channels", "8",
-               "--state-channels", "8"]
-
-
-@pytest.fixture(scope="module")
-def data_root(tmp_path_factory):
-    root = str(tmp_path_factory.mktemp("data"))
-    ensure_dataset(resolve_config({"protocol": "tiny", "data_root": root}), "train", progress=False)
-    return root
+from test_distributed import data_root, fork_ranks  # noqa: F401 (data_root: the module's dataset fixture)
+from test_distributed import train_args as dist_train_args
 
 
 def train_args(data_root, run_dir, *extra) -> list[str]:
-    return ["train", "--protocol", "tiny", "--data-root", data_root, "--run-dir", str(run_dir), "--threads", "1",
-            "--quiet", "--no-eval", "--log-every", "1", "--checkpoint-every", "2", *SMALL_MODEL, *map(str, extra)]
+    return dist_train_args(data_root, run_dir, "--checkpoint-every", "2", *extra)
 
 
-def worker_killed_at(monkeypatch, step: int) -> None:
-    """Make the data-loader worker that prepares `step` SIGKILL itself (what the OOM killer does)."""
+def worker_killed_at(monkeypatch, step: int, rank: int | None = None) -> None:
+    """Make the data-loader worker that prepares `step` (of `rank`, under several processes) SIGKILL itself, as the
+    OOM killer would."""
     real = batches.StepBatches._maker
 
     def maker(self):
         make = real(self)
+        mine = rank is None or (self.shard is not None and self.shard[0] == rank)
 
         def dies(s):
-            if s == step and get_worker_info() is not None:
+            if mine and s == step and get_worker_info() is not None:
                 os.kill(os.getpid(), signal.SIGKILL)
             return make(s)
 
@@ -66,32 +57,12 @@ def test_a_data_worker_killed_by_sigkill_is_one_line_and_the_rerun_resumes(tmp_p
     assert "8 steps" in capsys.readouterr().out
 
 
-def fork_ranks(argv: list[str], size: int = 2, timeout: float = 240) -> list[int]:
-    """`simb <argv>` as ranks 0..size-1 of one run, forked from this process as `simb train --nproc` starts them."""
-    from test_distributed import fork_ranks as fork
-
-    return fork(argv, size, timeout)
-
-
 @pytest.mark.parametrize("rank", [0, 1])
 def test_a_data_worker_killed_on_one_of_two_ranks_is_one_line_naming_it(rank, tmp_path, data_root, capfd,
                                                                         monkeypatch):
     from agents_free_training import distributed
 
-    real = batches.StepBatches._maker
-
-    def maker(self):  # the worker of `rank` preparing step 3 dies
-        make = real(self)
-        mine = self.shard is not None and self.shard[0] == rank
-
-        def dies(s):
-            if mine and s == 3 and get_worker_info() is not None:
-                os.kill(os.getpid(), signal.SIGKILL)
-            return make(s)
-
-        return dies
-
-    monkeypatch.setattr(batches.StepBatches, "_maker", maker)
+    worker_killed_at(monkeypatch, 3, rank)
     monkeypatch.setenv(distributed.LAUNCHER_PID_ENV, str(os.getpid()))  # the ranks' launcher: this process
     codes = fork_ranks(train_args(data_root, tmp_path / "run", "--steps", "6", "--data-workers", "1"), timeout=120)
     err = capfd.readouterr().err
@@ -99,8 +70,7 @@ def test_a_data_worker_killed_on_one_of_two_ranks_is_one_line_naming_it(rank, tm
     assert sorted(codes) == sorted([batches.DATA_WORKER_LOST_STATUS, distributed.PEER_LOST_STATUS]), (codes, err)
     assert codes[rank] == batches.DATA_WORKER_LOST_STATUS
     assert len(lines) == 1 and "Traceback" not in err, err
-    assert f"data-loader worker 0 (pid " in lines[0] and f"was killed by SIGKILL" in lines[0], lines
-    assert f" of rank {rank} after " in lines[0], lines
+    assert f"data-loader worker 0 of rank {rank} (pid " in lines[0] and "was killed by SIGKILL" in lines[0], lines
 
 
 def rank_pid(launcher: int, rank: int, timeout_s: float = 120) -> int:
