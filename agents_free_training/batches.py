@@ -16,6 +16,7 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 from envs.window_sources import DatasetWindows, EnvWindows
 from kernels.generate import check_dataset_files, dataset_mismatch, generate_dataset, read_meta
 from kernels.scene_config import PRESETS
+from kernels.simb_errors import SimbError
 
 from .errors import StudyError
 from .run_config import TrainConfig
@@ -42,9 +43,11 @@ def ensure_dataset(cfg: TrainConfig, split: str, progress: bool = True, workers:
     meta = read_meta(root) if root.exists() else None
     model = cfg.model
     if given is not None:
-        # A dataset the user names: its scenes must be the run's, whatever code made them.
-        diffs = dataset_mismatch(meta, preset=cfg.preset, height=model.image_height, width=model.image_width,
-                                 num_balls=model.num_balls, frames=cfg.frames, fingerprint=False)
+        # A dataset the user names: its scenes must be the run's (every scene parameter its metadata records), whatever
+        # code made them.
+        diffs = dataset_mismatch(meta, preset=cfg.preset, scene_config=PRESETS[cfg.preset], height=model.image_height,
+                                 width=model.image_width, num_balls=model.num_balls, frames=cfg.frames,
+                                 fingerprint=False)
         if diffs:
             raise StudyError(f"{split}_data={given!r}: does not fit the run ({'; '.join(diffs)})")
         check_dataset_files(root, f"{split}_data")  # before anything maps it, and before any work
@@ -57,8 +60,16 @@ def ensure_dataset(cfg: TrainConfig, split: str, progress: bool = True, workers:
         return root
     # The cache directory is simb's own: anything in it that does not fit is remade, an unfinished one resumed.
     stale = meta is not None and any(not d.startswith("complete:") for d in diffs)
-    return generate_dataset(root, PRESETS[cfg.preset], cfg.preset, split, videos, cfg.frames, cfg.data_seed,
-                            workers=workers, progress=progress, force=stale)
+    try:
+        return generate_dataset(root, PRESETS[cfg.preset], cfg.preset, split, videos, cfg.frames, cfg.data_seed,
+                                workers=workers, progress=progress, force=stale)
+    except SimbError as e:
+        # The cache's own directory is the run's --data-root, not a generate flag: say so.
+        text = str(e)
+        if not text.startswith("out_dir="):
+            raise
+        raise StudyError(f"data_root={cfg.data_root!r}: cannot hold the dataset cache "
+                         f"({text[len('out_dir='):]})", exit_status=getattr(e, "exit_status", 2)) from None
 
 
 # --------------------------------------------------------------------------------------------------
@@ -135,8 +146,8 @@ DATA_WORKER_LOST_STATUS = 4
 """Exit status of a run whose data-loader worker died (the OOM killer's SIGKILL, say); rerunning it resumes."""
 
 
-def dead_workers(loader_iter, wait_s: float = 2.0) -> list[str]:
-    """'worker W (pid P) was killed by SIGNAL' (or 'exited with status S') for each dead worker of a DataLoader
+def dead_workers(loader_iter, owner: str = "", wait_s: float = 2.0) -> list[str]:
+    """'worker W<owner> (pid P) was killed by SIGNAL' (or 'exited with status S') for each dead worker of a DataLoader
     iterator; [] when none has died within wait_s seconds (a killed worker's pipe closes before it can be reaped, so
     the error that sends us here can come first)."""
     workers = getattr(loader_iter, "_workers", [])  # DataLoader keeps no public list of them
@@ -154,9 +165,9 @@ def dead_workers(loader_iter, wait_s: float = 2.0) -> list[str]:
         if code < 0:
             name = signal.Signals(-code).name
             hint = " (what the OOM killer sends when memory runs out)" if -code == signal.SIGKILL else ""
-            out.append(f"worker {w} (pid {proc.pid}) was killed by {name}{hint}")
+            out.append(f"worker {w}{owner} (pid {proc.pid}) was killed by {name}{hint}")
         else:
-            out.append(f"worker {w} (pid {proc.pid}) exited with status {code}")
+            out.append(f"worker {w}{owner} (pid {proc.pid}) exited with status {code}")
     return out
 
 
@@ -200,11 +211,10 @@ class TrainBatches:
     def lost_worker(self, done: int) -> StudyError | None:
         """The one-line error for a data-loader worker that died (DataLoader then raises a RuntimeError in this
         process, from its SIGCHLD handler wherever the main thread is, or from the next fetch); None if none did."""
-        dead = dead_workers(self._iter)
+        dead = dead_workers(self._iter, "" if self.shard is None else f" of rank {self.shard[0]}")
         if not dead:
             return None
-        where = "" if self.shard is None else f" of rank {self.shard[0]}"
-        return StudyError(f"data_workers={self.cfg.data_workers}: data-loader {'; '.join(dead)}{where} after "
+        return StudyError(f"data_workers={self.cfg.data_workers}: data-loader {'; '.join(dead)} after "
                           f"{done} steps; the run stopped: rerun the same command to resume from its last checkpoint",
                           exit_status=DATA_WORKER_LOST_STATUS)
 
