@@ -485,6 +485,14 @@ class BilliardsEnv(EnvBase):
         """As `to("cpu")`."""
         return self.to("cpu")
 
+    def __repr__(self) -> str:
+        # EnvBase's repr lists the specs; what tells two envs apart is how they were built.
+        size = f"{self.scene_config.height}x{self.scene_config.width}"
+        return (f"{type(self).__name__}(preset={self.preset!r}, num_scenes={self.num_scenes}, device={self.device}, "
+                f"seed={self.seed}, split={self.split!r}, scene_offset={self.scene_offset}, max_steps={self.max_steps}, "
+                f"image={size}, balls={self.scene_config.num_balls}, pixels={self.with_pixels}, "
+                f"pixels_float={self.with_pixels_float}, masks={self.with_masks}, max_impulse={self.max_impulse:g})")
+
     def to(self, device) -> BilliardsEnv:
         """No-op for the env's own device; EnvError for any other (the simulator stays where it was built).
 

@@ -468,3 +468,12 @@ def test_scene_config_overrides_and_replaces_the_preset():
     cfg = SceneConfig(height=40, width=50, num_balls=2)
     env = BilliardsEnv("simb", num_scenes=2, scene_config=cfg)
     assert env.scene_config is cfg and env.reset()["pixels"].shape == (2, 40, 50, 3)
+
+
+def test_the_repr_says_how_the_env_was_built():
+    env = BilliardsEnv("simb-border", num_scenes=3, seed=2, split="test", max_steps=5, masks=False)
+    text = repr(env)
+    for part in ("BilliardsEnv(preset='simb-border'", "num_scenes=3", "device=cpu", "seed=2", "split='test'",
+                 "max_steps=5", "masks=False"):
+        assert part in text, (part, text)
+    assert "\n" not in text
