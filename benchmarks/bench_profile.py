@@ -1,0 +1,197 @@
+"""Where a training step's time goes: a torch.profiler breakdown of train_step at the cpu-sweep sizes, grouped.
+
+Profiles the trainer's own train_step (batch 32, T_pred 20, 2 torch threads, fp32, ready tensors: no data worker)
+for `--steps` steps after `--warmup`, and sums each operator's self CPU time into groups: matrix work (convolutions,
+mm, bmm, addmm), norms, elementwise, gather/scatter (index_select/index_add_, RoIAlign), concatenation and copies,
+the optimiser (every op under Adam's step) and other (pools, upsampling, reductions, Python between ops).
+
+With `--baseline DIR` (a checkout of the code before a change, e.g. `git worktree add --detach /tmp/base main`) the
+same measurements run on that code too, each in a fresh subprocess importing its checkout, alternated with this
+checkout's `--rounds` times: training samples/s at batch 32 and 64 (medians of the rounds) and the profile of each.
+Prints every reading, the machine's load, and last `matrix_share=X`: this checkout's matrix share of step time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+GROUPS = ("matrix", "norms", "elementwise", "gather/scatter", "concat/copies", "optimiser", "other")
+"""The breakdown's groups, in print order."""
+
+MATRIX = ("conv", "mm", "bmm", "addmm", "baddbmm", "matmul", "linear", "einsum", "mkldnn_")
+NORMS = ("batch_norm", "group_norm", "layer_norm", "var_mean", "rsqrt")
+ELEMENTWISE = ("add", "sub", "mul", "div", "relu", "threshold", "clamp", "where", "pow", "sqrt", "neg", "abs",
+               "lerp", "addcmul", "addcdiv", "exp", "nan_to_num", "isfinite", "square", "maximum", "minimum")
+GATHER = ("index", "gather", "scatter", "roi_align", "take", "embedding")
+COPIES = ("cat", "copy", "fill", "zero", "clone", "contiguous", "stack", "to", "_to_copy", "unbind", "split", "flip",
+          "permute", "reshape", "view", "expand", "narrow", "slice", "select", "squeeze", "unsqueeze", "t",
+          "transpose", "as_strided", "empty_like", "alias", "detach")
+OPTIMISER_SCOPES = ("Optimizer.step", "Optimizer.zero_grad")
+"""record_function names torch.optim gives its step and zero_grad: every op under them is the optimiser's."""
+
+
+def group_of(name: str) -> str:
+    """The group of one profiler event's name (an aten::/torchvision:: op or a record_function range)."""
+    op = name.split("::", 1)[-1].lstrip("_")
+    if op.startswith("foreach_"):
+        return "optimiser"
+    base = op.removesuffix("_").removesuffix("_backward").removesuffix("_")
+    if "::" not in name:
+        return "other"
+    if any(base.startswith(k) for k in NORMS) or "batch_norm" in op or "group_norm" in op:
+        return "norms"
+    if any(base == k or base.startswith(k + "_") or base.startswith(k) and k in ("conv", "mkldnn_") for k in MATRIX):
+        return "matrix"
+    if any(base == k or base.startswith(k + "_") for k in GATHER) or "roi_align" in op:
+        return "gather/scatter"
+    if any(base == k or base.startswith(k + "_") for k in COPIES):
+        return "concat/copies"
+    if any(base == k or base.startswith(k + "_") for k in ELEMENTWISE):
+        return "elementwise"
+    return "other"
+
+
+def fake_batch(batch: int, frames: int, balls: int = 3, size: int = 64):
+    """uint8 frames [B, L, H, W, 3] and pixel boxes [B, L, N, 4] (time does not depend on what pixels show)."""
+    import torch
+
+    g = torch.Generator().manual_seed(0)
+    pixels = torch.randint(0, 256, (batch, frames, size, size, 3), dtype=torch.uint8, generator=g)
+    centres = torch.rand(batch, frames, balls, 2, generator=g) * (size - 24) + 12  # [B, L, N, 2]
+    return pixels, torch.cat([centres - 5, centres + 5], -1)
+
+
+def setup(batch: int, threads: int):
+    """The cpu-sweep model, optimiser and config at `batch`, and one ready batch, from whichever checkout is on
+    sys.path (only interfaces that predate this benchmark are used, so older checkouts run it too)."""
+    import torch
+
+    from agents_free_training.run_config import resolve_config
+    from agents_free_training.run_dir import build_model
+    from agents_free_training.seeds import random_input_seed
+    from agents_free_training.trainer import make_optimizer
+
+    cfg = resolve_config({"protocol": "cpu-sweep", "batch_size": batch, "threads": threads, "precision": "fp32"})
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    model = build_model(cfg).train()
+    model.reseed_random_input(random_input_seed(cfg.seed, "train"))
+    return cfg, model, make_optimizer(model, cfg), fake_batch(batch, cfg.t_ref + cfg.t_pred)
+
+
+def child_speed(batch: int, threads: int, steps: int, warmup: int) -> dict:
+    """Samples/s of train_step at `batch` (median step time of `steps` after `warmup`)."""
+    from agents_free_training.trainer import train_step
+
+    cfg, model, opt, (pixels, boxes) = setup(batch, threads)
+    times = []
+    for step in range(warmup + steps):
+        t = time.perf_counter()
+        train_step(model, opt, cfg, step, pixels, boxes)
+        times.append(time.perf_counter() - t)
+    return {"samples_per_s": batch / statistics.median(times[warmup:])}
+
+
+def child_profile(batch: int, threads: int, steps: int, warmup: int) -> dict:
+    """Self CPU seconds per group (and the 40 costliest ops) over `steps` profiled train_steps."""
+    import torch
+    from torch.profiler import ProfilerActivity, profile, record_function
+
+    from agents_free_training.trainer import train_step
+
+    cfg, model, opt, (pixels, boxes) = setup(batch, threads)
+    for step in range(warmup):
+        train_step(model, opt, cfg, step, pixels, boxes)
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for step in range(warmup, warmup + steps):
+            with record_function("train_step"):  # its self time is the Python between ops: "other"
+                train_step(model, opt, cfg, step, pixels, boxes)
+    groups = dict.fromkeys(GROUPS, 0.0)
+    ops: dict[str, float] = {}
+    for event in prof.events():
+        seconds = event.self_cpu_time_total / 1e6 / steps
+        scope = event
+        while scope is not None and not scope.name.startswith(OPTIMISER_SCOPES):
+            scope = scope.cpu_parent
+        group = "optimiser" if scope is not None else group_of(event.name)
+        groups[group] += seconds
+        ops[event.name] = ops.get(event.name, 0.0) + seconds
+    top = sorted(ops.items(), key=lambda kv: -kv[1])[:40]
+    return {"groups": groups, "top": top, "torch": torch.__version__}
+
+
+def run_child(root: Path, kind: str, batch: int, a: argparse.Namespace) -> dict:
+    """One measurement in a fresh interpreter importing the checkout at `root`."""
+    env = {**os.environ, "PYTHONPATH": str(root)}
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--child", kind, "--root", str(root), "--batch", str(batch),
+           "--threads", str(a.threads), "--steps", str(a.steps), "--warmup", str(a.warmup)]
+    out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def print_profile(label: str, prof: dict) -> float:
+    total = sum(prof["groups"].values())
+    print(f"{label}: {1000 * total:.0f} ms of self CPU time a step (batch 32, T_pred 20), by group:")
+    for g in GROUPS:
+        print(f"  {g:<15} {1000 * prof['groups'][g]:8.1f} ms  {100 * prof['groups'][g] / total:5.1f}%")
+    print("  costliest ops: " + ", ".join(f"{name} {1000 * s:.0f} ms" for name, s in prof["top"][:12]))
+    share = prof["groups"]["matrix"] / total
+    print(f"  matrix share {share:.3f}")
+    return share
+
+
+def load() -> str:
+    return " ".join(f"{x:.2f}" for x in os.getloadavg())
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--baseline", type=Path, help="checkout of the code to compare with (run in subprocesses)")
+    p.add_argument("--rounds", type=int, default=3, help="alternating speed rounds (with --baseline)")
+    p.add_argument("--steps", type=int, default=3, help="timed or profiled steps per measurement")
+    p.add_argument("--warmup", type=int, default=1)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--batch", type=int, default=32, help="batch of the profile (child: of the measurement)")
+    p.add_argument("--speed-batches", type=int, nargs="+", default=[32, 64])
+    p.add_argument("--child", choices=("speed", "profile"), help=argparse.SUPPRESS)
+    p.add_argument("--root", type=Path, default=ROOT, help=argparse.SUPPRESS)
+    a = p.parse_args()
+    if a.child:
+        sys.path.insert(0, str(a.root))
+        measure = child_speed if a.child == "speed" else child_profile
+        print(json.dumps(measure(a.batch, a.threads, a.steps, a.warmup)))
+        return
+    codes = {"this": ROOT} if a.baseline is None else {"before": a.baseline.resolve(), "after": ROOT}
+    print(f"load average at the start: {load()}; {a.threads} torch threads; codes: "
+          + ", ".join(f"{k} = {v}" for k, v in codes.items()), flush=True)
+    speeds: dict[tuple[str, int], list[float]] = {}
+    if a.baseline is not None:
+        for r in range(a.rounds):
+            for batch in a.speed_batches:
+                for label, root in codes.items():
+                    sps = run_child(root, "speed", batch, a)["samples_per_s"]
+                    speeds.setdefault((label, batch), []).append(sps)
+                    print(f"round {r + 1}: {label:<6} batch {batch:>3}: {sps:6.1f} samples/s (median of {a.steps} "
+                          f"steps after {a.warmup}; load {load()})", flush=True)
+    shares = {}
+    for label, root in codes.items():
+        shares[label] = print_profile(f"{label} ({root})", run_child(root, "profile", a.batch, a))
+    for batch in a.speed_batches:
+        if ("before", batch) in speeds:
+            before, after = (statistics.median(speeds[k, batch]) for k in ("before", "after"))
+            print(f"batch {batch:>3}: before median {before:.1f} samples/s, after {after:.1f}: {after / before:.2f}x")
+    print(f"load average at the end: {load()}")
+    print(f"matrix_share={shares['this' if a.baseline is None else 'after']:.3f}")
+
+
+if __name__ == "__main__":
+    main()
