@@ -553,7 +553,7 @@ class FusedInteraction:
         # index_select (backward: index_add) rather than advanced indexing, whose backward is a
         # sort-based scatter on CPU; the i side is a broadcast, no copy.
         others = rel_j.index_select(3, pair_j).view(positions, num_blocks, batch, num_objects, num_objects - 1, channels)
-        relations = F.relu(rel_i.unsqueeze(4) + others).sum(4)  # [P, K, B, N, C]
+        relations = (rel_i.unsqueeze(4) + others).relu_().sum(4)  # [P, K, B, N, C]
         return relations.view(positions, num_blocks, rows, channels)
 
     def step(self, window: Tensor, pair_j: Tensor, batch: int) -> Tensor:
@@ -561,15 +561,18 @@ class FusedInteraction:
         channels = self.channels
         projected = self.to_spatial(self._conv(window, self.state_weight))  # [P, K, n, 3C]
         own, rel_i, rel_j = projected.split(channels, dim=-1)  # each [P, K, n, C]
-        own = F.relu(own + self.self_bias)  # f_O(s_i)
+        # ReLUs run in place on the fresh sums they follow (autograd keeps the result, as for F.relu): the same
+        # floats without a second buffer of each size to allocate and write.
+        own = (own + self.self_bias).relu_()  # f_O(s_i)
         relations = self.relation_sum(rel_i + self.relation_bias, rel_j, pair_j, batch)  # sum_j f_R
         effect = self.to_frequency(own + relations)  # [F, K, n, C]
-        affected = F.relu(self.to_spatial(self._conv(effect, self.affector_weight)) + self.affector_bias)  # f_A
+        affected = (self.to_spatial(self._conv(effect, self.affector_weight)) + self.affector_bias).relu_()  # f_A
         aggregator_in = torch.cat([self.to_frequency(affected), window], dim=-1)  # [F, K, n, 2C] = (f_A, s_i)
-        block_out = F.relu(self.to_spatial(self._conv(aggregator_in, self.aggregator_weight)) + self.aggregator_bias)
+        block_out = self.to_spatial(self._conv(aggregator_in, self.aggregator_weight))  # [P, K, n, C]
+        block_out = (block_out + self.aggregator_bias).relu_()  # f_Z
         positions, num_blocks, rows, _ = block_out.shape  # [P, K, n, C]
         concatenated = block_out.permute(0, 2, 1, 3).reshape(positions * rows, num_blocks * channels)  # [P*n, K*C]
-        nxt = F.relu(torch.addmm(self.predictor_bias, concatenated, self.predictor_weight))  # f_P: [P*n, C]
+        nxt = torch.addmm(self.predictor_bias, concatenated, self.predictor_weight).relu_()  # f_P: [P*n, C]
         return nxt.view(positions, rows, channels)
 
     def rollout(self, states: Tensor, num_steps: int) -> Tensor:

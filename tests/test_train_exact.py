@@ -1,16 +1,25 @@
-"""The training step's faster paths compute what the plain ones do: the same losses and parameters after 20 tiny
-steps, bit for bit (each test names the path it replaces and runs both)."""
+"""The training step's faster paths compute what the code before them did: the same losses, parameters and Adam
+state after 20 tiny steps, bit for bit (against digests recorded from the earlier code, and path against path)."""
 
 from __future__ import annotations
 
+import hashlib
+from functools import lru_cache
+
+import pytest
 import torch
 
 from agents_free_training.objective import WarmupCosineLR
 from agents_free_training.run_config import resolve_config
 from agents_free_training.run_dir import build_model
 from agents_free_training.trainer import make_optimizer, train_step
+from bit_reference import tensor_digest
 
 STEPS = 20
+
+BEFORE = "72e59f0c3b11df65db769b7c1b316b46919e6aa1d25169e68dd2c82f58ba0eb5"
+"""digest(train_tiny()) of main at d3a7e28 (per-tensor Adam, out-of-place ReLUs in the rollout), torch 2.14.1, CPU:
+`python tests/test_train_exact.py` run there, twice: the same."""
 
 
 def tiny_batch(cfg, batch: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -22,12 +31,12 @@ def tiny_batch(cfg, batch: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
     return pixels, torch.cat([centres - 5, centres + 5], -1)
 
 
-def train_tiny(foreach: bool) -> tuple[list[float], dict[str, torch.Tensor], dict]:
+def train_tiny(**optimizer_kw) -> tuple[list[float], dict[str, torch.Tensor], dict]:
     """20 steps of the tiny protocol (batch 2, warm-up then cosine rates): losses, parameters, Adam's state."""
     cfg = resolve_config({"protocol": "tiny", "steps": STEPS, "warmup_steps": 3, "threads": 1})
     torch.set_num_threads(1)
     model = build_model(cfg).train()
-    opt = make_optimizer(model, cfg, foreach=foreach)
+    opt = make_optimizer(model, cfg, **optimizer_kw)
     schedule = WarmupCosineLR(opt, cfg)
     losses = []
     for step in range(STEPS):
@@ -36,25 +45,37 @@ def train_tiny(foreach: bool) -> tuple[list[float], dict[str, torch.Tensor], dic
     return losses, {k: v.clone() for k, v in model.state_dict().items()}, opt.state_dict()["state"]
 
 
-def assert_bit_identical(a, b) -> None:
-    losses_a, params_a, state_a = a
-    losses_b, params_b, state_b = b
-    assert losses_a == losses_b
-    assert params_a.keys() == params_b.keys()
-    differing = [k for k in params_a if not torch.equal(params_a[k], params_b[k])]
-    assert differing == []
-    for i in state_a:
-        for k in ("exp_avg", "exp_avg_sq", "step"):
-            assert torch.equal(state_a[i][k], state_b[i][k]), (i, k)
+@lru_cache(maxsize=None)
+def trained_now() -> tuple[list[float], dict[str, torch.Tensor], dict]:
+    return train_tiny()
+
+
+def digest(run) -> str:
+    losses, params, state = run
+    return hashlib.sha256(f"{losses!r} {tensor_digest(params)} {tensor_digest(state)}".encode()).hexdigest()
+
+
+@pytest.mark.skipif(torch.__version__.split("+")[0] != "2.14.1", reason="the recorded digest is of torch 2.14.1")
+def test_twenty_tiny_steps_are_bit_identical_to_the_code_before():
+    losses = trained_now()[0]
+    assert losses[-1] != losses[0]  # it trained: the losses moved
+    assert digest(trained_now()) == BEFORE
 
 
 def test_multi_tensor_adam_is_bit_identical_to_the_per_tensor_loop():
-    plain, multi = train_tiny(foreach=False), train_tiny(foreach=True)
-    assert plain[0][-1] != plain[0][0]  # it trained: the losses moved
-    assert_bit_identical(plain, multi)
+    plain, multi = train_tiny(foreach=False), trained_now()
+    assert plain[0] == multi[0]
+    assert [k for k in plain[1] if not torch.equal(plain[1][k], multi[1][k])] == []
+    for i in plain[2]:
+        for k in ("exp_avg", "exp_avg_sq", "step"):
+            assert torch.equal(plain[2][i][k], multi[2][i][k]), (i, k)
 
 
 def test_the_trainer_makes_the_multi_tensor_adam():
     cfg = resolve_config({"protocol": "tiny"})
     opt = make_optimizer(build_model(cfg), cfg)
     assert all(g["foreach"] for g in opt.param_groups)
+
+
+if __name__ == "__main__":
+    print(digest(trained_now()))
