@@ -88,6 +88,10 @@ class TrainConfig:
     is made, so config.json records the precision actually used."""
     threads: int = 2
     """Torch intra-op threads for the training step."""
+    adam: str = "foreach"
+    """How Adam updates the parameter tensors: foreach (one multi-tensor update; the very floats of loop), loop (one
+    tensor at a time, torch's CPU default) or fused (torch's fused kernel: fewest passes over memory, and results
+    that differ from the other two by float32 rounding)."""
     data_workers: int = 1
     """Processes preparing the next batches while the model trains (0 = in the training process)."""
     log_every: int = 10
@@ -124,6 +128,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "source": ("dataset", "env"),
     "nonfinite_grads": ("zero", "stop"),
     "precision": ("fp32", "bf16", "auto"),
+    "adam": ("foreach", "loop", "fused"),
 }
 """TrainConfig fields that take one of a few names."""
 

@@ -92,14 +92,10 @@ def train_step(model: RPCIN, opt: torch.optim.Optimizer, cfg: TrainConfig, step:
     return StepReport(value, bad, stepped=True)
 
 
-def make_optimizer(model: RPCIN, cfg: TrainConfig, foreach: bool = True) -> torch.optim.Adam:
-    """Adam with the reference's L2 penalty added to the gradient (not decoupled).
-
-    foreach: one multi-tensor update over all parameter tensors (torch's default on CPU is one tensor at a time).
-    It gives the very same floats, op for op (tests/test_train_exact.py); torch's fused CPU kernel does not (it
-    differs by float32 rounding), so it is not used.
-    """
-    return torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, foreach=foreach)
+def make_optimizer(model: RPCIN, cfg: TrainConfig) -> torch.optim.Adam:
+    """Adam with the reference's L2 penalty added to the gradient (not decoupled), updating as cfg.adam says."""
+    kernel = {"foreach": {"foreach": True}, "loop": {"foreach": False}, "fused": {"fused": True}}[cfg.adam]
+    return torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, **kernel)
 
 
 def restore_training_state(model: RPCIN, opt: torch.optim.Optimizer, schedule: WarmupCosineLR, ckpt: dict) -> None:
@@ -107,12 +103,12 @@ def restore_training_state(model: RPCIN, opt: torch.optim.Optimizer, schedule: W
     step; the scheduler's, its position. A checkpoint without scheduler state (written before the schedule was an
     lr_scheduler) puts the schedule at its step."""
     model.load_state_dict(ckpt["model"])
-    implementation = [g["foreach"] for g in opt.param_groups]
+    kernels = [(g["foreach"], g["fused"]) for g in opt.param_groups]
     opt.load_state_dict(ckpt["optimizer"])
-    # The checkpoint's groups carry the implementation that wrote them; the same floats either way, so the
-    # optimiser keeps the faster one it was made with.
-    for g, foreach in zip(opt.param_groups, implementation):
-        g["foreach"] = foreach
+    # The checkpoint's groups name the update kernel that wrote them (runs before cfg.adam: the per-tensor loop,
+    # the same floats as foreach); the optimiser keeps the one the config asks for.
+    for g, (foreach, fused) in zip(opt.param_groups, kernels):
+        g["foreach"], g["fused"] = foreach, fused
     if "scheduler" in ckpt:
         schedule.load_state_dict(ckpt["scheduler"])
     else:

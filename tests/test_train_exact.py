@@ -12,7 +12,7 @@ import torch
 from agents_free_training.objective import WarmupCosineLR
 from agents_free_training.run_config import resolve_config
 from agents_free_training.run_dir import build_model
-from agents_free_training.trainer import make_optimizer, train_step
+from agents_free_training.trainer import make_optimizer, restore_training_state, train_step
 from bit_reference import tensor_digest
 
 STEPS = 20
@@ -31,12 +31,12 @@ def tiny_batch(cfg, batch: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
     return pixels, torch.cat([centres - 5, centres + 5], -1)
 
 
-def train_tiny(**optimizer_kw) -> tuple[list[float], dict[str, torch.Tensor], dict]:
+def train_tiny(**overrides) -> tuple[list[float], dict[str, torch.Tensor], dict]:
     """20 steps of the tiny protocol (batch 2, warm-up then cosine rates): losses, parameters, Adam's state."""
-    cfg = resolve_config({"protocol": "tiny", "steps": STEPS, "warmup_steps": 3, "threads": 1})
+    cfg = resolve_config({"protocol": "tiny", "steps": STEPS, "warmup_steps": 3, "threads": 1, **overrides})
     torch.set_num_threads(1)
     model = build_model(cfg).train()
-    opt = make_optimizer(model, cfg, **optimizer_kw)
+    opt = make_optimizer(model, cfg)
     schedule = WarmupCosineLR(opt, cfg)
     losses = []
     for step in range(STEPS):
@@ -63,7 +63,7 @@ def test_twenty_tiny_steps_are_bit_identical_to_the_code_before():
 
 
 def test_multi_tensor_adam_is_bit_identical_to_the_per_tensor_loop():
-    plain, multi = train_tiny(foreach=False), trained_now()
+    plain, multi = train_tiny(adam="loop"), trained_now()
     assert plain[0] == multi[0]
     assert [k for k in plain[1] if not torch.equal(plain[1][k], multi[1][k])] == []
     for i in plain[2]:
@@ -71,10 +71,48 @@ def test_multi_tensor_adam_is_bit_identical_to_the_per_tensor_loop():
             assert torch.equal(plain[2][i][k], multi[2][i][k]), (i, k)
 
 
-def test_the_trainer_makes_the_multi_tensor_adam():
+def test_the_trainer_makes_the_multi_tensor_adam_by_default():
     cfg = resolve_config({"protocol": "tiny"})
     opt = make_optimizer(build_model(cfg), cfg)
-    assert all(g["foreach"] for g in opt.param_groups)
+    assert cfg.adam == "foreach" and all(g["foreach"] and not g["fused"] for g in opt.param_groups)
+
+
+def test_fused_adam_differs_from_the_loop_by_float32_rounding_only():
+    """The same 20 gradients (random, on the tiny model's parameters) through both kernels: parameters within
+    1e-6 of each tensor's largest entry (measured 1.7e-7 on torch 2.14.1, CPU), not bit-identical.
+
+    In training that rounding gap grows the way any reordered float sum's does: after 20 tiny steps the losses
+    differ by up to 7.5e-2 relative from step 4 on, as they do by 1.6e-1 between 1 and 2 torch threads."""
+    cfg = resolve_config({"protocol": "tiny", "threads": 1})
+    model = build_model(cfg)
+    runs = {}
+    for adam in ("loop", "fused"):
+        params = [p.detach().clone().requires_grad_() for p in model.parameters()]
+        opt = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay,
+                               **{"loop": {"foreach": False}, "fused": {"fused": True}}[adam])
+        g = torch.Generator().manual_seed(0)
+        for _ in range(STEPS):
+            for p in params:
+                # Laid out like the parameter, as autograd lays out gradients: torch 2.14.1's fused CPU kernel pairs
+                # a channels_last weight with a contiguous gradient by memory, not by index (0.4 off when not).
+                p.grad = torch.empty_like(p).copy_(torch.randn(p.shape, generator=g) * 1e-2)
+            opt.step()
+        runs[adam] = params
+    assert cfg.adam != "fused"  # the config's kernel check: make_optimizer maps "fused" to torch's fused flag
+    assert make_optimizer(model, resolve_config({"protocol": "tiny", "adam": "fused"})).param_groups[0]["fused"]
+    gaps = [((a - b).abs().max() / a.abs().max()).item() for a, b in zip(runs["loop"], runs["fused"])]
+    assert 0 < max(gaps) < 1e-6
+
+
+def test_a_resumed_optimiser_keeps_the_configured_kernel():
+    """A checkpoint written by the per-tensor loop (every run before cfg.adam) resumes with the config's kernel."""
+    cfg = resolve_config({"protocol": "tiny"})
+    model = build_model(cfg)
+    old = torch.optim.Adam(model.parameters(), lr=cfg.lr, foreach=False)
+    ckpt = {"model": model.state_dict(), "optimizer": old.state_dict(), "step": 0}
+    opt = make_optimizer(model, cfg)
+    restore_training_state(model, opt, WarmupCosineLR(opt, cfg), ckpt)
+    assert [(g["foreach"], bool(g["fused"])) for g in opt.param_groups] == [(True, False)]
 
 
 if __name__ == "__main__":
