@@ -28,7 +28,7 @@ LIBRARY_FIELD_FLAGS = {
 }
 """Library field names that are not a flag's dest, by command ("" for a positional argument: the name is dropped)."""
 
-BENCHMARKS = ("generate", "env", "train", "norm", "cell", "compile", "roofline")
+BENCHMARKS = ("generate", "env", "train", "norm", "cell", "compile", "roofline", "profile")
 
 
 # --------------------------------------------------------------------------------------------------

@@ -7,7 +7,8 @@ the optimiser (every op under Adam's step) and other (pools, upsampling, reducti
 
 With `--baseline DIR` (a checkout of the code before a change, e.g. `git worktree add --detach /tmp/base main`) the
 same measurements run on that code too, each in a fresh subprocess importing its checkout, alternated with this
-checkout's `--rounds` times: training samples/s at batch 32 and 64 (medians of the rounds) and the profile of each.
+checkout's `--rounds` times: training samples/s at batch 32 and 64 (medians of the rounds) and the profile of each;
+`--fused` adds this checkout with TrainConfig.adam = "fused" (float32-rounding gap, see tests/test_train_exact.py).
 Prints every reading, the machine's load, and last `matrix_share=X`: this checkout's matrix share of step time.
 """
 
@@ -27,37 +28,36 @@ ROOT = Path(__file__).resolve().parents[1]
 GROUPS = ("matrix", "norms", "elementwise", "gather/scatter", "concat/copies", "optimiser", "other")
 """The breakdown's groups, in print order."""
 
-MATRIX = ("conv", "mm", "bmm", "addmm", "baddbmm", "matmul", "linear", "einsum", "mkldnn_")
-NORMS = ("batch_norm", "group_norm", "layer_norm", "var_mean", "rsqrt")
-ELEMENTWISE = ("add", "sub", "mul", "div", "relu", "threshold", "clamp", "where", "pow", "sqrt", "neg", "abs",
-               "lerp", "addcmul", "addcdiv", "exp", "nan_to_num", "isfinite", "square", "maximum", "minimum")
-GATHER = ("index", "gather", "scatter", "roi_align", "take", "embedding")
-COPIES = ("cat", "copy", "fill", "zero", "clone", "contiguous", "stack", "to", "_to_copy", "unbind", "split", "flip",
-          "permute", "reshape", "view", "expand", "narrow", "slice", "select", "squeeze", "unsqueeze", "t",
-          "transpose", "as_strided", "empty_like", "alias", "detach")
+GROUP_OPS = {
+    "matrix": {"mm", "bmm", "addmm", "baddbmm", "addbmm", "matmul", "linear", "einsum", "convolution"},
+    "gather/scatter": {"index_select", "index_add", "index", "index_put", "gather", "scatter", "scatter_add", "take"},
+    "concat/copies": {"cat", "stack", "copy", "fill", "zero", "zeros", "clone", "contiguous", "to", "to_copy", "flip",
+                      "constant_pad_nd"},
+    "elementwise": {"add", "sub", "rsub", "mul", "div", "relu", "threshold", "clamp", "clamp_min", "clamp_max",
+                    "where", "pow", "sqrt", "neg", "abs", "lerp", "addcmul", "addcdiv", "exp", "nan_to_num",
+                    "isfinite", "square", "maximum", "minimum"},
+}
+"""Each group's aten ops by stem (the name without a leading _, a trailing _ or _backward); norms and convolutions
+by the words in their names (native_batch_norm, mkldnn_convolution, ...). Every other op is "other"."""
 OPTIMISER_SCOPES = ("Optimizer.step", "Optimizer.zero_grad")
 """record_function names torch.optim gives its step and zero_grad: every op under them is the optimiser's."""
 
 
 def group_of(name: str) -> str:
     """The group of one profiler event's name (an aten::/torchvision:: op or a record_function range)."""
-    op = name.split("::", 1)[-1].lstrip("_")
-    if op.startswith("foreach_"):
-        return "optimiser"
-    base = op.removesuffix("_").removesuffix("_backward").removesuffix("_")
     if "::" not in name:
-        return "other"
-    if any(base.startswith(k) for k in NORMS) or "batch_norm" in op or "group_norm" in op:
+        return "other"  # a record_function range: its self time is Python between ops
+    op = name.split("::", 1)[1].lstrip("_")
+    if op.startswith(("foreach_", "fused_adam")):
+        return "optimiser"
+    if any(word in op for word in ("batch_norm", "group_norm", "layer_norm", "var_mean", "rsqrt")):
         return "norms"
-    if any(base == k or base.startswith(k + "_") or base.startswith(k) and k in ("conv", "mkldnn_") for k in MATRIX):
+    if "conv" in op:
         return "matrix"
-    if any(base == k or base.startswith(k + "_") for k in GATHER) or "roi_align" in op:
+    if "roi_align" in op:
         return "gather/scatter"
-    if any(base == k or base.startswith(k + "_") for k in COPIES):
-        return "concat/copies"
-    if any(base == k or base.startswith(k + "_") for k in ELEMENTWISE):
-        return "elementwise"
-    return "other"
+    stem = op.removesuffix("_").removesuffix("_backward").removesuffix("_")
+    return next((group for group, ops in GROUP_OPS.items() if stem in ops), "other")
 
 
 def fake_batch(batch: int, frames: int, balls: int = 3, size: int = 64):
@@ -70,9 +70,10 @@ def fake_batch(batch: int, frames: int, balls: int = 3, size: int = 64):
     return pixels, torch.cat([centres - 5, centres + 5], -1)
 
 
-def setup(batch: int, threads: int):
-    """The cpu-sweep model, optimiser and config at `batch`, and one ready batch, from whichever checkout is on
-    sys.path (only interfaces that predate this benchmark are used, so older checkouts run it too)."""
+def setup(protocol: str, batch: int, threads: int, adam: str | None):
+    """The protocol's model, optimiser and config at `batch`, and one ready batch, from whichever checkout is on
+    sys.path (only interfaces that predate this benchmark are used, so older checkouts run it too; `adam`, where
+    given, is TrainConfig.adam, which they lack)."""
     import torch
 
     from agents_free_training.run_config import resolve_config
@@ -80,7 +81,9 @@ def setup(batch: int, threads: int):
     from agents_free_training.seeds import random_input_seed
     from agents_free_training.trainer import make_optimizer
 
-    cfg = resolve_config({"protocol": "cpu-sweep", "batch_size": batch, "threads": threads, "precision": "fp32"})
+    overrides = {} if adam is None else {"adam": adam}
+    cfg = resolve_config({"protocol": protocol, "batch_size": batch, "threads": threads, "precision": "fp32",
+                          **overrides})
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     model = build_model(cfg).train()
@@ -88,11 +91,11 @@ def setup(batch: int, threads: int):
     return cfg, model, make_optimizer(model, cfg), fake_batch(batch, cfg.t_ref + cfg.t_pred)
 
 
-def child_speed(batch: int, threads: int, steps: int, warmup: int) -> dict:
+def child_speed(protocol: str, batch: int, threads: int, steps: int, warmup: int, adam: str | None) -> dict:
     """Samples/s of train_step at `batch` (median step time of `steps` after `warmup`)."""
     from agents_free_training.trainer import train_step
 
-    cfg, model, opt, (pixels, boxes) = setup(batch, threads)
+    cfg, model, opt, (pixels, boxes) = setup(protocol, batch, threads, adam)
     times = []
     for step in range(warmup + steps):
         t = time.perf_counter()
@@ -101,14 +104,14 @@ def child_speed(batch: int, threads: int, steps: int, warmup: int) -> dict:
     return {"samples_per_s": batch / statistics.median(times[warmup:])}
 
 
-def child_profile(batch: int, threads: int, steps: int, warmup: int) -> dict:
+def child_profile(protocol: str, batch: int, threads: int, steps: int, warmup: int, adam: str | None) -> dict:
     """Self CPU seconds per group (and the 40 costliest ops) over `steps` profiled train_steps."""
     import torch
     from torch.profiler import ProfilerActivity, profile, record_function
 
     from agents_free_training.trainer import train_step
 
-    cfg, model, opt, (pixels, boxes) = setup(batch, threads)
+    cfg, model, opt, (pixels, boxes) = setup(protocol, batch, threads, adam)
     for step in range(warmup):
         train_step(model, opt, cfg, step, pixels, boxes)
     with profile(activities=[ProfilerActivity.CPU]) as prof:
@@ -129,18 +132,21 @@ def child_profile(batch: int, threads: int, steps: int, warmup: int) -> dict:
     return {"groups": groups, "top": top, "torch": torch.__version__}
 
 
-def run_child(root: Path, kind: str, batch: int, a: argparse.Namespace) -> dict:
+def run_child(root: Path, adam: str | None, kind: str, batch: int, a: argparse.Namespace) -> dict:
     """One measurement in a fresh interpreter importing the checkout at `root`."""
     env = {**os.environ, "PYTHONPATH": str(root)}
     cmd = [sys.executable, str(Path(__file__).resolve()), "--child", kind, "--root", str(root), "--batch", str(batch),
+           "--protocol", a.protocol,
            "--threads", str(a.threads), "--steps", str(a.steps), "--warmup", str(a.warmup)]
+    if adam is not None:
+        cmd += ["--adam", adam]
     out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True).stdout
     return json.loads(out.strip().splitlines()[-1])
 
 
 def print_profile(label: str, prof: dict) -> float:
     total = sum(prof["groups"].values())
-    print(f"{label}: {1000 * total:.0f} ms of self CPU time a step (batch 32, T_pred 20), by group:")
+    print(f"{label}: {1000 * total:.0f} ms of self CPU time a step, by group:")
     for g in GROUPS:
         print(f"  {g:<15} {1000 * prof['groups'][g]:8.1f} ms  {100 * prof['groups'][g] / total:5.1f}%")
     print("  costliest ops: " + ", ".join(f"{name} {1000 * s:.0f} ms" for name, s in prof["top"][:12]))
@@ -162,33 +168,44 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--batch", type=int, default=32, help="batch of the profile (child: of the measurement)")
     p.add_argument("--speed-batches", type=int, nargs="+", default=[32, 64])
+    p.add_argument("--fused", action="store_true", help="also measure this checkout with adam=fused (with --baseline)")
+    p.add_argument("--protocol", default="cpu-sweep", help="the training sizes (batch aside)")
+    p.add_argument("--quick", action="store_true", help="tiny sizes, 1 step, 1 round (smoke test, not a reading)")
+    p.add_argument("--adam", help=argparse.SUPPRESS)
     p.add_argument("--child", choices=("speed", "profile"), help=argparse.SUPPRESS)
     p.add_argument("--root", type=Path, default=ROOT, help=argparse.SUPPRESS)
     a = p.parse_args()
+    if a.quick:
+        a.protocol, a.batch, a.speed_batches, a.steps, a.warmup, a.rounds = "tiny", 2, [2], 1, 0, 1
     if a.child:
         sys.path.insert(0, str(a.root))
         measure = child_speed if a.child == "speed" else child_profile
-        print(json.dumps(measure(a.batch, a.threads, a.steps, a.warmup)))
+        print(json.dumps(measure(a.protocol, a.batch, a.threads, a.steps, a.warmup, a.adam)))
         return
-    codes = {"this": ROOT} if a.baseline is None else {"before": a.baseline.resolve(), "after": ROOT}
+    codes = {"this": (ROOT, None)} if a.baseline is None else {"before": (a.baseline.resolve(), None),
+                                                                "after": (ROOT, None)}
+    if a.baseline is not None and a.fused:
+        codes["after+fused"] = (ROOT, "fused")
     print(f"load average at the start: {load()}; {a.threads} torch threads; codes: "
-          + ", ".join(f"{k} = {v}" for k, v in codes.items()), flush=True)
+          + ", ".join(f"{k} = {root}" for k, (root, _) in codes.items()), flush=True)
     speeds: dict[tuple[str, int], list[float]] = {}
     if a.baseline is not None:
         for r in range(a.rounds):
             for batch in a.speed_batches:
-                for label, root in codes.items():
-                    sps = run_child(root, "speed", batch, a)["samples_per_s"]
+                for label, (root, adam) in codes.items():
+                    sps = run_child(root, adam, "speed", batch, a)["samples_per_s"]
                     speeds.setdefault((label, batch), []).append(sps)
-                    print(f"round {r + 1}: {label:<6} batch {batch:>3}: {sps:6.1f} samples/s (median of {a.steps} "
+                    print(f"round {r + 1}: {label:<11} batch {batch:>3}: {sps:6.1f} samples/s (median of {a.steps} "
                           f"steps after {a.warmup}; load {load()})", flush=True)
+    print(f"profile: protocol {a.protocol}, batch {a.batch}, {a.steps} steps after {a.warmup}", flush=True)
     shares = {}
-    for label, root in codes.items():
-        shares[label] = print_profile(f"{label} ({root})", run_child(root, "profile", a.batch, a))
+    for label, (root, adam) in codes.items():
+        shares[label] = print_profile(f"{label} ({root})", run_child(root, adam, "profile", a.batch, a))
     for batch in a.speed_batches:
-        if ("before", batch) in speeds:
-            before, after = (statistics.median(speeds[k, batch]) for k in ("before", "after"))
-            print(f"batch {batch:>3}: before median {before:.1f} samples/s, after {after:.1f}: {after / before:.2f}x")
+        for label in [k for k in codes if k != "before" and ("before", batch) in speeds]:
+            before, after = (statistics.median(speeds[k, batch]) for k in ("before", label))
+            print(f"batch {batch:>3}: before median {before:.1f} samples/s, {label} {after:.1f}: "
+                  f"{after / before:.2f}x")
     print(f"load average at the end: {load()}")
     print(f"matrix_share={shares['this' if a.baseline is None else 'after']:.3f}")
 
