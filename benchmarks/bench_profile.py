@@ -92,16 +92,20 @@ def setup(protocol: str, batch: int, threads: int, adam: str | None):
 
 
 def child_speed(protocol: str, batch: int, threads: int, steps: int, warmup: int, adam: str | None) -> dict:
-    """Samples/s of train_step at `batch` (median step time of `steps` after `warmup`)."""
+    """Samples/s of train_step at `batch` (median step time of `steps` after `warmup`), and the process's CPU
+    seconds a sample (median): on a machine that other jobs load, the wall time measures them as much as the step,
+    while the CPU time, at 1 thread, counts the step's own work (at 2, it also counts OpenMP's waits)."""
     from agents_free_training.trainer import train_step
 
     cfg, model, opt, (pixels, boxes) = setup(protocol, batch, threads, adam)
-    times = []
+    times, cpu = [], []
     for step in range(warmup + steps):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         train_step(model, opt, cfg, step, pixels, boxes)
         times.append(time.perf_counter() - t)
-    return {"samples_per_s": batch / statistics.median(times[warmup:])}
+        cpu.append(time.process_time() - c)
+    return {"samples_per_s": batch / statistics.median(times[warmup:]),
+            "cpu_s_per_sample": statistics.median(cpu[warmup:]) / batch}
 
 
 def child_profile(protocol: str, batch: int, threads: int, steps: int, warmup: int, adam: str | None) -> dict:
@@ -141,7 +145,10 @@ def run_child(root: Path, adam: str | None, kind: str, batch: int, a: argparse.N
     if adam is not None:
         cmd += ["--adam", adam]
     out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True).stdout
-    return json.loads(out.strip().splitlines()[-1])
+    reading = json.loads(out.strip().splitlines()[-1])
+    if Path(reading["code"]) != root:
+        raise RuntimeError(f"the child meant to run {root} imported {reading['code']}")
+    return reading
 
 
 def print_profile(label: str, prof: dict) -> float:
@@ -180,7 +187,10 @@ def main() -> None:
     if a.child:
         sys.path.insert(0, str(a.root))
         measure = child_speed if a.child == "speed" else child_profile
-        print(json.dumps(measure(a.protocol, a.batch, a.threads, a.steps, a.warmup, a.adam)))
+        import agents_free_training
+
+        code = str(Path(agents_free_training.__file__).resolve().parents[1])
+        print(json.dumps({**measure(a.protocol, a.batch, a.threads, a.steps, a.warmup, a.adam), "code": code}))
         return
     codes = {"this": (ROOT, None)} if a.baseline is None else {"before": (a.baseline.resolve(), None),
                                                                 "after": (ROOT, None)}
@@ -189,14 +199,17 @@ def main() -> None:
     print(f"load average at the start: {load()}; {a.threads} torch threads; codes: "
           + ", ".join(f"{k} = {root}" for k, (root, _) in codes.items()), flush=True)
     speeds: dict[tuple[str, int], list[float]] = {}
+    cpu: dict[tuple[str, int], list[float]] = {}
     if a.baseline is not None:
         for r in range(a.rounds):
             for batch in a.speed_batches:
                 for label, (root, adam) in codes.items():
-                    sps = run_child(root, adam, "speed", batch, a)["samples_per_s"]
+                    reading = run_child(root, adam, "speed", batch, a)
+                    sps, cps = reading["samples_per_s"], reading["cpu_s_per_sample"]
                     speeds.setdefault((label, batch), []).append(sps)
-                    print(f"round {r + 1}: {label:<11} batch {batch:>3}: {sps:6.1f} samples/s (median of {a.steps} "
-                          f"steps after {a.warmup}; load {load()})", flush=True)
+                    cpu.setdefault((label, batch), []).append(cps)
+                    print(f"round {r + 1}: {label:<11} batch {batch:>3}: {sps:6.1f} samples/s, {1000 * cps:6.1f} "
+                          f"CPU ms a sample (medians of {a.steps} steps after {a.warmup}; load {load()})", flush=True)
     print(f"profile: protocol {a.protocol}, batch {a.batch}, {a.steps} steps after {a.warmup}", flush=True)
     shares = {}
     for label, (root, adam) in codes.items():
@@ -204,8 +217,10 @@ def main() -> None:
     for batch in a.speed_batches:
         for label in [k for k in codes if k != "before" and ("before", batch) in speeds]:
             before, after = (statistics.median(speeds[k, batch]) for k in ("before", label))
+            cpu_before, cpu_after = (statistics.median(cpu[k, batch]) for k in ("before", label))
             print(f"batch {batch:>3}: before median {before:.1f} samples/s, {label} {after:.1f}: "
-                  f"{after / before:.2f}x")
+                  f"{after / before:.2f}x; CPU time a sample {1000 * cpu_before:.1f} ms -> {1000 * cpu_after:.1f} "
+                  f"ms: {cpu_before / cpu_after:.2f}x")
     print(f"load average at the end: {load()}")
     print(f"matrix_share={shares['this' if a.baseline is None else 'after']:.3f}")
 
