@@ -93,8 +93,9 @@ def train_step(model: RPCIN, opt: torch.optim.Optimizer, cfg: TrainConfig, step:
 
 
 def make_optimizer(model: RPCIN, cfg: TrainConfig) -> torch.optim.Adam:
-    """Adam with the reference's L2 penalty added to the gradient (not decoupled)."""
-    return torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    """Adam with the reference's L2 penalty added to the gradient (not decoupled), updating as cfg.adam says."""
+    kernel = {"foreach": {"foreach": True}, "loop": {"foreach": False}, "fused": {"fused": True}}[cfg.adam]
+    return torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, **kernel)
 
 
 def restore_training_state(model: RPCIN, opt: torch.optim.Optimizer, schedule: WarmupCosineLR, ckpt: dict) -> None:
@@ -102,7 +103,12 @@ def restore_training_state(model: RPCIN, opt: torch.optim.Optimizer, schedule: W
     step; the scheduler's, its position. A checkpoint without scheduler state (written before the schedule was an
     lr_scheduler) puts the schedule at its step."""
     model.load_state_dict(ckpt["model"])
+    kernels = [(g["foreach"], g["fused"]) for g in opt.param_groups]
     opt.load_state_dict(ckpt["optimizer"])
+    # The checkpoint's groups name the update kernel that wrote them (runs before cfg.adam: the per-tensor loop,
+    # the same floats as foreach); the optimiser keeps the one the config asks for.
+    for g, (foreach, fused) in zip(opt.param_groups, kernels):
+        g["foreach"], g["fused"] = foreach, fused
     if "scheduler" in ckpt:
         schedule.load_state_dict(ckpt["scheduler"])
     else:
