@@ -13,8 +13,10 @@ import torch
 from torch import Tensor
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
-from envs.window_sources import DatasetWindows, EnvWindows
-from kernels.generate import check_dataset_files, dataset_mismatch, generate_dataset, read_meta
+from envs.datasets.window_sources import DatasetWindows, EnvWindows
+from envs.datasets.format import dataset_mismatch, read_meta
+from envs.datasets.read import check_dataset_files
+from envs.datasets.write import generate_dataset
 from kernels.scene_config import PRESETS
 
 from .errors import StudyError

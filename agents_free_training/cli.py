@@ -6,7 +6,7 @@ import argparse
 import re
 import sys
 
-from kernels.generate_options import GENERATE_EXECUTORS
+from envs.datasets.options import GENERATE_EXECUTORS
 from kernels.scene_config import PRESETS, SPLIT_STREAMS
 from kernels.simb_errors import SimbError
 

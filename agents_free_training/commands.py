@@ -14,10 +14,12 @@ import sys
 import time
 from pathlib import Path
 
-from kernels.atomic_files import atomic_write_text
-from kernels.generate import check_dataset_files, generate_dataset, parse_shard, verify_dataset
+from envs.atomic_files import atomic_write_text
+from envs.datasets.read import check_dataset_files
+from envs.datasets.verify import verify_dataset
+from envs.datasets.write import generate_dataset, parse_shard
 from kernels.scene_config import PRESETS, preset
-from kernels.show import show_video
+from envs.datasets.show import show_video
 from kernels.simb_errors import SimbError
 
 from .cli_args import overrides_from_args
@@ -256,7 +258,7 @@ def cmd_bench(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
 
 def cmd_export(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    from kernels.export_rpin import export_rpin  # hickle and h5py: an optional extra, imported when exporting
+    from envs.datasets.export_rpin import export_rpin  # hickle and h5py: an optional extra, imported when exporting
 
     hkl = export_rpin(a.dataset, a.out, split=a.split, chunk_videos=a.chunk_videos, force=a.force)
     print(f"wrote {hkl} and {hkl.with_suffix('')}/ (RPIN SimB layout)")

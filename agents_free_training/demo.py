@@ -6,7 +6,7 @@ import json
 import time
 from pathlib import Path
 
-from kernels.atomic_files import atomic_write_text
+from envs.atomic_files import atomic_write_text
 
 from .evaluate import evaluate_run
 from .plots import trajectory_picture

@@ -12,7 +12,7 @@ import torch
 from torch import Tensor
 from tqdm import tqdm
 
-from kernels.atomic_files import atomic_write_text
+from envs.atomic_files import atomic_write_text
 
 from .batches import EvalWindows, TrainBatches
 from .contacts import ball_classes, p1_by_class

@@ -17,7 +17,7 @@ import shlex
 import sys
 from pathlib import Path
 
-from kernels.atomic_files import atomic_write
+from envs.atomic_files import atomic_write
 
 from .study_tables import cell_text, constant_by_dataset, seeds_text, table_markdown
 

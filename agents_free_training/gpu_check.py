@@ -18,7 +18,7 @@ import torch
 
 from envs import BilliardsEnv, PassivePolicy
 from kernels import PRESETS, BilliardSim, split_stream
-from kernels.generate import render_videos
+from kernels.videos import render_videos
 
 from .errors import StudyError
 from .run_config import resolve_config

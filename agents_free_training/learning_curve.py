@@ -7,7 +7,7 @@ import statistics
 import time
 from pathlib import Path
 
-from kernels.atomic_files import atomic_write_text
+from envs.atomic_files import atomic_write_text
 
 from .errors import StudyError
 from .plots import learning_curve_plot

@@ -13,8 +13,8 @@ from matplotlib.figure import Figure  # the object API: no pyplot state, no disp
 from matplotlib.lines import Line2D
 from matplotlib.patches import Rectangle
 
-from kernels.atomic_files import atomic_write
-from kernels.generate import render_videos
+from envs.atomic_files import atomic_write
+from kernels.videos import render_videos
 from kernels.scene_config import PRESETS
 
 from .batches import EvalWindows

@@ -21,7 +21,7 @@ import torch
 from torch import Tensor
 from torchvision.ops import roi_align
 
-from kernels.generate import render_videos
+from kernels.videos import render_videos
 from kernels.scene_config import PRESETS
 
 from .cli_choices import NORM_STATISTICS, PROBE_SOURCES

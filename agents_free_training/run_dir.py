@@ -13,8 +13,8 @@ from pathlib import Path
 
 import torch
 
-from kernels.atomic_files import atomic_write
-from kernels.generate import generator_fingerprint, read_meta
+from envs.atomic_files import atomic_write
+from envs.datasets.format import generator_fingerprint, read_meta
 
 from .errors import StudyError
 from .model import RPCIN

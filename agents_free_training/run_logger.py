@@ -7,7 +7,7 @@ from pathlib import Path
 
 from torchrl.record.loggers import Logger, get_logger
 
-from kernels.atomic_files import atomic_write_text
+from envs.atomic_files import atomic_write_text
 
 from .cli_choices import LOGGERS
 from .errors import StudyError

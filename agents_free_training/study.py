@@ -13,8 +13,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import NamedTuple
 
-from kernels.atomic_files import atomic_write_text
-from kernels.dir_lock import LOCK_FILE, DirLock
+from envs.atomic_files import atomic_write_text
+from envs.dir_lock import LOCK_FILE, DirLock
 from kernels.simb_errors import SimbError
 
 from .cli_choices import EXPERIMENTS

@@ -23,7 +23,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from kernels.dir_lock import DirLock
+from envs.dir_lock import DirLock
 from kernels.simb_errors import SimbError
 
 from .batches import dataset_dir, ensure_dataset

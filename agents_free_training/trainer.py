@@ -13,8 +13,8 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from kernels.atomic_files import atomic_write_text
-from kernels.dir_lock import LOCK_FILE, DirLock
+from envs.atomic_files import atomic_write_text
+from envs.dir_lock import LOCK_FILE, DirLock
 
 from .batches import TrainBatches
 from .distributed import World

@@ -16,7 +16,8 @@ import numpy as np
 from tensordict import TensorDict
 
 from kernels import PRESETS
-from kernels.generate import KEYS, generate_dataset
+from envs.datasets.format import KEYS
+from envs.datasets.write import generate_dataset
 
 CASES = (("simb", 7, "train"), ("simb-border", 3, "test"), ("simb-split", 11, "val"))
 """(preset, seed, split) of each reference dataset: every preset, every split."""

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from agents_free_training.cli import main
-from kernels.generate import generate_dataset
+from envs.datasets.write import generate_dataset
 from kernels.scene_config import preset
 
 FRAMES = 28
@@ -103,7 +103,7 @@ def test_a_damaged_dataset_is_refused_in_one_line_and_left_as_it_is(command, kin
 
 
 def test_dataset_windows_map_the_files_read_only(sets):
-    from envs.window_sources import DatasetWindows
+    from envs.datasets.window_sources import DatasetWindows
 
     before = fingerprint(sets["test"])
     windows = DatasetWindows(sets["test"], t_ref=2, t_pred=2)

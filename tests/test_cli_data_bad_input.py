@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-import kernels.generate as gen
+from envs.datasets import write
 from kernels import preset
 
 def show_frames_flag() -> str:
@@ -33,7 +33,7 @@ ARGPARSE = "argparse"  # argparse's own refusal: usage, then one "error:" line; 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("data") / "d"
-    return gen.generate_dataset(root, preset("simb"), "simb", "train", 3, 4, 0, chunk_size=2, progress=False)
+    return write.generate_dataset(root, preset("simb"), "simb", "train", 3, 4, 0, chunk_size=2, progress=False)
 
 
 def run_cli(capsys, argv: list[str]) -> tuple[int, str]:

@@ -43,13 +43,13 @@ def test_help_and_flag_errors_load_nothing_heavy(argv, named):
 def test_choice_lists_are_the_ones_the_library_checks():
     """The parser's lists (import-light modules) are the very objects the acting modules validate against."""
     from agents_free_training import cli_choices as choices, probe, run_logger, study, study_executors
-    from kernels import generate, generate_options as kernel_choices
+    from envs.datasets import executors, options as dataset_choices
 
     assert study.EXPERIMENTS is choices.EXPERIMENTS
     assert study_executors.EXECUTORS is choices.STUDY_EXECUTORS
     assert run_logger.LOGGERS is choices.LOGGERS
     assert probe.PROBE_SOURCES is choices.PROBE_SOURCES and probe.NORM_STATISTICS is choices.NORM_STATISTICS
-    assert generate.EXECUTORS is kernel_choices.GENERATE_EXECUTORS
+    assert executors.EXECUTORS is dataset_choices.GENERATE_EXECUTORS
 
 
 def test_kernels_package_still_exports_the_simulator():

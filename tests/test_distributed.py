@@ -24,7 +24,7 @@ from agents_free_training.cli import main
 from agents_free_training.objective import lr_at
 from agents_free_training.run_config import resolve_config
 from agents_free_training.run_dir import build_model
-from kernels.dir_lock import DirLock
+from envs.dir_lock import DirLock
 
 SMALL = dict(stem_channels=8, hourglass_planes=8, hourglass_depth=2, feature_channels=8, state_channels=8)
 

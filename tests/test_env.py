@@ -20,7 +20,8 @@ from envs import (
 )
 from envs.env_errors import EnvError
 from kernels import BilliardSim, SceneConfig, preset, split_stream
-from kernels.generate import generate_dataset, render_videos
+from envs.datasets.write import generate_dataset
+from kernels.videos import render_videos
 
 PRESET_NAMES = ["simb", "simb-border", "simb-split"]
 FRAME_KEYS = ("pixels", "boxes", "position", "velocity", "ball_mask")

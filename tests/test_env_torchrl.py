@@ -16,9 +16,10 @@ from torchrl.envs.utils import check_env_specs
 
 import envs
 from envs import BilliardsEnv, PassivePolicy
-from envs import billiards_env, window_sources
+from envs import billiards_env
+from envs.datasets import window_sources
 from kernels import preset
-from kernels.generate import render_videos
+from kernels.videos import render_videos
 
 ENVS_DIR = Path(envs.__file__).parent
 FRAME_KEYS = ("pixels", "boxes", "position", "velocity", "ball_mask")

@@ -12,8 +12,9 @@ import pytest
 
 from agents_free_training.cli import main
 from kernels import preset
-from kernels.export_rpin import export_rpin
-from kernels.generate import generate_dataset, read_videos
+from envs.datasets.export_rpin import export_rpin
+from envs.datasets.read import read_videos
+from envs.datasets.write import generate_dataset
 from kernels.simb_errors import SimbError
 
 VIDEOS, FRAMES = 16, 12

@@ -12,8 +12,9 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-import kernels.generate as gen
-from kernels import SimbError, preset
+from envs.datasets import executors, verify, write
+from envs.datasets import format as dataset_format
+from kernels import SimbError, preset, videos
 
 from cli_kill import kill_generate_mid_run
 
@@ -36,7 +37,7 @@ def assert_same_data(a: Path, b: Path):
 
 def test_layout_and_meta(tmp_path):
     cfg = preset("simb-split")
-    root = gen.generate_dataset(tmp_path / "d", cfg, "simb-split", "train", videos=5, frames=7, seed=3, progress=False)
+    root = write.generate_dataset(tmp_path / "d", cfg, "simb-split", "train", videos=5, frames=7, seed=3, progress=False)
     td = TensorDict.load_memmap(root)
     assert td.batch_size == torch.Size([5])
     expect = {
@@ -49,38 +50,38 @@ def test_layout_and_meta(tmp_path):
     }
     for k, (shape, dtype) in expect.items():
         assert td[k].shape == shape and td[k].dtype == dtype, k
-    meta = gen.read_meta(root)
+    meta = dataset_format.read_meta(root)
     assert meta["complete"] and meta["preset"] == "simb-split" and meta["seed"] == 3 and meta["videos"] == 5
     assert meta["scene_config"]["bar_center_range"] == [64, 128]
     assert len(meta["chunks"]) == -(-5 // meta["chunk_size"]) and meta["simb_version"]
-    assert gen.verify_dataset(root).ok
+    assert verify.verify_dataset(root).ok
     # Matches a direct render of the same videos.
-    direct = gen.render_videos(cfg, 3, "train", 0, 5, 7)
+    direct = videos.render_videos(cfg, 3, "train", 0, 5, 7)
     for k in KEYS:
         assert torch.equal(td[k], direct[k]), k
 
 
 def test_train_and_test_splits_differ(tmp_path):
     cfg = preset("simb")
-    a = gen.render_videos(cfg, 0, "train", 0, 50, 1)["position"][:, 0]
-    b = gen.render_videos(cfg, 0, "test", 0, 50, 1)["position"][:, 0]
+    a = videos.render_videos(cfg, 0, "train", 0, 50, 1)["position"][:, 0]
+    b = videos.render_videos(cfg, 0, "test", 0, 50, 1)["position"][:, 0]
     assert (a[:, None] - b[None]).abs().amax((-1, -2)).min() > 1e-3
 
 
 def test_workers_and_chunking_do_not_change_bytes(tmp_path):
     cfg = preset("simb-border")
     kw = dict(scene_config=cfg, preset_name="simb-border", split="test", videos=13, frames=6, seed=1, progress=False)
-    one = gen.generate_dataset(tmp_path / "one", workers=1, chunk_size=13, **kw)
-    two = gen.generate_dataset(tmp_path / "two", workers=2, chunk_size=3, **kw)
+    one = write.generate_dataset(tmp_path / "one", workers=1, chunk_size=13, **kw)
+    two = write.generate_dataset(tmp_path / "two", workers=2, chunk_size=3, **kw)
     assert_same_data(one, two)
 
 
 def test_resume_after_interruption_gives_same_bytes_and_keeps_finished_chunks(tmp_path, monkeypatch):
     cfg = preset("simb")
     kw = dict(scene_config=cfg, preset_name="simb", split="train", videos=10, frames=5, seed=2, chunk_size=2, progress=False)
-    full = gen.generate_dataset(tmp_path / "full", **kw)
+    full = write.generate_dataset(tmp_path / "full", **kw)
 
-    real = gen._generate_chunk
+    real = executors._generate_chunk
     calls = []
 
     def dying(job):
@@ -89,22 +90,22 @@ def test_resume_after_interruption_gives_same_bytes_and_keeps_finished_chunks(tm
         calls.append(job[2])
         return real(job)
 
-    monkeypatch.setattr(gen, "_generate_chunk", dying)
+    monkeypatch.setattr(executors, "_generate_chunk", dying)
     with pytest.raises(KeyboardInterrupt):
-        gen.generate_dataset(tmp_path / "part", **kw)
-    assert not gen.read_meta(tmp_path / "part")["complete"]
-    assert not gen.verify_dataset(tmp_path / "part").ok
+        write.generate_dataset(tmp_path / "part", **kw)
+    assert not dataset_format.read_meta(tmp_path / "part")["complete"]
+    assert not verify.verify_dataset(tmp_path / "part").ok
     markers = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "part" / "chunks").glob("*.json")}
     assert len(markers) == 3
 
     calls.clear()
-    monkeypatch.setattr(gen, "_generate_chunk", lambda job: (calls.append(job[2]), real(job))[1])
-    gen.generate_dataset(tmp_path / "part", **kw)
+    monkeypatch.setattr(executors, "_generate_chunk", lambda job: (calls.append(job[2]), real(job))[1])
+    write.generate_dataset(tmp_path / "part", **kw)
     assert sorted(calls) == [3, 4]  # finished chunks are not regenerated
     for name, mtime in markers.items():
         assert (tmp_path / "part" / "chunks" / name).stat().st_mtime_ns == mtime
     assert_same_data(full, tmp_path / "part")
-    assert gen.verify_dataset(tmp_path / "part").ok
+    assert verify.verify_dataset(tmp_path / "part").ok
 
 
 def test_resume_after_kill_of_the_cli(tmp_path):
@@ -122,24 +123,24 @@ def test_resume_after_kill_of_the_cli(tmp_path):
 def test_complete_dataset_is_not_overwritten_without_force(tmp_path):
     cfg = preset("simb")
     kw = dict(scene_config=cfg, preset_name="simb", split="train", frames=3, seed=0, progress=False)
-    root = gen.generate_dataset(tmp_path / "d", videos=4, **kw)
+    root = write.generate_dataset(tmp_path / "d", videos=4, **kw)
     before = TensorDict.load_memmap(root)["pixels"].clone()
     with pytest.raises(SimbError, match="other parameters .*videos: dataset has 4, expected 5.*pass force=True"):
-        gen.generate_dataset(root, videos=5, **kw)
+        write.generate_dataset(root, videos=5, **kw)
     assert torch.equal(TensorDict.load_memmap(root)["pixels"], before)
-    gen.generate_dataset(root, videos=5, force=True, **kw)
+    write.generate_dataset(root, videos=5, force=True, **kw)
     assert TensorDict.load_memmap(root).batch_size[0] == 5
     (tmp_path / "other").mkdir()
     (tmp_path / "other" / "notes.txt").write_text("mine")
     with pytest.raises(SimbError, match="not empty and not a simb dataset .holds notes.txt."):
-        gen.generate_dataset(tmp_path / "other", videos=2, **kw)
+        write.generate_dataset(tmp_path / "other", videos=2, **kw)
 
 
 def test_verify_reports_corruption(tmp_path):
-    root = gen.generate_dataset(tmp_path / "d", preset("simb"), "simb", "train", 6, 3, 0, chunk_size=2, progress=False)
+    root = write.generate_dataset(tmp_path / "d", preset("simb"), "simb", "train", 6, 3, 0, chunk_size=2, progress=False)
     td = TensorDict.load_memmap(root)
     td["pixels"][3, 1, 5, 5, 0] ^= 1  # flip one bit of video 3 (chunk 1)
-    rep = gen.verify_dataset(root)
+    rep = verify.verify_dataset(root)
     assert not rep.ok and rep.bad_chunks == [1] and "mismatch" in rep.message
     r = simb("verify", root, check=False)
     assert r.returncode == 1 and "chunk(s) [1]" in r.stdout

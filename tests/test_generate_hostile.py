@@ -15,9 +15,10 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-import kernels.generate as gen
-from kernels import SimbError, preset
-from kernels.dir_lock import DirLock
+from envs.datasets import executors, verify, write
+from envs.datasets import format as dataset_format
+from kernels import SimbError, preset, videos
+from envs.dir_lock import DirLock
 
 KEYS = ["pixels", "boxes", "position", "velocity", "ball_mask", "env_mask", "borders", "bar_center", "seed", "scene_index"]
 SIMB = dict(scene_config=preset("simb"), preset_name="simb", split="train", seed=0, progress=False)
@@ -26,7 +27,7 @@ SIMB = dict(scene_config=preset("simb"), preset_name="simb", split="train", seed
 def small(root, **kw):
     """A small SimB dataset (4 videos x 3 frames, chunks of 2) unless told otherwise."""
     args = {**SIMB, "videos": 4, "frames": 3, "chunk_size": 2, **kw}
-    return gen.generate_dataset(root, **args)
+    return write.generate_dataset(root, **args)
 
 
 def snapshot(root: Path) -> dict[str, tuple[bytes, int]]:
@@ -36,9 +37,9 @@ def snapshot(root: Path) -> dict[str, tuple[bytes, int]]:
 
 
 def assert_matches_direct_render(root: Path, cfg=None, seed=0, split="train"):
-    meta = gen.read_meta(root)
+    meta = dataset_format.read_meta(root)
     td = TensorDict.load_memmap(root)
-    direct = gen.render_videos(cfg or preset(meta["preset"]), seed, split, 0, meta["videos"], meta["frames"])
+    direct = videos.render_videos(cfg or preset(meta["preset"]), seed, split, 0, meta["videos"], meta["frames"])
     for k in KEYS:
         assert torch.equal(td[k], direct[k]), k
 
@@ -68,27 +69,27 @@ def test_force_with_unplaceable_balls_keeps_the_old_dataset(tmp_path):
     before = snapshot(root)
     cfg = preset("simb", num_balls=20, radius=6.0)  # passes the packing bound, but no scene can be placed
     with pytest.raises(SimbError, match="could not place 20 balls") as e:
-        gen.generate_dataset(root, **{**SIMB, "scene_config": cfg}, videos=2, frames=3, force=True)
+        write.generate_dataset(root, **{**SIMB, "scene_config": cfg}, videos=2, frames=3, force=True)
     one_line(e.value)
-    assert snapshot(root) == before and gen.verify_dataset(root).ok
+    assert snapshot(root) == before and verify.verify_dataset(root).ok
     assert sorted(p.name for p in tmp_path.iterdir()) == ["d"]  # no staging directory left beside it
 
 
 def test_unplaceable_balls_leave_no_shell(tmp_path):
     cfg = preset("simb", num_balls=20, radius=6.0)
     with pytest.raises(SimbError, match="could not place"):
-        gen.generate_dataset(tmp_path / "new", **{**SIMB, "scene_config": cfg}, videos=2, frames=3)
+        write.generate_dataset(tmp_path / "new", **{**SIMB, "scene_config": cfg}, videos=2, frames=3)
     assert not (tmp_path / "new").exists()
     (tmp_path / "empty").mkdir()
     with pytest.raises(SimbError, match="could not place"):
-        gen.generate_dataset(tmp_path / "empty", **{**SIMB, "scene_config": cfg}, videos=2, frames=3)
+        write.generate_dataset(tmp_path / "empty", **{**SIMB, "scene_config": cfg}, videos=2, frames=3)
     assert list((tmp_path / "empty").iterdir()) == []
 
 
 def test_forced_regeneration_replaces_the_old_dataset_only_when_complete(tmp_path, monkeypatch):
     root = small(tmp_path / "d")
     before = snapshot(root)
-    real = gen._generate_chunk
+    real = executors._generate_chunk
     calls = []
 
     def dying(job):
@@ -97,14 +98,14 @@ def test_forced_regeneration_replaces_the_old_dataset_only_when_complete(tmp_pat
         calls.append(job[2])
         return real(job)
 
-    monkeypatch.setattr(gen, "_generate_chunk", dying)
+    monkeypatch.setattr(executors, "_generate_chunk", dying)
     with pytest.raises(KeyboardInterrupt):
         small(root, videos=6, force=True)
-    assert snapshot(root) == before and gen.verify_dataset(root).ok  # the old dataset is untouched
-    monkeypatch.setattr(gen, "_generate_chunk", real)
+    assert snapshot(root) == before and verify.verify_dataset(root).ok  # the old dataset is untouched
+    monkeypatch.setattr(executors, "_generate_chunk", real)
     small(root, videos=6, force=True)  # the same command finishes the replacement
-    meta = gen.read_meta(root)
-    assert meta["complete"] and meta["videos"] == 6 and gen.verify_dataset(root).ok
+    meta = dataset_format.read_meta(root)
+    assert meta["complete"] and meta["videos"] == 6 and verify.verify_dataset(root).ok
     assert_matches_direct_render(root)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["d"]
 
@@ -127,18 +128,18 @@ def test_force_never_deletes_foreign_files(tmp_path):
     (root / "README.txt").write_text("my notes on this dataset")
     with pytest.raises(SimbError, match="README.txt"):
         small(root, videos=6, force=True)
-    assert (root / "README.txt").exists() and gen.verify_dataset(root).ok
+    assert (root / "README.txt").exists() and verify.verify_dataset(root).ok
 
 
 # --- item 4 and 13: fingerprint, stale datasets, which parameters differ ------------------------------------------
 def test_fingerprint_is_recorded_and_mismatches_are_listed(tmp_path):
     root = small(tmp_path / "d")
-    meta = gen.read_meta(root)
-    fp = gen.generator_fingerprint()
-    assert meta["generator_fingerprint"] == fp and len(fp) == 64 and gen.generator_fingerprint() == fp
-    assert gen.dataset_mismatch(meta, preset="simb", scene_config=preset("simb"), height=64, width=64, frames=3,
+    meta = dataset_format.read_meta(root)
+    fp = dataset_format.generator_fingerprint()
+    assert meta["generator_fingerprint"] == fp and len(fp) == 64 and dataset_format.generator_fingerprint() == fp
+    assert dataset_format.dataset_mismatch(meta, preset="simb", scene_config=preset("simb"), height=64, width=64, frames=3,
                                 num_balls=3, videos=4) == []
-    diffs = gen.dataset_mismatch(meta, preset="simb-border", scene_config=preset("simb-border"), height=96, frames=40,
+    diffs = dataset_format.dataset_mismatch(meta, preset="simb-border", scene_config=preset("simb-border"), height=96, frames=40,
                                  num_balls=3, fingerprint="f" * 64)
     assert "preset: dataset has 'simb', expected 'simb-border'" in diffs
     assert "height: dataset has 64, expected 96" in diffs
@@ -147,7 +148,7 @@ def test_fingerprint_is_recorded_and_mismatches_are_listed(tmp_path):
     assert "frames: dataset has 3, expected 40" in diffs
     assert any(d.startswith(f"generator_fingerprint: dataset has {fp[:12]}") for d in diffs), diffs
     assert len([d for d in diffs if d.startswith("height:")]) == 1  # not listed twice
-    assert gen.dataset_mismatch(None, frames=3) == ["dataset: not a simb dataset (no simb metadata)"]
+    assert dataset_format.dataset_mismatch(None, frames=3) == ["dataset: not a simb dataset (no simb metadata)"]
 
 
 def test_other_parameters_are_named(tmp_path):
@@ -171,7 +172,7 @@ def test_stale_dataset_is_refused_in_one_line(tmp_path):
     msg = one_line(e.value)
     assert "stale" in msg and "000000000000" in msg and "force" in msg, msg
     small(root, force=True)
-    assert gen.read_meta(root)["generator_fingerprint"] == gen.generator_fingerprint() and gen.verify_dataset(root).ok
+    assert dataset_format.read_meta(root)["generator_fingerprint"] == dataset_format.generator_fingerprint() and verify.verify_dataset(root).ok
 
 
 # --- item 7 and 9: verify is read-only; show refuses what is not there --------------------------------------------
@@ -179,7 +180,7 @@ def test_verify_of_a_truncated_file_changes_nothing(tmp_path):
     root = small(tmp_path / "d")
     os.truncate(root / "pixels.memmap", 1000)
     before = snapshot(root)
-    rep = gen.verify_dataset(root)
+    rep = verify.verify_dataset(root)
     assert not rep.ok and "pixels.memmap" in rep.message and "truncated" in rep.message and "\n" not in rep.message
     assert snapshot(root) == before
     assert os.path.getsize(root / "pixels.memmap") == 1000
@@ -203,7 +204,7 @@ def test_verify_and_show_on_a_read_only_mount(tmp_path, capsys):
 
 
 def test_show_refuses_truncated_and_never_generated_videos(tmp_path, monkeypatch):
-    from kernels.show import show_video
+    from envs.datasets.show import show_video
 
     root = small(tmp_path / "d")
     os.truncate(root / "pixels.memmap", 100)
@@ -213,8 +214,8 @@ def test_show_refuses_truncated_and_never_generated_videos(tmp_path, monkeypatch
     assert "video=1" in msg and "pixels.memmap" in msg and "truncated" in msg, msg
     assert not (tmp_path / "a.png").exists() and os.path.getsize(root / "pixels.memmap") == 100
 
-    real = gen._generate_chunk
-    monkeypatch.setattr(gen, "_generate_chunk", lambda job: real(job) if job[2] == 0 else (_ for _ in ()).throw(KeyboardInterrupt))
+    real = executors._generate_chunk
+    monkeypatch.setattr(executors, "_generate_chunk", lambda job: real(job) if job[2] == 0 else (_ for _ in ()).throw(KeyboardInterrupt))
     with pytest.raises(KeyboardInterrupt):
         small(tmp_path / "part")
     show_video(tmp_path / "part", 1, tmp_path / "ok.png")  # chunk 0 is there
@@ -232,7 +233,7 @@ def test_show_refuses_truncated_and_never_generated_videos(tmp_path, monkeypatch
     (4, None, "s.jpg", "must end in .png"),
 ])
 def test_show_bad_arguments(tmp_path, frames, scale, out, needle):
-    from kernels.show import show_video
+    from envs.datasets.show import show_video
 
     root = small(tmp_path / "d")
     with pytest.raises(SimbError) as e:
@@ -241,11 +242,11 @@ def test_show_bad_arguments(tmp_path, frames, scale, out, needle):
 
 
 def test_show_and_verify_of_what_is_not_a_dataset(tmp_path):
-    from kernels.show import show_video
+    from envs.datasets.show import show_video
 
     for target in (tmp_path / "nothing", tmp_path):
         with pytest.raises(SimbError, match="root=.*not a simb dataset"):
-            gen.verify_dataset(target)
+            verify.verify_dataset(target)
         with pytest.raises(SimbError, match="root=.*not a simb dataset"):
             show_video(target, 0, tmp_path / "x.png")
 
@@ -253,14 +254,14 @@ def test_show_and_verify_of_what_is_not_a_dataset(tmp_path):
 # --- item 8, 9, 12: disk full and requests larger than the disk ----------------------------------------------------
 def test_request_larger_than_the_free_space_is_refused(tmp_path):
     with pytest.raises(SimbError) as e:
-        gen.generate_dataset(tmp_path / "huge", **SIMB, videos=1_000_000_000, frames=100)
+        write.generate_dataset(tmp_path / "huge", **SIMB, videos=1_000_000_000, frames=100)
     msg = one_line(e.value)
     assert "free" in msg and "PB" in msg and "needs" in msg, msg
     assert not (tmp_path / "huge").exists()
 
 
 def test_chunk_larger_than_the_memory_is_refused(tmp_path, monkeypatch):
-    monkeypatch.setattr(gen, "_memory_available", lambda: 100_000)  # a chunk of 2 SimB videos x 3 frames is ~100 kB
+    monkeypatch.setattr(write, "_memory_available", lambda: 100_000)  # a chunk of 2 SimB videos x 3 frames is ~100 kB
     with pytest.raises(SimbError) as e:
         small(tmp_path / "d", workers=2)
     msg = one_line(e.value)
@@ -280,19 +281,19 @@ def test_disk_full_while_writing_is_one_line_and_resumable(tmp_path, monkeypatch
         assert not (mnt / "d").exists()
 
         # Now let the free-space check pass (as if the space went while writing): the write fails with ENOSPC.
-        real = gen.shutil.disk_usage
-        monkeypatch.setattr(gen.shutil, "disk_usage", lambda p: real(p)._replace(free=1 << 40))
+        real = write.shutil.disk_usage
+        monkeypatch.setattr(write.shutil, "disk_usage", lambda p: real(p)._replace(free=1 << 40))
         for workers in (1, 2):
             with pytest.raises(SimbError) as e:
                 small(mnt / "d", videos=10, frames=8, chunk_size=2, workers=workers)
             msg = one_line(e.value)
             assert "No space left on device" in msg and "rerun" in msg, msg
             assert not list(mnt.rglob("*.tmp"))
-            rep = gen.verify_dataset(mnt / "d")
+            rep = verify.verify_dataset(mnt / "d")
             assert rep.bad_chunks == [] and not rep.complete  # finished chunks stay valid
         filler.unlink()
         small(mnt / "d", videos=10, frames=8, chunk_size=2)  # the same command resumes
-        assert gen.verify_dataset(mnt / "d").ok
+        assert verify.verify_dataset(mnt / "d").ok
         assert_matches_direct_render(mnt / "d")
 
 
@@ -322,14 +323,14 @@ def test_a_dead_worker_is_an_error_not_a_hang(tmp_path):
     err = result.get("error")
     assert isinstance(err, SimbError), result
     assert "worker" in one_line(err) and "rerun" in str(err)
-    assert gen.verify_dataset(tmp_path / "d").bad_chunks == []
+    assert verify.verify_dataset(tmp_path / "d").bad_chunks == []
 
 
 # --- item 9 and 13: paths that cannot hold a dataset -----------------------------------------------------------
 @pytest.mark.parametrize("out,needle", [("/proc/simb-x", "/proc"), ("/sys/simb-x", "/sys")])
 def test_pseudo_file_systems_are_refused(out, needle):
     with pytest.raises(SimbError) as e:
-        gen.generate_dataset(out, **SIMB, videos=2, frames=2)
+        write.generate_dataset(out, **SIMB, videos=2, frames=2)
     msg = one_line(e.value)
     assert msg.startswith(f"out_dir='{out}'") and needle in msg and "Errno" not in msg, msg
 
@@ -358,7 +359,7 @@ def test_a_second_generator_on_the_same_directory_is_refused(tmp_path):
         msg = one_line(e.value)
         assert "in use by another simb process" in msg and f"pid {os.getpid()}" in msg, msg
     small(tmp_path / "d")
-    assert gen.verify_dataset(tmp_path / "d").ok
+    assert verify.verify_dataset(tmp_path / "d").ok
 
 
 # --- messages name fields, not flags ----------------------------------------------------------------------------------
@@ -381,4 +382,4 @@ def test_library_messages_name_fields(tmp_path, kw, message):
 
 
 def test_load_scene_config_is_gone():
-    assert not hasattr(gen, "load_scene_config")
+    assert not hasattr(write, "load_scene_config")

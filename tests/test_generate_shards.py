@@ -13,9 +13,10 @@ from pathlib import Path
 
 import pytest
 
-import kernels.generate as gen
+from envs.datasets import verify, write
+from envs.datasets import format as dataset_format
 from kernels import SimbError, preset
-from kernels.dir_lock import DirLock, SharedDirLock
+from envs.dir_lock import DirLock, SharedDirLock
 
 from cli_kill import kill_generate_mid_run
 
@@ -25,7 +26,7 @@ CLI = [sys.executable, "-m", "agents_free_training.cli"]
 
 def small(root, **kw):
     """5 SimB videos x 3 frames in chunks of 1 (5 chunks: uneven over 2, 3 and 4 shards) unless told otherwise."""
-    return gen.generate_dataset(root, **{**SIMB, "videos": 5, "frames": 3, "chunk_size": 1, **kw})
+    return write.generate_dataset(root, **{**SIMB, "videos": 5, "frames": 3, "chunk_size": 1, **kw})
 
 
 def tree(root: Path) -> dict[str, bytes]:
@@ -56,7 +57,7 @@ def one_line(e: BaseException) -> str:
 def test_shards_partition_the_chunks():
     for chunks in (1, 2, 5, 7, 12):
         for n in range(1, 9):
-            parts = [gen.shard_chunks(chunks, (i, n)) for i in range(1, n + 1)]
+            parts = [write.shard_chunks(chunks, (i, n)) for i in range(1, n + 1)]
             assert [c for p in parts for c in p] == list(range(chunks)), (chunks, n)
             assert max(map(len, parts)) - min(map(len, parts)) <= 1
 
@@ -66,12 +67,12 @@ def test_shards_partition_the_chunks():
                                      (7, [5, 1, 7, 2, 6, 3, 4])])
 def test_any_split_in_any_order_gives_the_bytes_of_one_process(tmp_path, reference, n, order):
     root = tmp_path / "d"
-    owning = {i for i in order if gen.shard_chunks(5, (i, n))}  # 7 shards of 5 chunks: two have none
+    owning = {i for i in order if write.shard_chunks(5, (i, n))}  # 7 shards of 5 chunks: two have none
     for k, i in enumerate(order):
         small(root, shard=(i, n))
-        assert gen.read_meta(root)["complete"] == owning.issubset(order[:k + 1])  # once every chunk's shard ran
+        assert dataset_format.read_meta(root)["complete"] == owning.issubset(order[:k + 1])  # once every chunk's shard ran
     assert tree(root) == reference
-    assert gen.verify_dataset(root).ok
+    assert verify.verify_dataset(root).ok
 
 
 def test_shards_with_default_chunks_match_one_process(tmp_path):
@@ -103,7 +104,7 @@ def test_shards_as_concurrent_processes_give_the_bytes_of_one_process(tmp_path, 
     import multiprocessing as mp
 
     import agents_free_training.cli  # noqa: F401 - imported once here, not in each forked shard
-    import kernels.generate  # noqa: F401 - the CLI imports it lazily, in the command
+    import envs.datasets.write  # noqa: F401 - the CLI imports it lazily, in the command
 
     ctx = mp.get_context("fork")
     root = tmp_path / "new" / "d"
@@ -122,7 +123,7 @@ def test_shards_as_concurrent_processes_give_the_bytes_of_one_process(tmp_path, 
     assert sum("finished: the dataset is complete once every shard has run" in t
                or "another shard had already completed the dataset" in t for t in said) == n - 1, said
     assert tree(root) == reference
-    assert gen.verify_dataset(root).ok
+    assert verify.verify_dataset(root).ok
 
 
 def test_a_shard_reports_what_it_saw_not_what_another_shard_did_after(tmp_path, monkeypatch, capsys):
@@ -144,37 +145,37 @@ def test_a_shard_reports_what_it_saw_not_what_another_shard_did_after(tmp_path, 
                  "--out", str(root), "--shard", "1/2"]) == 0
     said = capsys.readouterr().out
     assert "2 of 5 chunk(s) finished: the dataset is complete once every shard has run" in said, said
-    assert gen.read_meta(root)["complete"]  # shard 2 did complete it
+    assert dataset_format.read_meta(root)["complete"]  # shard 2 did complete it
 
 
 # --- a killed shard resumes ------------------------------------------------------------------------------------
 def test_a_killed_shard_resumes(tmp_path):
     args = ["generate", "--preset", "simb", "--videos", "24", "--frames", "40", "--seed", "5", "--chunk-size", "2",
             "--quiet"]
-    full = gen.generate_dataset(tmp_path / "full", preset("simb"), "simb", "train", 24, 40, 5, chunk_size=2,
+    full = write.generate_dataset(tmp_path / "full", preset("simb"), "simb", "train", 24, 40, 5, chunk_size=2,
                                 progress=False)
     part = tmp_path / "part"
     done = kill_generate_mid_run([*args, "--shard", "1/2"], part)
     assert 2 <= len(done) < 6 and max(done) < 6, done  # really killed mid-way, inside its share (chunks 0-5)
     kw = dict(videos=24, frames=40, seed=5, chunk_size=2)
-    gen.generate_dataset(part, **{**SIMB, **kw}, shard=(2, 2))
-    assert not gen.read_meta(part)["complete"]
-    gen.generate_dataset(part, **{**SIMB, **kw}, shard=(1, 2))  # the killed shard's command again
+    write.generate_dataset(part, **{**SIMB, **kw}, shard=(2, 2))
+    assert not dataset_format.read_meta(part)["complete"]
+    write.generate_dataset(part, **{**SIMB, **kw}, shard=(1, 2))  # the killed shard's command again
     assert tree(part) == tree(full)
 
 
 def test_a_shard_killed_while_creating_the_files_is_recovered(tmp_path, reference, monkeypatch):
-    real = gen._Target.create
+    real = write._Target.create
 
     def dies(self, keep_lock=False):
         real(self, keep_lock)
         (self.root / "meta.json").write_text("{}")  # as if killed before our metadata was written
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(gen._Target, "create", dies)
+    monkeypatch.setattr(write._Target, "create", dies)
     with pytest.raises(KeyboardInterrupt):
         small(tmp_path / "d", shard=(1, 2))
-    monkeypatch.setattr(gen._Target, "create", real)
+    monkeypatch.setattr(write._Target, "create", real)
     small(tmp_path / "d", shard=(2, 2))
     small(tmp_path / "d", shard=(1, 2))
     assert tree(tmp_path / "d") == reference
@@ -210,7 +211,7 @@ def test_shard_with_force_or_other_parameters_is_refused(tmp_path):
         small(tmp_path / "d", shard=(2, 2), videos=6)
     msg = one_line(e.value)
     assert "videos: dataset has 5, expected 6" in msg and "same arguments" in msg, msg
-    assert not gen.read_meta(tmp_path / "d")["complete"]
+    assert not dataset_format.read_meta(tmp_path / "d")["complete"]
 
 
 def test_unplaceable_balls_in_a_shard_leave_nothing(tmp_path):
@@ -225,13 +226,13 @@ def test_a_dataset_missing_a_shard_is_incomplete_everywhere(tmp_path, capsys):
     from agents_free_training.batches import ensure_dataset
     from agents_free_training.errors import StudyError
     from agents_free_training.run_config import resolve_config
-    from kernels.show import show_video
+    from envs.datasets.show import show_video
 
     root = tmp_path / "d"
     kw = dict(videos=6, frames=40, chunk_size=2)  # 3 chunks; 40 frames so a training run could use it
     small(root, shard=(1, 3), **kw)
     small(root, shard=(3, 3), **kw)
-    rep = gen.verify_dataset(root)
+    rep = verify.verify_dataset(root)
     assert not rep.ok and not rep.complete and rep.bad_chunks == []
     assert "incomplete, 1 of 3 chunk(s) not generated yet (chunks 1)" in rep.message, rep.message
     from agents_free_training.cli import main
@@ -246,16 +247,16 @@ def test_a_dataset_missing_a_shard_is_incomplete_everywhere(tmp_path, capsys):
         ensure_dataset(cfg, "train", progress=False)
     assert "complete: dataset has false, expected true" in one_line(e.value)
     small(root, shard=(2, 3), **kw)
-    assert gen.verify_dataset(root).ok and ensure_dataset(cfg, "train", progress=False) == root
+    assert verify.verify_dataset(root).ok and ensure_dataset(cfg, "train", progress=False) == root
 
 
 def test_every_chunk_finished_but_not_marked_complete(tmp_path, reference, monkeypatch):
     """Where no shard saw every chunk finished (it was stopped first), verify says so and any shard completes it."""
-    monkeypatch.setattr(gen._Target, "finish", lambda self, t0: None)
+    monkeypatch.setattr(write._Target, "finish", lambda self, t0: None)
     small(tmp_path / "d", shard=(1, 2))
     small(tmp_path / "d", shard=(2, 2))
     monkeypatch.undo()
-    rep = gen.verify_dataset(tmp_path / "d")
+    rep = verify.verify_dataset(tmp_path / "d")
     assert not rep.ok and "all 5 chunk(s) are finished but the dataset was not marked complete" in rep.message
     small(tmp_path / "d", shard=(1, 2))
     assert tree(tmp_path / "d") == reference
@@ -272,7 +273,7 @@ print("held", flush=True)
 {then}
 time.sleep(60)
 """
-LOCKS = {  # the protocol of kernels.dir_lock, by plain fcntl (a process that starts in milliseconds)
+LOCKS = {  # the protocol of envs.dir_lock, by plain fcntl (a process that starts in milliseconds)
     "exclusive": "fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)",  # DirLock: the whole file
     "shared": "fcntl.lockf(fd, fcntl.LOCK_SH | fcntl.LOCK_NB, 1, 0)",  # SharedDirLock: byte 0 shared
     "section": "fcntl.lockf(fd, fcntl.LOCK_SH | fcntl.LOCK_NB, 1, 0); fcntl.lockf(fd, fcntl.LOCK_EX | fcntl.LOCK_NB, 1, 1)",

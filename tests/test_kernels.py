@@ -340,7 +340,7 @@ def test_bad_preset_and_split():
 
 def test_unplaceable_scene_is_reported():
     """A config that passes the packing bound but that rejection sampling cannot place fails loudly, not silently."""
-    from kernels.generate import render_videos
+    from kernels.videos import render_videos
 
     cfg = SceneConfig(num_balls=30, radius=4.0, init_max_tries=50)
     sim = BilliardSim(cfg, 4)

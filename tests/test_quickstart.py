@@ -15,7 +15,7 @@ import torch
 from agents_free_training.cli import main
 from agents_free_training.predict import load_run, pixel_boxes, predict_trajectories
 from agents_free_training.windows import normalise_boxes
-from kernels.generate import read_video
+from envs.datasets.read import read_video
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -19,7 +19,7 @@ from agents_free_training.errors import StudyError
 from agents_free_training.run_config import to_dict
 from agents_free_training.run_dir import run_name
 from agents_free_training.study import adopt_runs, experiment_cells, finished_runs, write_report
-from kernels.dir_lock import DirLock
+from envs.dir_lock import DirLock
 
 BASE = {"protocol": "tiny", "data_root": "data", "threads": 1}
 

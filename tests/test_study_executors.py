@@ -34,7 +34,7 @@ def base(data_root: Path, **kw) -> dict:
 def hold_lock(directory: Path) -> subprocess.Popen:
     """Another process holding a simb lock on directory (as a study job there would), until it is killed."""
     directory.mkdir(parents=True, exist_ok=True)
-    p = subprocess.Popen([sys.executable, "-c", "import sys, time\nfrom kernels.dir_lock import DirLock\n"
+    p = subprocess.Popen([sys.executable, "-c", "import sys, time\nfrom envs.dir_lock import DirLock\n"
                           f"DirLock({str(directory)!r}, 'study job').acquire()\nprint('held', flush=True)\ntime.sleep(600)"],
                          cwd=ROOT, stdout=subprocess.PIPE, text=True)
     assert p.stdout.readline().strip() == "held"

@@ -337,7 +337,7 @@ def test_two_writers_of_one_file_at_once_each_rename_their_own_temporary(tmp_pat
     """The defect (CI, test_two_study_processes_on_one_directory_train_each_run_once): two study processes rebuilt
     one report at once through one temporary name, E3_P1.png.tmp; one's rename took the other's file and the other
     died with FileNotFoundError. Here the second writer starts and finishes while the first is mid-write."""
-    from kernels.atomic_files import atomic_write, atomic_write_text
+    from envs.atomic_files import atomic_write, atomic_write_text
     target = tmp_path / "E3_P1.png"
 
     def first(tmp):

@@ -23,7 +23,7 @@ from agents_free_training.run_dir import build_model, load_trained_model
 from agents_free_training.trainer import Trainer
 from agents_free_training.windows import flip_windows, normalise_boxes, to_model_frames
 from kernels import preset
-from kernels.generate import render_videos
+from kernels.videos import render_videos
 
 
 @pytest.fixture(scope="module")

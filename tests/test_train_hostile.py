@@ -14,8 +14,8 @@ from test_train import ConstantPredictions
 from agents_free_training.errors import StudyError
 from agents_free_training.run_config import resolve_config
 from agents_free_training.trainer import Trainer
-from kernels.dir_lock import DirLock
-from kernels.generate import generate_dataset
+from envs.dir_lock import DirLock
+from envs.datasets.write import generate_dataset
 from kernels.scene_config import PRESETS
 from kernels.simb_errors import SimbError
 
@@ -336,7 +336,7 @@ def test_absurdly_large_finite_predictions_are_an_eval_overflow(data_root):
     assert r["nonfinite_windows"] == 0 and r["verdict"] == "eval overflow" and r["fails_to_encode_position"]
 
 
-@pytest.mark.parametrize("module_name", ["kernels.generate", "agents_free_training.model", "agents_free_training.trainer"])
+@pytest.mark.parametrize("module_name", ["envs.datasets.write", "agents_free_training.model", "agents_free_training.trainer"])
 def test_the_public_docstring_examples_run(module_name):
     """generate_dataset, RPCIN and Trainer carry runnable examples; they must keep running."""
     import doctest

@@ -28,8 +28,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .generate import dataset_meta, read_videos
-from .simb_errors import SimbError
+from kernels.simb_errors import SimbError
+
+from .read import dataset_meta, read_videos
 
 EXPORT_FORMATS = ("rpin",)
 """Formats `simb export` writes."""

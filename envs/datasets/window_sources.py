@@ -11,10 +11,11 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage, ReplayBuffer, SliceSampler
 
 from kernels import SceneConfig
-from kernels.generate import FORMAT, check_dataset_files, read_meta
 
-from .billiards_env import BilliardsEnv, PassivePolicy
-from .env_errors import EnvError, is_int, need
+from ..billiards_env import BilliardsEnv, PassivePolicy
+from ..env_errors import EnvError, is_int, need
+from .format import FORMAT, read_meta
+from .read import check_dataset_files
 
 WINDOW_KEYS = ("pixels", "boxes")
 """The sample format shared by every source: pixels uint8 [..., L, H, W, 3] and boxes float32 [..., L, N, 4]."""
@@ -56,7 +57,7 @@ class DatasetWindows(torch.utils.data.Dataset):
     Example:
         >>> import tempfile
         >>> from kernels import preset
-        >>> from kernels.generate import generate_dataset
+        >>> from envs.datasets.write import generate_dataset
         >>> root = generate_dataset(tempfile.mkdtemp() + "/simb", preset("simb"), "simb", "train", videos=2,
         ...                         frames=10, seed=0, progress=False)
         >>> ds = DatasetWindows(root, t_ref=2, t_pred=3)

@@ -3,7 +3,7 @@
 Safety rules: a request is validated completely (scene placement and free space included) before anything is
 written; nothing simb did not write is ever deleted; a dataset is replaced (force=True) only once its successor is
 complete, by building the new one beside it (`.<name>.simb-new`) and swapping the two; a directory being generated
-is locked (kernels.dir_lock). Chunks are written with pwrite, so a full disk is an OSError (turned into one
+is locked (envs.dir_lock). Chunks are written with pwrite, so a full disk is an OSError (turned into one
 SimbError line), not a SIGBUS. verify and the readers here only read.
 
 Shards (`shard=(i, n)`): n processes, on one machine or on several that share the file system, each write their
@@ -14,236 +14,33 @@ completes the metadata. Until then the dataset is incomplete: verify says so, tr
 functions of (request, chunk index), so any split gives the bytes of one process.
 """
 
+
 from __future__ import annotations
 
 import contextlib
 import ctypes
 import errno
-import hashlib
 import json
-import math
-import multiprocessing as mp
 import os
-import re
 import shutil
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from concurrent.futures.process import BrokenProcessPool
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
-from functools import lru_cache
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
-import numpy as np
 import torch
 from tensordict import TensorDict
 
-from .atomic_files import atomic_write_json
-from .generate_options import GENERATE_EXECUTORS
-from .dir_lock import LOCK_FILE, DirLock, SharedDirLock
-from .simb_errors import SimbError
-from .scene_config import SceneConfig, split_stream
-from .simulator import BilliardSim
+from kernels.scene_config import SceneConfig, split_stream
+from kernels.simb_errors import SimbError
+from kernels.videos import placed_scenes
 
-FORMAT = "simb-dataset/1"
-META_KEY = "simb"
-"""Our metadata lives under this entry of tensordict's own meta.json, which TensorDict.load_memmap skips."""
-
-CHUNK_DIR = "chunks"
-"""One marker file per finished chunk (its checksum): finished chunks are never regenerated on resume."""
-
-CHUNK_BYTES_TARGET = 128 * 2**20
-"""Default chunk size aims at this many output bytes, so a chunk fits comfortably in each worker's memory."""
-
-KEYS = ("pixels", "boxes", "position", "velocity", "ball_mask", "env_mask", "borders", "bar_center", "seed", "scene_index")
-"""Every key of a dataset, in checksum order."""
-
-STAGING_SUFFIX = ".simb-new"
-"""A forced regeneration builds `.<name>.simb-new` beside the old dataset and swaps it in once complete."""
-
-NOT_IN_FINGERPRINT = ("show.py", "dir_lock.py", "simb_errors.py", "atomic_files.py")
-"""Source files of kernels/ that cannot change a dataset's bytes; every other one is part of the fingerprint."""
-
-EXECUTORS = GENERATE_EXECUTORS
-
-_SIMB_FILES = frozenset({"meta.json", "meta.json.tmp", LOCK_FILE, *(f"{k}.memmap" for k in KEYS)})
-_MARKER = re.compile(r"\d{6}\.json(\.tmp)?")
-
-
-def simb_version() -> str:
-    try:
-        from importlib.metadata import version
-
-        return version("simb")
-    except Exception:  # running from a source tree that is not installed
-        return "0.1.0+src"
-
-
-@lru_cache(maxsize=None)
-def generator_fingerprint() -> str:
-    """sha256 (hex) over what decides a dataset's bytes: the simb and warp-lang versions and every source file of
-    kernels/ but those in NOT_IN_FINGERPRINT. Recorded as `generator_fingerprint` in each dataset's metadata."""
-    try:
-        from importlib.metadata import version
-
-        warp_version = version("warp-lang")
-    except Exception:
-        warp_version = "unknown"
-    h = hashlib.sha256(f"simb {simb_version()}\nwarp-lang {warp_version}\n".encode())
-    here = Path(__file__).resolve().parent
-    for path in sorted(here.rglob("*.py")):
-        rel = path.relative_to(here).as_posix()
-        if rel not in NOT_IN_FINGERPRINT:
-            data = path.read_bytes()
-            h.update(f"{rel} {len(data)}\n".encode())
-            h.update(data)
-    return h.hexdigest()
-
-
-def _fields(height: int, width: int, balls: int, videos: int, frames: int) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
-    V, T, H, W, N = videos, frames, height, width, balls
-    return {
-        "pixels": ((V, T, H, W, 3), torch.uint8),
-        "boxes": ((V, T, N, 4), torch.float32),
-        "position": ((V, T, N, 2), torch.float32),
-        "velocity": ((V, T, N, 2), torch.float32),
-        "ball_mask": ((V, T, H, W), torch.uint8),
-        "env_mask": ((V, H, W), torch.uint8),
-        "borders": ((V, 4), torch.int32),
-        "bar_center": ((V,), torch.int32),
-        "seed": ((V,), torch.int64),
-        "scene_index": ((V,), torch.int64),
-    }
-
-
-def dataset_fields(cfg: SceneConfig, videos: int, frames: int) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
-    """Shape and dtype of every key, in checksum order."""
-    return _fields(cfg.height, cfg.width, cfg.num_balls, videos, frames)
-
-
-def _meta_fields(meta: dict) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
-    sc = meta["scene_config"]
-    return _fields(sc["height"], sc["width"], sc["num_balls"], meta["videos"], meta["frames"])
-
-
-def _row_bytes(shape: tuple[int, ...], dtype: torch.dtype) -> int:
-    return math.prod(shape[1:]) * torch.empty((), dtype=dtype).element_size()
-
-
-def default_chunk_size(cfg: SceneConfig, frames: int) -> int:
-    per_video = frames * cfg.height * cfg.width * 4 + cfg.height * cfg.width
-    return int(max(1, min(256, CHUNK_BYTES_TARGET // per_video)))
-
-
-@dataclass(frozen=True)
-class GenerateRequest:
-    """What defines a dataset's bytes (and so must match when a run is resumed)."""
-
-    scene_config: SceneConfig
-    preset: str
-    split: str
-    videos: int
-    frames: int
-    seed: int
-    chunk_size: int
-
-    def identity(self) -> dict:
-        return _normalise({
-            "format": FORMAT,
-            "preset": self.preset,
-            "scene_config": self.scene_config.to_dict(),
-            "split": self.split,
-            "split_stream": split_stream(self.split),
-            "seed": self.seed,
-            "videos": self.videos,
-            "frames": self.frames,
-            "chunk_size": self.chunk_size,
-        })
-
-    @property
-    def num_chunks(self) -> int:
-        return -(-self.videos // self.chunk_size)
-
-    def chunk_range(self, c: int) -> tuple[int, int]:
-        return c * self.chunk_size, min(self.videos, (c + 1) * self.chunk_size)
-
-    def bytes_per_video(self) -> int:
-        return sum(_row_bytes(s, dt) for s, dt in dataset_fields(self.scene_config, 1, self.frames).values())
-
-
-def _normalise(obj):
-    """JSON round trip, so tuples and lists compare equal."""
-    return json.loads(json.dumps(obj))
-
-
-# --- metadata and its comparison ------------------------------------------------------------------------------------
-def read_meta(root: Path) -> dict | None:
-    """Our metadata from a dataset directory, or None when there is none."""
-    path = Path(root) / "meta.json"
-    try:
-        meta = json.loads(path.read_text()).get(META_KEY)
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError):
-        return None
-    return meta if isinstance(meta, dict) else None
-
-
-def _flat(meta: dict) -> dict:
-    """Metadata with the scene parameters lifted to the top level (so each difference is named by its field)."""
-    out = {k: v for k, v in meta.items() if k != "scene_config"}
-    out.update(meta.get("scene_config") or {})
-    return out
-
-
-def _value(v) -> str:
-    return "nothing" if v is None else repr(v) if isinstance(v, str) else json.dumps(v)
-
-
-def _short(fp) -> str:
-    return fp[:12] if isinstance(fp, str) else "nothing"
-
-
-def _differences(have: dict, want: dict) -> list[str]:
-    return [f"{k}: dataset has {_value(have.get(k))}, expected {_value(v)}" for k, v in want.items() if have.get(k) != v]
-
-
-def dataset_mismatch(
-    meta: dict | None,
-    *,
-    preset: str | None = None,
-    scene_config: SceneConfig | dict | None = None,
-    height: int | None = None,
-    width: int | None = None,
-    num_balls: int | None = None,
-    frames: int | None = None,
-    videos: int | None = None,
-    split: str | None = None,
-    seed: int | None = None,
-    fingerprint: str | bool = True,
-    complete: bool = True,
-) -> list[str]:
-    """How a dataset's metadata (`read_meta(root)`) differs from what a caller expects: one
-    'field: dataset has X, expected Y' line per difference, [] when it fits. None arguments are not checked; scene
-    parameters are named by their SceneConfig field. `fingerprint=True` compares with this code's
-    generator_fingerprint() (a different one means the bytes may differ from what this code writes), a string with
-    that fingerprint, False not at all; `complete=True` also requires a finished dataset."""
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        return ["dataset: not a simb dataset (no simb metadata)"]
-    want: dict = {}
-    if preset is not None:
-        want["preset"] = preset
-    if scene_config is not None:
-        want.update(scene_config.to_dict() if isinstance(scene_config, SceneConfig) else scene_config)
-    given = dict(height=height, width=width, num_balls=num_balls, frames=frames, videos=videos, split=split, seed=seed)
-    want.update({k: v for k, v in given.items() if v is not None})
-    if complete:
-        want["complete"] = True
-    diffs = _differences(_flat(meta), _normalise(want))
-    if fingerprint is not False:
-        expected = generator_fingerprint() if fingerprint is True else fingerprint
-        have = meta.get("generator_fingerprint")
-        if have != expected:
-            diffs.append(f"generator_fingerprint: dataset has {_short(have)}, expected {_short(expected)}")
-    return diffs
+from ..atomic_files import atomic_write_json
+from ..dir_lock import LOCK_FILE, DirLock, SharedDirLock
+from .executors import EXECUTORS, _import_ray, _run_chunks
+from .format import (CHUNK_DIR, FORMAT, KEYS, META_KEY, STAGING_SUFFIX, _MARKER, _SIMB_FILES, GenerateRequest,
+                     _differences, _done_chunks, _flat, _short, dataset_fields, default_chunk_size,
+                     generator_fingerprint, read_meta, simb_version)
 
 
 # --- files ----------------------------------------------------------------------------------------------------------
@@ -252,20 +49,6 @@ def _write_meta(root: Path, simb_meta: dict) -> None:
     td_meta = json.loads(path.read_text())
     td_meta[META_KEY] = simb_meta
     atomic_write_json(path, td_meta)
-
-
-def _pwrite_rows(path: Path, first_row: int, arr: np.ndarray) -> None:
-    """Rows first_row.. of a memmap file, by pwrite: a full disk raises OSError (a write through a mapping would
-    kill the process with SIGBUS)."""
-    data = memoryview(np.ascontiguousarray(arr).reshape(-1).view(np.uint8))
-    offset = first_row * (data.nbytes // len(arr))
-    fd = os.open(path, os.O_WRONLY)
-    try:
-        while data:
-            n = os.pwrite(fd, data, offset)
-            data, offset = data[n:], offset + n
-    finally:
-        os.close(fd)
 
 
 def _size(n: int) -> str:
@@ -375,66 +158,6 @@ def _check_out_dir(root: Path) -> Path:
     return probe
 
 
-# --- rendering ------------------------------------------------------------------------------------------------------
-def _placed(cfg: SceneConfig, seed: int, split: str, start: int, stop: int, frames: int, outputs: tuple[str, ...]):
-    """A BilliardSim holding scenes start..stop-1 at frame 0, or SimbError when one cannot be placed."""
-    sim = BilliardSim(cfg, stop - start, frames=frames, outputs=outputs)
-    sim.reset(seed, split_stream(split), torch.arange(start, stop, dtype=torch.int64))
-    failed = sim.failed_scenes()
-    if len(failed):
-        raise SimbError(
-            f"num_balls={cfg.num_balls}: could not place {cfg.num_balls} balls of radius {cfg.radius:g} in scene "
-            f"{start + int(failed[0])} after {cfg.init_max_tries} tries: use fewer or smaller balls"
-        )
-    return sim
-
-
-def render_videos(cfg: SceneConfig, seed: int, split: str, start: int, stop: int, frames: int, device: str = "cpu") -> dict[str, torch.Tensor]:
-    """Videos start..stop-1 of (config, seed, split), exactly as stored in a dataset (also used by the env's tests)."""
-    sim = _placed(cfg, seed, split, start, stop, frames, ("pixels", "ball_mask"))
-    fb = sim.run()
-    B = stop - start
-    return {
-        "pixels": fb.pixels,
-        "boxes": fb.boxes,
-        "position": fb.position,
-        "velocity": fb.velocity,
-        "ball_mask": fb.ball_mask,
-        "env_mask": sim.env_mask,
-        "borders": sim.borders,
-        "bar_center": sim.bar_center,
-        "seed": torch.full((B,), seed, dtype=torch.int64),
-        "scene_index": torch.arange(start, stop, dtype=torch.int64),
-    }
-
-
-def chunk_checksum(data: TensorDict, keys) -> str:
-    """sha256 over the chunk's bytes, key by key in a fixed order."""
-    h = hashlib.sha256()
-    for k in keys:
-        h.update(k.encode())
-        h.update(data[k].contiguous().view(torch.uint8).numpy())
-    return h.hexdigest()
-
-
-def _generate_chunk(args: tuple[str, GenerateRequest, int]) -> tuple[int, str, int]:
-    """Worker body: render one chunk, write it into the memmap files, then (and only then) its marker."""
-    root_s, req, c = args
-    root = Path(root_s)
-    start, stop = req.chunk_range(c)
-    out = render_videos(req.scene_config, req.seed, req.split, start, stop, req.frames)
-    for k in KEYS:
-        _pwrite_rows(root / f"{k}.memmap", start, out[k].contiguous().numpy())
-    checksum = chunk_checksum(TensorDict(out, [stop - start]), KEYS)
-    atomic_write_json(root / CHUNK_DIR / f"{c:06d}.json", {"chunk": c, "start": start, "stop": stop, "sha256": checksum})
-    return c, checksum, stop - start
-
-
-def _worker_init() -> None:
-    # Each worker is one Warp CPU thread; keep torch from oversubscribing the cores for its copies.
-    torch.set_num_threads(1)
-
-
 # --- generate -------------------------------------------------------------------------------------------------------
 def _need_int(name: str, value, low: int) -> None:
     if isinstance(value, bool) or not isinstance(value, int) or value < low:
@@ -467,31 +190,6 @@ def shard_chunks(num_chunks: int, shard: tuple[int, int]) -> range:
     n > num_chunks leaves shard i none). Every chunk belongs to exactly one shard."""
     i, n = shard
     return range((i - 1) * num_chunks // n, i * num_chunks // n)
-
-
-def _ranges(chunks: Sequence[int], most: int = 4) -> str:
-    """[0, 1, 2, 5, 7, 8] -> '0-2, 5, 7-8'."""
-    runs: list[list[int]] = []
-    for c in chunks:
-        if runs and c == runs[-1][1] + 1:
-            runs[-1][1] = c
-        else:
-            runs.append([c, c])
-    text = [f"{a}" if a == b else f"{a}-{b}" for a, b in runs]
-    return ", ".join(text[:most]) + (f" and {len(text) - most} more runs" if len(text) > most else "")
-
-
-def _import_ray():
-    """Ray, imported only when asked for (it is an optional extra)."""
-    try:
-        import ray
-    except ImportError:
-        raise SimbError("executor='ray': Ray is not installed; install the cluster extra: pip install -e .[cluster]") from None
-    return ray
-
-
-def _done_chunks(root: Path) -> set[int]:
-    return {int(p.name[:6]) for p in (root / CHUNK_DIR).glob("*.json") if _MARKER.fullmatch(p.name)}
 
 
 class _Target:
@@ -527,7 +225,7 @@ class _Target:
         start, stop = req.chunk_range(pending[0])
         for a, b in ((start, start + 1), (start + 1, stop)):
             if a < b:
-                _placed(req.scene_config, req.seed, req.split, a, b, 1, ())
+                placed_scenes(req.scene_config, req.seed, req.split, a, b, 1, ())
 
     def _check_space(self, pending: Sequence[int], space_at: Path, kept: int) -> None:
         req = self.req
@@ -595,67 +293,6 @@ class _Target:
                      "generator_fingerprint": generator_fingerprint(), "chunks": checksums})
         meta["wall_time_s_last_run"] = round(time.time() - t0, 3)
         _write_meta(root, meta)
-
-
-def _run_chunks(jobs: list, workers: int | None, bar, executor: str = "local") -> None:
-    if executor == "ray":
-        return _run_chunks_ray(jobs, workers, bar)
-    workers = workers or 1
-    if workers == 1 or len(jobs) <= 1:
-        for job in jobs:
-            bar.update(_generate_chunk(job)[2])
-        return
-    # concurrent.futures, not multiprocessing.Pool: a worker that dies breaks the pool (BrokenProcessPool) instead
-    # of being replaced while its chunk is waited for forever.
-    pool = ProcessPoolExecutor(min(workers, len(jobs)), mp_context=mp.get_context("spawn"), initializer=_worker_init)
-    try:
-        for f in as_completed([pool.submit(_generate_chunk, job) for job in jobs]):
-            bar.update(f.result()[2])
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
-
-
-def _ray_chunk(job: tuple[str, GenerateRequest, int]) -> tuple[int, str, int]:
-    """A Ray task's body: one chunk, in a worker that keeps torch to one thread like a process worker."""
-    _worker_init()
-    return _generate_chunk(job)
-
-
-def _run_chunks_ray(jobs: list, workers: int | None, bar) -> None:
-    """Each chunk a Ray task (on the cluster named by RAY_ADDRESS, or a local Ray started here and stopped after);
-    at most `workers` in flight (None: as many as Ray schedules). Every node must see out_dir at the same path."""
-    if not jobs:
-        return
-    ray = _import_ray()
-    started = False
-    if not ray.is_initialized():
-        local = not os.environ.get("RAY_ADDRESS")
-        kwargs = dict(num_cpus=workers, object_store_memory=100 << 20) if local else {}
-        ray.init(include_dashboard=False, logging_level="ERROR", log_to_driver=False, **kwargs)
-        started = True
-    task = ray.remote(num_cpus=1)(_ray_chunk)
-    cap = workers or len(jobs)
-    queue, running = list(jobs), []
-    try:
-        while queue or running:
-            while queue and len(running) < cap:
-                running.append(task.remote(queue.pop(0)))
-            ready, running = ray.wait(running, num_returns=1)
-            try:
-                bar.update(ray.get(ready[0])[2])
-            except ray.exceptions.RayTaskError as e:
-                cause = getattr(e, "cause", None)
-                if isinstance(cause, (OSError, SimbError)):
-                    raise cause from None
-                raise
-            except (ray.exceptions.WorkerCrashedError, ray.exceptions.NodeDiedError) as e:
-                raise BrokenProcessPool(str(e)) from None
-    finally:
-        for ref in running:
-            with contextlib.suppress(Exception):
-                ray.cancel(ref, force=True)
-        if started:
-            ray.shutdown()
 
 
 def generate_dataset(
@@ -934,189 +571,3 @@ def _replace(root: Path, where: str, space_at: Path, req: GenerateRequest, worke
         _exchange(root, staging)
         _remove_simb_files(staging, rmdir=True)  # the old dataset, now under the staging name
     return root
-
-
-# --- reading --------------------------------------------------------------------------------------------------------
-def _dataset_meta(root: Path) -> dict:
-    meta = read_meta(root)
-    if meta is None or meta.get("format") != FORMAT:
-        why = "no such directory" if not root.exists() else "no simb entry in its meta.json"
-        raise SimbError(f"root={str(root)!r}: not a simb dataset ({why})")
-    return meta
-
-
-def _file_problems(root: Path, meta: dict) -> list[str]:
-    """Missing, truncated or overlong memmap files (their sizes against the metadata), each naming its path."""
-    problems = []
-    for k, (shape, dt) in _meta_fields(meta).items():
-        expected = shape[0] * _row_bytes(shape, dt)
-        path = root / f"{k}.memmap"
-        try:
-            size = path.stat().st_size
-        except FileNotFoundError:
-            problems.append(f"{path} is missing")
-            continue
-        if size < expected:
-            problems.append(f"{path} is truncated ({size} of {expected} bytes)")
-        elif size > expected:
-            problems.append(f"{path} is too long ({size} bytes, expected {expected})")
-    return problems
-
-
-DAMAGED_HINT = "the dataset is damaged; regenerate it with simb generate --force"
-"""How every reader ends a refusal of a dataset whose files do not have the sizes its metadata records."""
-
-
-def check_dataset_files(root: str | os.PathLike, name: str = "root") -> None:
-    """SimbError, in one line naming each file and its size against the metadata's, unless every memmap file of the
-    dataset at root has exactly the size its metadata records (checked by stat alone, before anything maps a file:
-    a shared mapping of a short file would extend it with zeros). `name` is the argument the caller was given."""
-    root = Path(root)
-    meta = _dataset_meta(root)
-    problems = _file_problems(root, meta)
-    if problems:
-        raise SimbError(f"{name}={str(root)!r}: {'; '.join(problems)}: {DAMAGED_HINT}")
-
-
-def _finished_chunks(root: Path, meta: dict) -> dict[int, str]:
-    """Checksum of every finished chunk: from the metadata when complete, else from the chunk markers."""
-    if meta.get("complete"):
-        return {int(c): s for c, s in meta.get("chunks", {}).items()}
-    out = {}
-    for c in sorted(_done_chunks(root)) if (root / CHUNK_DIR).is_dir() else []:
-        with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
-            out[c] = json.loads((root / CHUNK_DIR / f"{c:06d}.json").read_text())["sha256"]
-    return out
-
-
-def _read_rows(root: Path, key: str, shape, dtype, start: int, stop: int, sink=None) -> np.ndarray | None:
-    """Rows start..stop-1 of a memmap file by plain reads (no mapping, nothing written): into sink(bytes) block by
-    block, or returned as an array."""
-    row = _row_bytes(shape, dtype)
-    remaining, parts = (stop - start) * row, []
-    with open(root / f"{key}.memmap", "rb") as f:
-        f.seek(start * row)
-        while remaining:
-            block = f.read(min(remaining, 16 << 20))
-            if not block:
-                raise SimbError(f"root={str(root)!r}: {key}.memmap ends early (truncated while reading)")
-            remaining -= len(block)
-            sink(block) if sink else parts.append(block)
-    if sink:
-        return None
-    np_dtype = torch.empty((), dtype=dtype).numpy().dtype
-    return np.frombuffer(b"".join(parts), dtype=np_dtype).reshape(stop - start, *shape[1:])
-
-
-def read_video(root: str | os.PathLike, video: int, keys=("pixels", "boxes")) -> dict[str, np.ndarray]:
-    """keys of one video as arrays, read-only; SimbError when the video is not there (out of range, never
-    generated, or in a truncated file)."""
-    V = _dataset_meta(Path(root))["videos"]
-    if isinstance(video, bool) or not isinstance(video, int) or not 0 <= video < V:
-        raise SimbError(f"video={video!r}: the dataset holds videos 0..{V - 1}")
-    return {k: v[0] for k, v in read_videos(root, video, video + 1, keys, what=f"video={video}").items()}
-
-
-def read_videos(root: str | os.PathLike, start: int, stop: int, keys=("pixels", "boxes"),
-                what: str | None = None) -> dict[str, np.ndarray]:
-    """keys of videos start..stop-1 as arrays [stop - start, ...], by plain reads (no mapping: the memory used is
-    what is returned); SimbError, starting with `what` (default the range), when one of them is not there."""
-    root = Path(root)
-    meta = _dataset_meta(root)
-    V, cs = meta["videos"], meta["chunk_size"]
-    what = what or f"videos={start}..{stop - 1}"
-    if not 0 <= start < stop <= V:
-        raise SimbError(f"{what}: the dataset holds videos 0..{V - 1}")
-    problems = [p for p in _file_problems(root, meta) if Path(p.split(".memmap")[0]).name in keys]
-    if problems:
-        raise SimbError(f"{what}: cannot be read: {'; '.join(problems)}: {DAMAGED_HINT}")
-    n_chunks = -(-V // cs)
-    done = _finished_chunks(root, meta)
-    if any(c not in done for c in range(start // cs, (stop - 1) // cs + 1)):
-        raise SimbError(f"{what}: not generated yet: {str(root)!r} is incomplete ({len(done)} of {n_chunks} "
-                        f"chunk(s) finished); rerun the same generate command to finish it")
-    fields = _meta_fields(meta)
-    try:
-        return {k: _read_rows(root, k, *fields[k], start, stop) for k in keys}
-    except OSError as e:
-        raise SimbError(f"root={str(root)!r}: cannot read {what} ({e.strerror or e})") from None
-
-
-def dataset_meta(root: str | os.PathLike) -> dict:
-    """simb's metadata of a dataset directory (scene_config, preset, split, videos, frames, complete, ...);
-    SimbError where root is not a simb dataset."""
-    return _dataset_meta(Path(root))
-
-
-def chunk_status(root: str | os.PathLike) -> tuple[int, int, bool]:
-    """(finished chunks, chunks, complete) of a dataset, from its metadata and chunk markers (nothing recomputed)."""
-    root = Path(root)
-    meta = _dataset_meta(root)
-    return len(_finished_chunks(root, meta)), -(-meta["videos"] // meta["chunk_size"]), bool(meta.get("complete"))
-
-
-@dataclass
-class VerifyReport:
-    ok: bool
-    complete: bool
-    bad_chunks: list[int]
-    message: str
-
-
-def verify_dataset(root: str | os.PathLike) -> VerifyReport:
-    """Recompute every finished chunk's checksum from the files and compare it with the metadata. Only reads:
-    a truncated file is reported, never extended. SimbError where root is not a simb dataset."""
-    root = Path(root)
-    meta = _dataset_meta(root)
-    cs, V = meta["chunk_size"], meta["videos"]
-    n_chunks = -(-V // cs)
-    complete = bool(meta.get("complete"))
-    problems = _file_problems(root, meta)
-    if problems:
-        return VerifyReport(False, complete, [], f"{root}: {'; '.join(problems)}: {DAMAGED_HINT}")
-    recorded = _finished_chunks(root, meta)
-    fields = _meta_fields(meta)
-    bad = []
-    try:
-        for c in sorted(recorded):
-            start, stop = c * cs, min(V, (c + 1) * cs)
-            h = hashlib.sha256()
-            for k in KEYS:
-                h.update(k.encode())
-                _read_rows(root, k, *fields[k], start, stop, sink=h.update)
-            if h.hexdigest() != recorded[c]:
-                bad.append(c)
-    except OSError as e:
-        raise SimbError(f"root={str(root)!r}: cannot read its files ({e.strerror or e})") from None
-    missing = n_chunks - len(recorded)
-    if bad:
-        msg = f"{root}: checksum mismatch in chunk(s) {bad} of {n_chunks}: the data was modified or corrupted"
-    elif not complete and missing == 0:
-        msg = (f"{root}: incomplete: all {n_chunks} chunk(s) are finished but the dataset was not marked complete (its "
-               f"last shard stopped before its final step); rerun the same generate command (any one shard's) to "
-               f"complete it")
-    elif not complete:
-        absent = [c for c in range(n_chunks) if c not in recorded]
-        msg = (f"{root}: incomplete, {missing} of {n_chunks} chunk(s) not generated yet (chunks {_ranges(absent)}); "
-               f"rerun the same generate command, or the shards that did not finish")
-    else:
-        msg = f"{root}: OK, {n_chunks} chunk(s), {V} videos x {meta['frames']} frames"
-    return VerifyReport(not bad and complete, complete, bad, msg)
-
-
-__all__ = [
-    "generate_dataset",
-    "verify_dataset",
-    "check_dataset_files",
-    "render_videos",
-    "read_meta",
-    "read_video",
-    "dataset_mismatch",
-    "generator_fingerprint",
-    "dataset_fields",
-    "parse_shard",
-    "shard_chunks",
-    "chunk_status",
-    "EXECUTORS",
-    "VerifyReport",
-]

@@ -13,7 +13,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
-from .simb_errors import SimbError
+from kernels.simb_errors import SimbError
 
 LOCK_FILE = ".simb.lock"
 """Written inside the locked directory; the kernel drops the lock when its process dies (SIGKILL included)."""

@@ -8,8 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .simb_errors import SimbError
-from .generate import read_video
+from kernels.simb_errors import SimbError
+
+from .read import read_video
 
 BOX_COLORS = [(255, 80, 80), (80, 255, 80), (90, 140, 255), (255, 255, 0), (0, 255, 255), (255, 0, 255)]
 
