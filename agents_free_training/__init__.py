@@ -4,12 +4,13 @@ Layout, lowest layer first (each module imports only from modules above it in th
 - errors, seeds: the layer's error type; every random stream and how its seed is derived.
 - cli_choices: the options' fixed choice lists (import-light, for the parser).
 - study_tables: the study's table cells as text from summary.json rows (import-light, for the findings command).
-- model_config, model: RPCIN and the study's knobs.
+- model_config: the study's knobs.   norms: every normalisation layer (exact numerics, synchronised over
+  processes, precise BatchNorm statistics).   model: RPCIN.
 - run_config: TrainConfig (validates itself), the named protocols, resolve_config (the one path a knob takes).
 - windows: frames -> model input, box normalisation, flips, split_window.
 - objective: the loss and its schedules.   run_dir: a run's files, its name, loading its model.
 - batches: the dataset cache, training batches (pure functions of the step), evaluation windows.
-- distributed: one run on K processes (torchrun): global-batch BatchNorm, sharded random maps, the --nproc launcher.
+- distributed: one run on K processes (torchrun): sharded random maps, the --nproc launcher.
 - contacts: wall and bar contacts read from velocities, P1 by ball class (contact, free, rest).
 - trainer (train_step, Trainer), evaluate (P1/P2), probe (ridge read-out of position).
 - study_executors: one job per (cell, seed) under a lock, run in this process or as Ray tasks (optional extra).

@@ -6,9 +6,9 @@ Each process finds its rank in the environment (env:// rendezvous) and:
 
 - takes the contiguous slice [r B/K, (r+1) B/K) of every step's B windows (batches.StepBatches), so the data order
   stays a pure function of the step and a resume repeats it;
-- normalises with BatchNorm whose batch statistics are those of the whole global batch (`SyncBatchNorm2d` for native
-  numerics, `SyncExactBatchNorm2d` for exact ones: the per-rank sums are all-reduced differentiably, so the running
-  statistics and the gradients are those of one process over B windows, up to float summation order);
+- normalises with BatchNorm whose batch statistics are those of the whole global batch (norms.py's
+  `SyncBatchNorm2d` for native numerics, `SyncExactBatchNorm2d` for exact ones: the per-rank sums are all-reduced
+  differentiably, so the running statistics and the gradients are those of one process over B windows, up to float summation order);
   GroupNorm is per sample and needs nothing;
 - draws the `random` hourglass maps of the whole global batch from the model's generator and keeps its own slice
   (`ShardedRandomMaps`), so every rank's generator is where one process's would be and checkpoints carry that state;
@@ -40,7 +40,8 @@ from kernels.simb_errors import SimbError
 
 from .batches import DATA_WORKER_LOST_STATUS
 from .errors import StudyError
-from .model import ExactBatchNorm2d, RandomMaps
+from .model import RandomMaps
+from .norms import ExactBatchNorm2d, SyncBatchNorm2d, SyncExactBatchNorm2d
 from .run_config import TrainConfig
 
 TIMEOUT_ENV = "SIMB_DIST_TIMEOUT_S"
@@ -113,102 +114,7 @@ def check_processes(cfg: TrainConfig, nproc: int | None) -> int:
 
 
 # --------------------------------------------------------------------------------------------------
-# Collectives with gradients
-class _AllReduceSum(torch.autograd.Function):
-    """Sum over ranks; its backward sums the incoming gradients over ranks (d sum_k L_k / d x_r)."""
-
-    @staticmethod
-    def forward(ctx, x: Tensor, group) -> Tensor:
-        ctx.group = group
-        out = x.clone(memory_format=torch.contiguous_format)
-        dist.all_reduce(out, group=group)
-        return out
-
-    @staticmethod
-    def backward(ctx, grad: Tensor):
-        grad = grad.clone(memory_format=torch.contiguous_format)
-        dist.all_reduce(grad, group=ctx.group)
-        return grad, None
-
-
-def global_sum(x: Tensor, group) -> Tensor:
-    return _AllReduceSum.apply(x, group)
-
-
-# --------------------------------------------------------------------------------------------------
-# Norms and random maps that see the global batch
-class SyncBatchNorm2d(nn.BatchNorm2d):
-    """nn.BatchNorm2d (native numerics) whose training statistics are those of the global batch.
-
-    mean = sum_r sum(x_r) / N and biased var = sum_r sum((x_r - mean)^2) / N (two all-reduces, N = K * local
-    count); output (x - mean) / sqrt(var + eps) * gamma + beta; running statistics (1 - f) r + f s with the unbiased
-    variance, as PyTorch's kernel does. Eval mode is nn.BatchNorm2d's (running statistics, no communication).
-    Same parameters and buffers, so state dicts load either way.
-    """
-
-    sync_group = None
-    sync_size = 1
-
-    def forward(self, x: Tensor) -> Tensor:  # [B, C, h, w] -> [B, C, h, w]
-        if not self.training:
-            return super().forward(x)
-        batch, channels, height, width = x.shape
-        rows = x.permute(0, 2, 3, 1).reshape(-1, channels)  # [B*h*w, C], a view for channels_last maps
-        count = rows.shape[0] * self.sync_size
-        mean = global_sum(rows.sum(0), self.sync_group) / count  # [C]
-        centred = rows - mean  # [B*h*w, C]
-        var = global_sum(centred.square().sum(0), self.sync_group) / count  # [C]
-        if self.track_running_stats:
-            self._update_running_stats(mean.detach(), var.detach(), count)
-        scale = torch.rsqrt(var + self.eps)  # [C]
-        if self.weight is not None:
-            scale = scale * self.weight
-        out = centred * scale if self.bias is None else torch.addcmul(self.bias, centred, scale)
-        return out.view(batch, height, width, channels).permute(0, 3, 1, 2)  # [B, C, h, w] channels_last
-
-    @torch.no_grad()
-    def _update_running_stats(self, mean: Tensor, var: Tensor, count: int) -> None:
-        if count < 2:
-            raise ValueError(f"Expected more than 1 value per channel when training, got {count}")
-        self.num_batches_tracked.add_(1)
-        factor = 1.0 / float(self.num_batches_tracked) if self.momentum is None else self.momentum
-        self.running_mean.mul_(1 - factor).add_(mean, alpha=factor)
-        self.running_var.mul_(1 - factor).add_(var * (count / (count - 1)), alpha=factor)
-
-
-class SyncExactBatchNorm2d(ExactBatchNorm2d):
-    """ExactBatchNorm2d whose training statistics are those of the global batch, with the same numerics.
-
-    The shift is the global batch's first row (rank 0's, broadcast), so a constant map is exact zeros on every
-    rank after shifting and normalises to exactly beta, as in one process; the running update is
-    ExactBatchNorm2d's r + f (s - r). Eval mode is ExactBatchNorm2d's.
-    """
-
-    sync_group = None
-    sync_size = 1
-
-    def forward(self, x: Tensor) -> Tensor:  # [B, C, h, w] -> [B, C, h, w]
-        if not self.training:
-            return super().forward(x)
-        batch, channels, height, width = x.shape
-        rows = x.permute(0, 2, 3, 1).reshape(-1, channels)  # [B*h*w, C]
-        count = rows.shape[0] * self.sync_size
-        shift = rows[:1].detach().clone()  # [1, C]
-        dist.broadcast(shift, src=0, group=self.sync_group)
-        shifted = rows - shift
-        shifted_mean = global_sum(shifted.sum(0, keepdim=True), self.sync_group) / count  # [1, C]
-        centred = shifted - shifted_mean  # [B*h*w, C]
-        var = global_sum(centred.square().sum(0, keepdim=True), self.sync_group) / count  # [1, C]
-        if self.track_running_stats:
-            self._update_running_stats((shift + shifted_mean.detach()).view(channels), var.detach().view(channels),
-                                       count)
-        scale = torch.rsqrt(var + self.eps)  # [1, C]
-        if self.weight is not None:
-            scale = scale * self.weight.view(1, channels)
-        out = centred * scale if self.bias is None else torch.addcmul(self.bias.view(1, channels), centred, scale)
-        return out.view(batch, height, width, channels).permute(0, 3, 1, 2)  # [B, C, h, w] channels_last
-
-
+# Random maps that see the global batch
 class ShardedRandomMaps(RandomMaps):
     """RandomMaps drawing the maps of the global batch (K times this rank's frames) and keeping this rank's slice.
 

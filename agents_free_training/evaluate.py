@@ -17,7 +17,7 @@ from envs.atomic_files import atomic_write_text
 from .batches import EvalWindows, TrainBatches
 from .contacts import ball_classes, p1_by_class
 from .errors import StudyError
-from .norm_statistics import recompute_batchnorm_statistics
+from .norms import recompute_batchnorm_statistics
 from .run_config import TrainConfig, autocast, config_json
 from .run_logger import check_logger, log_evaluation
 from .run_dir import METRICS, RESULTS, dataset_provenance, load_trained_model_and_checkpoint, read_json

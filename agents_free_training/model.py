@@ -11,103 +11,12 @@ from torch import Tensor, nn
 from torchvision.ops import roi_align
 
 from .errors import StudyError
-from .model_config import GROUP_NORM_GROUPS, ModelConfig
+from .model_config import ModelConfig
+from .norms import NormFactory, make_norm_factory
 from .seeds import random_input_seed
-
-NormFactory = Callable[[int], nn.Module]
 
 # F.pad spells PyTorch's conv padding_mode "zeros" as "constant".
 _F_PAD_MODE = {"zeros": "constant", "reflect": "reflect", "replicate": "replicate", "circular": "circular"}
-
-
-def shifted_moments(x: Tensor, dims: tuple[int, ...]) -> tuple[Tensor, Tensor, Tensor]:
-    """(x - mean, mean, biased variance) over `dims` (keepdim), computed so a constant slice gives exactly 0 and 0.
-
-    The first element of each slice is subtracted before any sum (shifted-data statistics): a constant slice then
-    becomes exact zeros, whose mean, variance and centred values are exactly 0 however ATen sums them, whereas a
-    plain float sum of a constant leaves rounding residue that the norms' 1/sqrt(eps) amplifies. The shift is
-    detached: it cancels algebraically, so the gradient is the plain one.
-    """
-    first = tuple(slice(0, 1) if d in dims else slice(None) for d in range(x.dim()))
-    shift = x[first].detach()  # one element per slice, keepdim shape
-    shifted = x - shift
-    var, shifted_mean = torch.var_mean(shifted, dims, correction=0, keepdim=True)
-    return shifted - shifted_mean, shift + shifted_mean.detach(), var
-
-
-class ExactBatchNorm2d(nn.BatchNorm2d):
-    """BatchNorm2d computing (x - mean) * (gamma / sqrt(var + eps)) + beta with `shifted_moments` statistics.
-
-    Same parameters, buffers and running-statistics rule as nn.BatchNorm2d (momentum, or a cumulative average when
-    momentum is None; unbiased running variance), so state dicts load either way. A constant map gives exactly beta
-    in training mode; in eval mode the map minus running_mean is what gets scaled.
-    """
-
-    def forward(self, x: Tensor) -> Tensor:  # [B, C, h, w] -> [B, C, h, w]
-        batch, channels, height, width = x.shape
-        if self.training or self.running_mean is None:
-            # Statistics over the rows of a [B*h*w, C] view (free for channels_last maps): reducing its contiguous
-            # dim 0 measured ~20% faster on this CPU than reducing dims (0, 2, 3) of the 4-D tensor.
-            rows = x.permute(0, 2, 3, 1).reshape(-1, channels)  # [B*h*w, C]
-            centred, mean, var = shifted_moments(rows, (0,))  # [B*h*w, C], [1, C], [1, C]
-            if self.training and self.track_running_stats:
-                self._update_running_stats(mean.view(channels), var.detach().view(channels), rows.shape[0])
-            centred = centred.view(batch, height, width, channels).permute(0, 3, 1, 2)  # [B, C, h, w]
-            var = var.view(1, channels, 1, 1)
-        else:
-            centred = x - self.running_mean.view(1, channels, 1, 1)  # [B, C, h, w]
-            var = self.running_var.view(1, channels, 1, 1)
-        scale = torch.rsqrt(var + self.eps)  # [1, C, 1, 1]
-        if self.weight is not None:
-            scale = scale * self.weight.view(1, channels, 1, 1)
-        if self.bias is None:
-            return centred * scale
-        return torch.addcmul(self.bias.view(1, channels, 1, 1), centred, scale)  # beta + (x - mean) * scale
-
-    @torch.no_grad()
-    def _update_running_stats(self, mean: Tensor, var: Tensor, count: int) -> None:
-        if count < 2:
-            raise ValueError(f"Expected more than 1 value per channel when training, got {count}")
-        self.num_batches_tracked.add_(1)
-        factor = 1.0 / float(self.num_batches_tracked) if self.momentum is None else self.momentum
-        # PyTorch's update r = (1 - f) r + f s written as r + f (s - r), with the unbiased batch variance: the same in
-        # exact arithmetic, and a batch statistic equal to the running one leaves it exactly unchanged (the
-        # (1 - f) form rounds c (1 - f) + c f away from c, e.g. for f = 1/3, and eval mode then amplifies that gap).
-        self.running_mean.add_(mean - self.running_mean, alpha=factor)
-        self.running_var.add_(var * (count / (count - 1)) - self.running_var, alpha=factor)
-
-
-class ExactGroupNorm(nn.GroupNorm):
-    """GroupNorm computing (x - mean) * (gamma / sqrt(var + eps)) + beta with `shifted_moments` statistics per
-    sample and group, so a constant group gives exactly beta. Same parameters as nn.GroupNorm."""
-
-    def forward(self, x: Tensor) -> Tensor:  # [B, C, h, w] -> [B, C, h, w]
-        batch, channels = x.shape[:2]
-        groups = self.num_groups
-        # Splitting C is a view (no copy) for both contiguous and channels_last layouts.
-        grouped = x.reshape(batch, groups, channels // groups, *x.shape[2:])  # [B, G, C/G, h, w]
-        centred, _, var = shifted_moments(grouped, (2, 3, 4))  # [B, G, C/G, h, w], _, [B, G, 1, 1, 1]
-        scale = torch.rsqrt(var + self.eps)  # [B, G, 1, 1, 1]
-        affine_shape = (1, groups, channels // groups, 1, 1)
-        if self.weight is not None:
-            scale = scale * self.weight.view(affine_shape)  # [B, G, C/G, 1, 1]
-        if self.bias is None:
-            return (centred * scale).view(x.shape)
-        return torch.addcmul(self.bias.view(affine_shape), centred, scale).view(x.shape)  # beta + (x - mean) * scale
-
-
-def make_norm_factory(norm: str, numerics: str = "native") -> NormFactory:
-    """Return a constructor channels -> norm layer for the backbone: norm "batch" or "group", numerics "native"
-    (PyTorch's kernels) or "exact" (`ExactBatchNorm2d`, `ExactGroupNorm`)."""
-    if numerics not in ("native", "exact"):
-        raise StudyError(f"norm_numerics={numerics!r}: must be one of native, exact")
-    exact = numerics == "exact"
-    if norm == "batch":
-        return ExactBatchNorm2d if exact else nn.BatchNorm2d
-    if norm == "group":
-        group_norm = ExactGroupNorm if exact else nn.GroupNorm
-        return lambda channels: group_norm(GROUP_NORM_GROUPS, channels)
-    raise StudyError(f"norm={norm!r}: must be one of batch, group")
 
 
 def count_parameters(model: nn.Module) -> int:

@@ -28,7 +28,7 @@ from .cli_choices import NORM_STATISTICS, PROBE_SOURCES
 from .errors import StudyError
 from .model import RPCIN
 from .model_config import ModelConfig
-from .norm_statistics import recompute_batchnorm_statistics
+from .norms import recompute_batchnorm_statistics
 from .run_dir import init_model
 from .seeds import PROBE_SCENE_SEED
 

@@ -9,7 +9,8 @@ import pytest
 import torch
 from torch import nn
 
-from agents_free_training.model import RPCIN, ExactBatchNorm2d, ExactGroupNorm, shifted_moments
+from agents_free_training.model import RPCIN
+from agents_free_training.norms import ExactBatchNorm2d, ExactGroupNorm, shifted_moments
 from agents_free_training.model_config import PADDING_MODES, ModelConfig
 
 
