@@ -17,6 +17,7 @@ Layout, lowest layer first (each module imports only from modules above it in th
 - plots: every figure.   study: E1-E5 cells and reports.   learning_curve: P1 against training steps.
 - demo: the README's quick job.   findings: results/README.md's tables, index and study figure from the committed
   files.
-- cli_args (flags from the config dataclasses), commands (what each subcommand does), cli (the parser: light
-  imports only, so --help is instant; it imports commands once a command runs).
+- cli/: the command line: parsers (one function per subcommand; light imports only, so --help is instant),
+  entry (main), config_flags (flags from the config dataclasses), commands (what each subcommand does, imported
+  once a command runs).
 """

@@ -39,7 +39,7 @@ def test_a_model_entry_that_is_not_a_dict_is_refused():
 
 @pytest.mark.parametrize("out, says", [(".", "is a directory"), ("missing/x.json", "its folder 'missing' does not exist")])
 def test_probe_checks_its_out_file_before_computing(out, says, tmp_path, capsys, monkeypatch):
-    import agents_free_training.commands as commands
+    import agents_free_training.cli.commands as commands
 
     monkeypatch.chdir(tmp_path)
     monkeypatch.setattr(commands, "probe_grid", lambda *a, **kw: pytest.fail("computed before checking --out"))

@@ -129,7 +129,7 @@ def test_shards_as_concurrent_processes_give_the_bytes_of_one_process(tmp_path, 
 def test_a_shard_reports_what_it_saw_not_what_another_shard_did_after(tmp_path, monkeypatch, capsys):
     """The CI defect: shard 1 of 2 released its lock, shard 2 completed the dataset, and only then did shard 1's
     report look at the directory and claim the dataset complete, so two shards said they completed it."""
-    import agents_free_training.commands as commands
+    import agents_free_training.cli.commands as commands
     from agents_free_training.cli import main
 
     real = commands.generate_dataset

@@ -48,3 +48,6 @@ def test_curve_command_refuses_several_seeds_and_missing_runs(tmp_path):
     (tmp_path / "runs").mkdir()
     r = subprocess.run(base + ["--seeds", "0"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 2 and "no evaluated runs of the curve's cells" in r.stderr, r.stderr
+    r = subprocess.run([*base[:3], "curve", "--out", str(tmp_path), "--seed", "0"], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 2 and "simb curve: error:" in r.stderr and "no evaluated runs of the curve's cells" in r.stderr, r.stderr

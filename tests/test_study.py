@@ -79,6 +79,8 @@ def test_maps_draws_the_trained_runs_of_the_seed_asked_for(tmp_path):
     r = simb(*maps, tmp_path / "m1", "--seeds", "1")
     assert r.returncode == 0, r.stderr
     assert "1 of 20 cells from seed 1's trained runs" in r.stdout
+    r = simb("maps", "--protocol", "tiny", "--runs", tmp_path / "E1" / "runs", "--out", tmp_path / "m1c", "--seed", "1")
+    assert r.returncode == 0 and "1 of 20 cells from seed 1's trained runs" in r.stdout, r.stdout + r.stderr
     r = simb(*maps, tmp_path / "m0")
     assert r.returncode == 0 and "0 of 20 cells from seed 0's" in r.stdout, r.stdout + r.stderr
     r = simb(*maps[:-3], "--runs", tmp_path / "E1" / "rnus", "--out", tmp_path / "typo")

@@ -1,7 +1,7 @@
 """What each `simb` subcommand does: turns its parsed flags into one library call and prints what it did.
 
-Split from cli.py (the parser) so that `simb --help` and a mistyped flag never import this module's library
-(torch, warp, torchrl, matplotlib); cli.main imports it once a command runs.
+Apart from parsers.py (the parser) so that `simb --help` and a mistyped flag never import this module's library
+(torch, warp, torchrl, matplotlib); entry.main imports it once a command runs.
 """
 
 from __future__ import annotations
@@ -16,29 +16,30 @@ from pathlib import Path
 
 from envs.atomic_files import atomic_write_text
 from envs.datasets.read import check_dataset_files
+from envs.datasets.show import show_video
 from envs.datasets.verify import verify_dataset
 from envs.datasets.write import generate_dataset, parse_shard
 from kernels.scene_config import PRESETS, preset
-from envs.datasets.show import show_video
 from kernels.simb_errors import SimbError
 
-from .cli_args import overrides_from_args
-from .cli_choices import EXPERIMENTS
-from .contacts import by_ball_line
-from .demo import format_side_by_side, run_demo
-from .batches import DATA_WORKER_LOST_STATUS
-from .distributed import (LAUNCHER_PID_ENV, PEER_LOST_STATUS, World, check_processes, launch, lost_peer,
-                          torchrun_world_size, worker_argv)
-from .errors import StudyError
-from .evaluate import evaluate_run, one_line
-from .learning_curve import CURVE_CELLS, learning_curve_report
-from .plots import feature_map_picture
-from .probe import format_probe_table, probe_grid, probe_position, scene_frames
-from .run_config import config_json, resolve_config
-from .run_dir import CHECKPOINT, load_trained_model, read_json, run_name
-from .study import adopt_runs, run_study_jobs, select_cells, write_report
-from .study_executors import make_executor
-from .trainer import Trainer
+from ..cli_choices import EXPERIMENTS
+from ..contacts import by_ball_line
+from ..demo import format_side_by_side, run_demo
+from ..batches import DATA_WORKER_LOST_STATUS
+from ..distributed import (LAUNCHER_PID_ENV, PEER_LOST_STATUS, World, check_processes, launch, lost_peer,
+                           torchrun_world_size, worker_argv)
+from ..errors import StudyError
+from ..evaluate import evaluate_run, one_line
+from ..learning_curve import CURVE_CELLS, learning_curve_report
+from ..plots import feature_map_picture
+from ..probe import format_probe_table, probe_grid, probe_position, scene_frames
+from ..run_config import config_json, resolve_config
+from ..run_dir import CHECKPOINT, load_trained_model, read_json, run_name
+from ..study import adopt_runs, run_study_jobs, select_cells, write_report
+from ..study_executors import make_executor
+from ..trainer import Trainer
+
+from .config_flags import overrides_from_args
 
 def scene_config_from_args(a: argparse.Namespace):
     over = dict(height=a.height, width=a.width, num_balls=a.balls, radius=a.radius)
@@ -154,14 +155,47 @@ def cmd_eval(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     return 0
 
 
-def cmd_study(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    out = Path(a.out) if a.out else Path("studies") / a.experiment
+def study_dirs(a: argparse.Namespace, kind: str) -> tuple[Path, dict]:
+    """The output directory (default studies/<kind>) and the config overrides of `simb study`, `maps` or `curve`."""
+    out = Path(a.out) if a.out else Path("studies") / kind
     if out.exists() and not out.is_dir():
         raise StudyError(f"out={str(out)!r}: exists and is not a directory; give a study directory")
-    base = overrides_from_args(a)
     if a.runs and not Path(a.runs).is_dir():  # a mistyped folder would quietly draw untrained models
         raise StudyError(f"runs={a.runs!r}: no such directory; give a study's runs/ folder, e.g. "
                          f"results/E1/default/runs")
+    return out, overrides_from_args(a)
+
+
+def draw_maps(out: Path, base: dict, runs: str | None, seed: int) -> int:
+    picture = feature_map_picture(out / "feature_maps.png", preset=base.get("preset", "simb"), runs_dir=runs,
+                                  seed=seed, protocol=base.get("protocol", "cpu-sweep"),
+                                  model_overrides=base.get("model"))
+    trained = sum(src.startswith("trained") for src in picture.sources.values())
+    print(f"wrote {picture.path}: {trained} of {len(picture.sources)} cells from seed {seed}'s trained runs"
+          f"{' in ' + str(runs) if runs else ''}, the rest at initialisation")
+    return 0
+
+
+def curve_report(out: Path, base: dict, runs: str | None, seed: int) -> int:
+    every_runs = [out / "runs"] + ([Path(runs)] if runs else [])
+    report = learning_curve_report(out, every_runs, CURVE_CELLS, seed=seed, protocol=base.get("protocol", "cpu-sweep"))
+    print(report.read_text())
+    print(f"wrote {report}")
+    return 0
+
+
+def cmd_maps(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    out, base = study_dirs(a, "maps")
+    return draw_maps(out, base, a.runs, base.pop("seed", 0))
+
+
+def cmd_curve(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    out, base = study_dirs(a, "curve")
+    return curve_report(out, base, a.runs, base.pop("seed", 0))
+
+
+def cmd_study(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    out, base = study_dirs(a, a.experiment)
     if a.adopt_from and a.experiment in ("maps", "curve"):
         raise StudyError(f"adopt_from={a.adopt_from!r}: only for the experiments {', '.join(EXPERIMENTS)} "
                          f"(experiment={a.experiment!r} trains nothing)")
@@ -169,21 +203,11 @@ def cmd_study(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         # One picture is one seed's models: --seeds 1 draws seed 1's runs; the default (0 1 2) means seed 0.
         if len(a.seeds) != 1 and a.seeds != [0, 1, 2]:
             raise StudyError(f"seeds={a.seeds}: the feature-map picture shows one seed's models; give one, e.g. --seeds 1")
-        picture = feature_map_picture(out / "feature_maps.png", preset=base.get("preset", "simb"), runs_dir=a.runs,
-                                      seed=a.seeds[0], protocol=base.get("protocol", "cpu-sweep"),
-                                      model_overrides=base.get("model"))
-        trained = sum(src.startswith("trained") for src in picture.sources.values())
-        print(f"wrote {picture.path}: {trained} of {len(picture.sources)} cells from seed {a.seeds[0]}'s trained runs"
-              f"{' in ' + str(a.runs) if a.runs else ''}, the rest at initialisation")
-        return 0
+        return draw_maps(out, base, a.runs, a.seeds[0])
     if a.experiment == "curve":
         if len(a.seeds) != 1:
             raise StudyError(f"seeds={a.seeds}: the curve is drawn for one seed; give one, e.g. --seeds 0")
-        runs = [out / "runs"] + ([Path(a.runs)] if a.runs else [])
-        report = learning_curve_report(out, runs, CURVE_CELLS, seed=a.seeds[0], protocol=base.get("protocol", "cpu-sweep"))
-        print(report.read_text())
-        print(f"wrote {report}")
-        return 0
+        return curve_report(out, base, a.runs, a.seeds[0])
     executor = make_executor(a.executor, a.address, a.cpus_per_task, a.gpus_per_task, a.max_retries)
     if a.adopt_from:
         adopted, skipped = adopt_runs(a.experiment, out, a.seeds, base, a.adopt_from, a.cells)
@@ -266,7 +290,7 @@ def cmd_export(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
 
 def cmd_predict(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    from .predict import load_run, predict_dataset  # loaded by this command only: the others never need it
+    from ..predict import load_run, predict_dataset  # loaded by this command only: the others never need it
 
     result = predict_dataset(load_run(a.run), a.data, a.out, num_steps=a.steps, window_stride=a.window_stride)
     print(f"{a.out}: {result['boxes'].shape[0]} windows x {result['boxes'].shape[1]} steps of pixel boxes and centres")
@@ -275,6 +299,6 @@ def cmd_predict(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
 COMMANDS = {"generate": cmd_generate, "verify": cmd_verify, "show": cmd_show, "train": cmd_train, "eval": cmd_eval,
             "export": cmd_export, "predict": cmd_predict,
-            "study": cmd_study, "probe": cmd_probe, "demo": cmd_demo, "bench": cmd_bench}
+            "study": cmd_study, "maps": cmd_maps, "curve": cmd_curve, "probe": cmd_probe, "demo": cmd_demo, "bench": cmd_bench}
 """Subcommand name -> its function, called with the parsed flags and the subcommand's own parser (train re-emits
 its flags from it for the processes of --nproc)."""

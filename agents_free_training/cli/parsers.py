@@ -1,32 +1,22 @@
-"""The `simb` command line: one entry point, one subcommand per job; it parses and hands over to the library."""
+"""The `simb` parser: one function per subcommand, each adding that subcommand's parser and flags."""
 
 from __future__ import annotations
 
 import argparse
 import re
-import sys
 
 from envs.datasets.options import GENERATE_EXECUTORS
 from kernels.scene_config import PRESETS, SPLIT_STREAMS
-from kernels.simb_errors import SimbError
 
 # Only import-light modules here (no torch, warp, torchrl, matplotlib): `simb --help` and a mistyped flag answer
-# at once. The commands' bodies, and the library they call, are in .commands, imported once a command runs.
-from .cli_choices import EXPERIMENTS, LOGGERS, NORM_STATISTICS, PROBE_SOURCES, STUDY_EXECUTORS
-from .cli_args import add_config_arguments, add_model_arguments, flag_for_fields, message_for_cli
-from .model_config import HOURGLASS_INPUTS, PADDING_MODES
+# at once. The commands' bodies, and the library they call, are in .commands, which .entry imports once a
+# command runs.
+from ..cli_choices import EXPERIMENTS, LOGGERS, NORM_STATISTICS, PROBE_SOURCES, STUDY_EXECUTORS
+from ..model_config import HOURGLASS_INPUTS, PADDING_MODES
+from .config_flags import add_config_arguments, add_model_arguments
 
-LIBRARY_FIELD_FLAGS = {
-    "generate": {"out_dir": "--out", "num_balls": "--balls", "chunk_size": "--chunk-size",
-                 "border_range": "--border-min/--border-max", "bar_center_range": "--bar-min/--bar-max"},
-    "show": {"root": "", "frames": "--sheet-frames", "video": "--video", "out": "--out"},
-    "verify": {"root": ""},
-    "train": {"run_dir": "--run-dir"},
-    "eval": {"run_dir": ""},
-    "export": {"root": "", "out": "", "chunk_videos": "--chunk-videos"},
-    "predict": {"run_dir": "", "test_data": "--data", "eval_t_pred": "--steps", "eval_window_stride": "--window-stride"},
-}
-"""Library field names that are not a flag's dest, by command ("" for a positional argument: the name is dropped)."""
+STUDY_ALIASES = ("maps", "curve")
+"""`simb study --experiment maps|curve`: the spelling of `simb maps` and `simb curve` that scripts use."""
 
 BENCHMARKS = ("generate", "env", "train", "norm", "cell", "compile", "roofline")
 
@@ -74,7 +64,14 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
     p = OneLineParser(prog="simb", description="Billiard scenes, TorchRL envs and the RPCIN position study")
     p.add_argument("--version", action="version", version=f"simb {package_version()}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for add in (add_generate_parser, add_verify_parser, add_show_parser, add_train_parser, add_eval_parser, add_study_parser,
+                add_maps_parser, add_curve_parser, add_probe_parser, add_bench_parser, add_demo_parser, add_export_parser,
+                add_predict_parser):
+        add(sub)
+    return p, dict(sub.choices)
 
+
+def add_generate_parser(sub) -> argparse.ArgumentParser:
     g = sub.add_parser("generate", help="generate a dataset (tensordict memmap directory)")
     add_scene_arguments(g)
     g.add_argument("--split", default="train", choices=tuple(SPLIT_STREAMS),
@@ -98,16 +95,25 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
     _add_quiet(g)
     # `--shard -1/2` is a (bad) value, not an unknown flag: let argparse take -N/M as a value, so it is named.
     g._negative_number_matcher = re.compile(r"^-\d+(/\d*)?$|^-\d*\.\d+$")
+    return g
 
+
+def add_verify_parser(sub) -> argparse.ArgumentParser:
     v = sub.add_parser("verify", help="recompute a dataset's checksums (read-only)")
     v.add_argument("dir", help="dataset directory")
+    return v
 
+
+def add_show_parser(sub) -> argparse.ArgumentParser:
     s = sub.add_parser("show", help="picture of one video: contact sheet (.png) or animation (.gif)")
     s.add_argument("dir", help="dataset directory")
     s.add_argument("--video", type=int, default=0, metavar="INDEX", help="video index (default 0)")
     s.add_argument("--out", required=True, metavar="FILE", help="a .png contact sheet or a .gif animation")
     s.add_argument("--sheet-frames", type=int, default=16, metavar="N", help="frames on the contact sheet (default 16)")
+    return s
 
+
+def add_train_parser(sub) -> argparse.ArgumentParser:
     t = sub.add_parser("train", help="train RPCIN on passive rollouts (resumes a killed run with the same command)")
     t.add_argument("--run-dir", metavar="DIR", help="run directory (default runs/<preset>-<knobs>-<protocol>-s<seed>)")
     t.add_argument("--force", action="store_true", help="start over in a run directory that holds another config")
@@ -125,7 +131,10 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
                         "`torchrun --nproc-per-node K -m agents_free_training.cli train ...` (default 1)")
     _add_quiet(t)
     add_config_arguments(t)
+    return t
 
+
+def add_eval_parser(sub) -> argparse.ArgumentParser:
     e = sub.add_parser("eval", help="P1, P2, S1, S2 of a run's last checkpoint on every test window")
     e.add_argument("run_dir", help="a training run directory")
     e.add_argument("--test-data", metavar="DIR", help="test dataset directory (default: the run's)")
@@ -135,11 +144,14 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
     e.add_argument("--logger", default="none", choices=LOGGERS,
                    help="also log the numbers as eval/<name> into a TorchRL logger under RUN/logs (default none)")
     _add_quiet(e)
+    return e
 
-    st = sub.add_parser("study", help="run an experiment of the study (E1..E5) or draw feature maps (maps)")
-    st.add_argument("--experiment", required=True, choices=(*EXPERIMENTS, "maps", "curve"),
-                    help="the experiment; maps (feature-map pictures); curve (the learning-curve report of the runs "
-                         "in OUT/runs and --runs, trained by scripts/learning_curve.sh)")
+
+def add_study_parser(sub) -> argparse.ArgumentParser:
+    st = sub.add_parser("study", help="run an experiment of the study (E1..E5)")
+    st.add_argument("--experiment", required=True, choices=(*EXPERIMENTS, *STUDY_ALIASES),
+                    help="the experiment; maps and curve are aliases of `simb maps` and `simb curve` (with --seeds "
+                         "for their one seed)")
     st.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], metavar="SEED", help="run seeds (default 0 1 2)")
     st.add_argument("--cells", nargs="+", metavar="CELL", help="only these cells (names as in the report)")
     st.add_argument("--out", metavar="DIR", help="study directory (default studies/<experiment>)")
@@ -163,7 +175,30 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
                     help="ray: reruns of a run whose worker died; it resumes from its checkpoint (default 3)")
     _add_quiet(st)
     add_config_arguments(st)
+    return st
 
+
+def add_maps_parser(sub) -> argparse.ArgumentParser:
+    m = sub.add_parser("maps", help="picture of the hourglass output of every input x padding mode (feature maps); "
+                       "--seed picks whose trained runs are drawn")
+    m.add_argument("--out", metavar="DIR", help="output directory, for OUT/feature_maps.png (default studies/maps)")
+    m.add_argument("--runs", metavar="DIR", help="a study's runs/ directory to take trained models from (default: "
+                   "every cell at initialisation)")
+    add_config_arguments(m)
+    return m
+
+
+def add_curve_parser(sub) -> argparse.ArgumentParser:
+    c = sub.add_parser("curve", help="the learning-curve report: P1 against training steps of the "
+                       "--seed runs of scripts/learning_curve.sh")
+    c.add_argument("--out", metavar="DIR", help="curve directory: its runs/ and the report (default studies/curve)")
+    c.add_argument("--runs", metavar="DIR", help="another runs/ directory with shorter runs of the curve's cells "
+                   "(e.g. E1's)")
+    add_config_arguments(c)
+    return c
+
+
+def add_probe_parser(sub) -> argparse.ArgumentParser:
     pr = sub.add_parser("probe", help="can position be read from a backbone's pooled features? (ridge R2, seconds)")
     pr.add_argument("--run", metavar="DIR", help="probe this training run's model (default: fresh models over a grid)")
     pr.add_argument("--preset", default="simb", choices=tuple(PRESETS), metavar="{" + ",".join(PRESETS) + "}",
@@ -186,23 +221,27 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
                     help="probe seed: model initialisation, boxes, noise frames and random inputs (default 0)")
     pr.add_argument("--out", metavar="FILE", help="also write the rows as JSON")
     add_model_arguments(pr, skip=("hourglass_input", "padding_mode", "hourglass_bias"))
+    return pr
 
+
+def add_bench_parser(sub) -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="run a benchmark script (prints its figures and, last, its ratio)")
     b.add_argument("which", choices=BENCHMARKS)
     b.add_argument("--quick", action="store_true", help="a small, fast size (smoke test, not a measurement)")
+    return b
 
+
+def add_demo_parser(sub) -> argparse.ArgumentParser:
     d = sub.add_parser("demo", help="the quick demo: generate, train two contrasting cells, evaluate, draw")
     d.add_argument("--out", default="demo", metavar="DIR", help="demo directory (default demo)")
     d.add_argument("--steps", type=int, metavar="N", help="training steps per cell (default 300)")
     d.add_argument("--train-videos", type=int, metavar="N", help="training videos (default 200)")
     d.add_argument("--test-videos", type=int, metavar="N", help="test videos (default 20)")
     _add_quiet(d)
-    add_export_parser(sub)
-    add_predict_parser(sub)
-    return p, dict(sub.choices)
+    return d
 
 
-def add_predict_parser(sub) -> None:
+def add_predict_parser(sub) -> argparse.ArgumentParser:
     x = sub.add_parser("predict", help="a run's predicted pixel trajectories for a dataset's windows (.npz)")
     x.add_argument("run", help="a training run directory")
     x.add_argument("--data", required=True, metavar="DIR", help="dataset directory whose windows are predicted")
@@ -210,9 +249,10 @@ def add_predict_parser(sub) -> None:
                    help="a .npz of boxes [W, T, N, 4] and centres [W, T, N, 2] px, true_boxes, video, start")
     x.add_argument("--steps", type=int, metavar="N", help="predicted steps per window (default: the run's eval_t_pred)")
     x.add_argument("--window-stride", type=int, metavar="K", help="every k-th window start (default: the run's)")
+    return x
 
 
-def add_export_parser(sub) -> None:
+def add_export_parser(sub) -> argparse.ArgumentParser:
     x = sub.add_parser("export", help="write a dataset in another code base's layout (rpin: the published RPIN's SimB)")
     x.add_argument("dataset", help="a generated dataset directory")
     x.add_argument("out", help="output directory (rpin: OUT/<split>.hkl, OUT/<split>/<video>/, OUT/<split>/<video>.pkl)")
@@ -222,29 +262,4 @@ def add_export_parser(sub) -> None:
     x.add_argument("--chunk-videos", type=int, metavar="N",
                    help="videos converted at a time; memory grows with it (default: ~64 MB of frames)")
     x.add_argument("--force", action="store_true", help="replace an earlier export of the split")
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser, subparsers = build_parser()
-    try:
-        a = parser.parse_args(argv)
-    except SystemExit as e:  # --help, or a flag argparse refused (one line already printed)
-        return int(e.code or 0)
-    try:
-        from . import commands  # the library behind the commands: loaded only once one runs, so --help is instant
-
-        return int(commands.COMMANDS[a.command](a, subparsers[a.command]) or 0)
-    except SimbError as e:
-        flags = {**flag_for_fields(subparsers[a.command]), **LIBRARY_FIELD_FLAGS.get(a.command, {})}
-        message = message_for_cli(str(e), flags)
-        print(f"simb {a.command}: error: {message}", file=sys.stderr)
-        return getattr(e, "exit_status", 2)
-    except KeyboardInterrupt:
-        print(f"simb {a.command}: interrupted; rerun the same command to resume", file=sys.stderr)
-        return 130
-    except BrokenPipeError:  # output piped into `head` and the like: nothing left to say
-        return 141
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+    return x

@@ -15,9 +15,9 @@ import textwrap
 from functools import lru_cache
 from typing import get_type_hints
 
-from . import model_config
-from .model_config import ModelConfig
-from .run_config import CHOICES, TrainConfig
+from .. import model_config
+from ..model_config import ModelConfig
+from ..run_config import CHOICES, TrainConfig
 
 MODEL_FIELDS_SET_BY_RUN = {"image_height", "image_width", "num_balls", "seed", "t_ref"}
 """Model fields that follow from the scenes and the run, so they get no flag of their own."""
