@@ -9,6 +9,7 @@ from pathlib import Path
 from envs.atomic_files import atomic_write_text
 
 from .evaluate import evaluate_run
+from .figure_data import trajectory_panels
 from .plots import trajectory_picture
 from .run_config import resolve_config
 from .run_dir import run_name
@@ -45,7 +46,7 @@ def run_demo(out: str | Path = "demo", steps: int | None = None, progress: bool 
         run_dirs.append(run_dir)
     titles = [f"{name}: P1 {r['P1']:.1f} ({r['verdict']}; constant predictor {r['P1_constant']:.1f})"
               for name, r in results.items()]
-    picture = trajectory_picture(run_dirs, out / "trajectories.png", titles=titles)
+    picture = trajectory_picture(trajectory_panels(run_dirs, titles=titles), out / "trajectories.png")
     summary = {"cells": {k: {m: v[m] for m in ("P1", "P2", "P1_constant", "P2_constant", "fails_to_encode_position")}
                          for k, v in results.items()},
                "wall_time_s": round(time.time() - t0, 1), "picture": str(picture)}

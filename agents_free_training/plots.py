@@ -1,4 +1,6 @@
-"""Every figure simb draws: the study's P1 plot, the hourglass feature maps, and predicted against true paths."""
+"""Every figure simb draws: the study's P1 plot, the hourglass feature maps, and predicted against true paths.
+
+The functions here only draw what they are handed; figure_data computes what the pictures of models show."""
 
 from __future__ import annotations
 
@@ -14,17 +16,10 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Rectangle
 
 from envs.atomic_files import atomic_write
-from kernels.videos import render_videos
-from kernels.scene_config import PRESETS
 
-from .batches import EvalWindows
 from .contacts import BALL_CLASSES
+from .figure_data import FeatureMapGrid, TrajectoryPanels
 from .study_tables import constant_by_dataset, every_seed_overflowed
-from .model_config import HOURGLASS_INPUTS, PADDING_MODES
-from .run_config import resolve_config
-from .run_dir import CHECKPOINT, build_model, load_trained_model, run_folder
-from .seeds import PICTURE_SCENE_SEED, random_input_seed
-from .windows import normalise_boxes, split_window, to_model_frames
 
 FAIL_COLOUR, PASS_COLOUR = "#c44", "#48c"
 LINE_COLOURS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#9467bd", "#8c564b", "#7f7f7f")  # no red: red marks failing
@@ -214,48 +209,23 @@ def flat_map_note(channel: torch.Tensor) -> str | None:
     return "constant" if bool(channel.max() == channel.min()) else None
 
 
-@torch.no_grad()
-def feature_map_picture(out: str | Path, preset: str = "simb", runs_dir: str | Path | None = None, seed: int = 0,
-                        protocol: str = "cpu-sweep", channels: int = 3, bias: bool = True,
-                        model_overrides: dict | None = None) -> FeatureMapPicture:
-    """The hourglass module's output for every hourglass input x padding mode, boxes drawn on.
-
-    Uses a trained run of the cell where `runs_dir` has one (named as `simb study` names it for `protocol`), else
-    a freshly initialised model: whether the map varies across space is already visible at initialisation.
-    """
-    video = render_videos(PRESETS[preset], PICTURE_SCENE_SEED, "test", 0, 1, 1)
-    frames = to_model_frames(video["pixels"])[:, 0]  # [1, 3, H, W]
-    boxes = video["boxes"][0, 0]  # [N, 4]
-    inputs, modes = HOURGLASS_INPUTS, PADDING_MODES
+def feature_map_picture(grid: FeatureMapGrid, out: str | Path) -> FeatureMapPicture:
+    """The hourglass module's output for every hourglass input x padding mode of `grid`, boxes drawn on."""
+    inputs, modes, channels = grid.inputs, grid.modes, grid.channels
     fig = Figure(figsize=(1.6 * len(modes) * channels, 1.9 * len(inputs)))
-    axes = fig.subplots(len(inputs), len(modes) * channels)
-    sources, flat = {}, {}
+    axes = fig.subplots(len(inputs), len(modes) * channels, squeeze=False)
+    sources, flat = grid.sources, {}
     for i, hin in enumerate(inputs):
         for j, mode in enumerate(modes):
-            knobs = {**(model_overrides or {}), "hourglass_input": hin, "padding_mode": mode, "hourglass_bias": bias}
-            cfg = resolve_config({"preset": preset, "seed": seed, "protocol": protocol, "model": knobs})
-            run = run_folder(runs_dir, cfg) if runs_dir else None
-            if run is not None and (run / CHECKPOINT).exists():
-                model, _, step = load_trained_model(run)
-                sources[(hin, mode)] = f"trained {step} steps"
-            else:
-                # Batch statistics, as in training: a fresh model's running statistics (0 and 1) barely normalise,
-                # so in eval mode a constant input stays a non-zero constant whose zero padding draws a border
-                # pattern that no training step ever sees (under exact numerics too).
-                model = build_model(cfg).train()
-                sources[(hin, mode)] = "initialisation, batch statistics"
-            model.reseed_random_input(random_input_seed(seed, "eval"))
-            fmap = model.hourglass_output(frames)[0]  # [C, H/4, W/4]
-            # The channels that vary most across space show best whether the map encodes position.
-            order = fmap.flatten(1).std(1).argsort(descending=True)[:channels]
+            maps = grid.maps[(hin, mode)]  # [channels, H/4, W/4], the most varying first
             for c in range(channels):
                 ax = axes[i, j * channels + c]
-                ax.imshow(fmap[order[c]].numpy(), cmap="viridis", interpolation="nearest")
-                note = flat_map_note(fmap[order[c]])
+                ax.imshow(maps[c].numpy(), cmap="viridis", interpolation="nearest")
+                note = flat_map_note(maps[c])
                 flat.setdefault((hin, mode), []).append(note)
                 if note:  # a flat panel looks like any dark map: say what it is
                     ax.text(0.5, 0.5, note, transform=ax.transAxes, ha="center", va="center", fontsize=7, color="w")
-                for x1, y1, x2, y2 in (boxes / 4).tolist():
+                for x1, y1, x2, y2 in (grid.boxes / 4).tolist():
                     ax.add_patch(Rectangle((x1 - 0.5, y1 - 0.5), x2 - x1, y2 - y1, fill=False, ec="r", lw=0.8))
                 ax.set_xticks([])
                 ax.set_yticks([])
@@ -265,10 +235,9 @@ def feature_map_picture(out: str | Path, preset: str = "simb", runs_dir: str | P
             axes[i, 0].set_ylabel(hin, fontsize=8)
     kinds = sorted(set(sources.values()))
     # Knobs given beside the grid change what every panel shows, so the title says them (the grid's own are the axes).
-    knobs = {k: v for k, v in (model_overrides or {}).items() if k not in ("hourglass_input", "padding_mode", "hourglass_bias")}
-    given = ("\n" + ", ".join(f"{k}={v}" for k, v in knobs.items())) if knobs else ""
-    title = (f"Hourglass output on {preset} (seed {seed}: {', '.join(kinds)}); {channels} most varying channels per cell "
-             f"(columns: padding mode; rows: hourglass input); red: ball boxes / 4{given}")
+    given = ("\n" + ", ".join(f"{k}={v}" for k, v in grid.knobs.items())) if grid.knobs else ""
+    title = (f"Hourglass output on {grid.preset} (seed {grid.seed}: {', '.join(kinds)}); {channels} most varying "
+             f"channels per cell (columns: padding mode; rows: hourglass input); red: ball boxes / 4{given}")
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     out = Path(out)
@@ -279,36 +248,21 @@ def feature_map_picture(out: str | Path, preset: str = "simb", runs_dir: str | P
 BALL_COLOURS = ("#ff4040", "#40ff40", "#4090ff", "#ffd000", "#00e0e0", "#ff40ff")
 
 
-@torch.no_grad()
-def trajectory_picture(run_dirs: list[Path], out: Path, window: int | None = None, titles: list[str] | None = None,
-                       candidates: int = 256) -> Path:
+def trajectory_picture(panels: TrajectoryPanels, out: Path) -> Path:
     """One test window per panel (one panel per run): each ball's reference centres, true path and predicted path.
 
     Both paths start at the ball's centre in the last reference frame, so a reader sees where the prediction leaves
-    the truth; the frame behind them is that last reference frame, dimmed so the lines stay visible. `titles`
-    (one per run) head the panels; the run directory's name does otherwise. `window` None picks, among the first
-    `candidates` test windows, the one whose least-moving ball travels farthest (in most windows one ball is struck
-    and the others wait, and a ball at rest has no path to show).
+    the truth; the frame behind them is that last reference frame, dimmed so the lines stay visible.
     """
-    models = [load_trained_model(r) for r in run_dirs]
-    cfg = models[0][1]
-    pixels, boxes = next(EvalWindows(cfg, progress=False).batches(candidates if window is None else window + 1))
-    if window is None:
-        travel = (boxes[:, 1:, :, :2] - boxes[:, :-1, :, :2]).norm(dim=-1).sum(1)  # [windows, N] px
-        window = int(travel.min(1).values.argmax())
-    pixels, boxes = pixels[window : window + 1], boxes[window : window + 1]  # [1, L, H, W, 3], [1, L, N, 4]
-    H, W = pixels.shape[2], pixels.shape[3]
-    centres = normalise_boxes(boxes, H, W)[0, :, :, :2] * torch.tensor([W, H])  # [L, N, 2] px
-    t_ref, num_balls = cfg.t_ref, boxes.shape[2]
+    frame, centres, t_ref = panels.frame, panels.centres, panels.t_ref
+    H, W = frame.shape[0], frame.shape[1]
+    num_balls = centres.shape[1]
     outline = [path_effects.Stroke(linewidth=3, foreground="black"), path_effects.Normal()]
-    fig = Figure(figsize=(4.4 * len(models), 4.9))
-    axes = fig.subplots(1, len(models), squeeze=False)
-    for k, (ax, run, (model, mcfg, step)) in enumerate(zip(axes[0], run_dirs, models)):
-        model.reseed_random_input(random_input_seed(mcfg.seed, "eval"))
-        w = split_window(pixels, boxes, t_ref)
-        pred = model(w.frames, w.ref_boxes, cfg.eval_t_pred)[0, :, :, :2] * torch.tensor([W, H])  # [T, N, 2] px
+    fig = Figure(figsize=(4.4 * len(panels.predictions), 4.9))
+    axes = fig.subplots(1, len(panels.predictions), squeeze=False)
+    for ax, pred, title, step in zip(axes[0], panels.predictions, panels.titles, panels.steps):
         ax.set_facecolor("black")  # the scenes' own background, so the dimmed frame still reads as the scene
-        ax.imshow(pixels[0, t_ref - 1].numpy(), extent=(0, W, H, 0), alpha=0.6)
+        ax.imshow(frame.numpy(), extent=(0, W, H, 0), alpha=0.6)
         for i in range(num_balls):
             colour = BALL_COLOURS[i % len(BALL_COLOURS)]
             start = centres[t_ref - 1, i][None]  # [1, 2]
@@ -320,8 +274,7 @@ def trajectory_picture(run_dirs: list[Path], out: Path, window: int | None = Non
             ax.plot(start[0, 0], start[0, 1], "o", mfc="none", mec=colour, ms=9, mew=1.8)
         ax.set_xlim(0, W)
         ax.set_ylim(H, 0)
-        title = titles[k] if titles else run.name
-        ax.set_title(f"{title}\n{step} training steps; {cfg.eval_t_pred} predicted frames", fontsize=9)
+        ax.set_title(f"{title}\n{step} training steps; {panels.predicted_frames} predicted frames", fontsize=9)
         ax.set_xticks([])
         ax.set_yticks([])
     legend = [Line2D([], [], color=BALL_COLOURS[i % len(BALL_COLOURS)], lw=3, label=f"ball {i + 1}")

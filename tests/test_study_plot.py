@@ -8,7 +8,8 @@ from pathlib import Path
 
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 
-from agents_free_training.plots import study_figure, study_name, study_plot
+from agents_free_training.figure_data import FeatureMapGrid, TrajectoryPanels, feature_map_grid
+from agents_free_training.plots import feature_map_picture, study_figure, study_name, study_plot, trajectory_picture
 
 
 def row(col: str, p1: float | None, fails: bool = False, verdict: str | None = None) -> dict:
@@ -128,8 +129,7 @@ def test_untrained_feature_maps_use_batch_statistics_so_exact_constant_inputs_dr
     """The defect: untrained models were drawn in eval mode, whose fresh running statistics (0 and 1) barely
     normalise, so a constant input under exact numerics showed a zero-padding border pattern that training never
     sees (a trained exact run's maps are exactly constant)."""
-    from agents_free_training.plots import feature_map_picture
-    pic = feature_map_picture(tmp_path / "maps.png", model_overrides={"norm_numerics": "exact"})
+    pic = feature_map_picture(feature_map_grid(model_overrides={"norm_numerics": "exact"}), tmp_path / "maps.png")
     assert pic.path.stat().st_size > 10_000
     assert set(pic.sources.values()) == {"initialisation, batch statistics"}
     for mode in ("zeros", "reflect", "replicate", "circular"):
@@ -141,8 +141,8 @@ def test_untrained_feature_maps_use_batch_statistics_so_exact_constant_inputs_dr
 def test_a_norm_shift_draws_the_zero_padding_border_of_constant_inputs_and_the_title_names_it(tmp_path):
     """Under exact numerics a shifted constant input varies only where zero padding marks the border; the title must
     name the knobs given beside the grid (a shifted picture read like a plain one before)."""
-    from agents_free_training.plots import feature_map_picture
-    pic = feature_map_picture(tmp_path / "maps.png", model_overrides={"norm_numerics": "exact", "norm_shift_init": 0.01})
+    grid = feature_map_grid(model_overrides={"norm_numerics": "exact", "norm_shift_init": 0.01})
+    pic = feature_map_picture(grid, tmp_path / "maps.png")
     for constant in ("zeros", "ones"):
         assert pic.flat[(constant, "zeros")] == [None] * 3
         for mode in ("reflect", "replicate", "circular"):
@@ -233,3 +233,19 @@ def test_the_legend_covers_no_bar():
     assert len(bars) == 4
     assert not [b for b in bars if b.overlaps(legend)], legend
     assert 0 <= legend.x0 and legend.x1 <= fig.bbox.width and legend.y1 <= fig.bbox.height
+
+
+def test_the_model_pictures_draw_what_they_are_handed(tmp_path):
+    """feature_map_picture and trajectory_picture take arrays, not models or datasets: a hand-made grid and hand-made
+    paths are drawn as given (a constant channel is marked, a varying one is not)."""
+    import torch
+
+    maps = {("ones", "zeros"): torch.stack([torch.ones(4, 4), torch.arange(16.0).view(4, 4)])}  # [2, 4, 4]
+    grid = FeatureMapGrid("simb", 0, ("ones",), ("zeros",), 2, torch.tensor([[0.0, 0.0, 8.0, 8.0]]), maps,
+                          {("ones", "zeros"): "trained 5 steps"}, {"norm_numerics": "exact"})
+    pic = feature_map_picture(grid, tmp_path / "maps.png")
+    assert pic.flat == {("ones", "zeros"): ["constant", None]} and pic.path.stat().st_size > 1000
+    assert "trained 5 steps" in pic.title and "norm_numerics=exact" in pic.title
+    centres = torch.linspace(2, 12, 6 * 2 * 2).view(6, 2, 2)  # [L, N, 2] px
+    panels = TrajectoryPanels(torch.zeros(16, 16, 3, dtype=torch.uint8), centres, 4, 2, [centres[4:] + 1], ["a"], [3])
+    assert trajectory_picture(panels, tmp_path / "paths.png").stat().st_size > 1000

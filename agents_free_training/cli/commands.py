@@ -30,6 +30,7 @@ from ..distributed import (LAUNCHER_PID_ENV, PEER_LOST_STATUS, World, check_proc
                            torchrun_world_size, worker_argv)
 from ..errors import StudyError
 from ..evaluate import evaluate_run, one_line
+from ..figure_data import feature_map_grid
 from ..learning_curve import CURVE_CELLS, learning_curve_report
 from ..plots import feature_map_picture
 from ..probe import format_probe_table, probe_grid, probe_position, scene_frames
@@ -167,9 +168,9 @@ def study_dirs(a: argparse.Namespace, kind: str) -> tuple[Path, dict]:
 
 
 def draw_maps(out: Path, base: dict, runs: str | None, seed: int) -> int:
-    picture = feature_map_picture(out / "feature_maps.png", preset=base.get("preset", "simb"), runs_dir=runs,
-                                  seed=seed, protocol=base.get("protocol", "cpu-sweep"),
-                                  model_overrides=base.get("model"))
+    grid = feature_map_grid(preset=base.get("preset", "simb"), runs_dir=runs, seed=seed,
+                            protocol=base.get("protocol", "cpu-sweep"), model_overrides=base.get("model"))
+    picture = feature_map_picture(grid, out / "feature_maps.png")
     trained = sum(src.startswith("trained") for src in picture.sources.values())
     print(f"wrote {picture.path}: {trained} of {len(picture.sources)} cells from seed {seed}'s trained runs"
           f"{' in ' + str(runs) if runs else ''}, the rest at initialisation")
