@@ -14,7 +14,8 @@ Layout, lowest layer first (each module imports only from modules above it in th
 - contacts: wall and bar contacts read from velocities, P1 by ball class (contact, free, rest).
 - trainer (train_step, Trainer), evaluate (P1/P2), probe (ridge read-out of position).
 - study_executors: one job per (cell, seed) under a lock, run in this process or as Ray tasks (optional extra).
-- plots: every figure.   study: E1-E5 cells and reports.   learning_curve: P1 against training steps.
+- figure_data: what the pictures of models show.   plots: every figure, drawn from what it is handed.
+- study: E1-E5 cells and reports.   learning_curve: P1 against training steps.
 - demo: the README's quick job.   findings: results/README.md's tables, index and study figure from the committed
   files.
 - cli/: the command line: parsers (one function per subcommand; light imports only, so --help is instant),

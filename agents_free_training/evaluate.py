@@ -32,7 +32,7 @@ FAILS_FRACTION = 0.9
 
 OVERFLOW_FACTOR = 1000.0
 """P1 above this multiple of the constant predictor's means predicted centres many image widths away: a numerical
-blow-up (eval-mode normalisation of a constant map measured P1 ~1e34 here), not a prediction."""
+blow-up (such as eval-mode normalisation of a constant map), not a prediction."""
 
 VERDICTS = {
     "learns": "P1 at or below 90 % of the constant predictor's: the model encodes position",

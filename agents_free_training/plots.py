@@ -24,8 +24,8 @@ from .study_tables import constant_by_dataset, every_seed_overflowed
 FAIL_COLOUR, PASS_COLOUR = "#c44", "#48c"
 LINE_COLOURS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#9467bd", "#8c564b", "#7f7f7f")  # no red: red marks failing
 P1_AXIS_CAP = 3.0
-"""The study plot's P1 axis ends at this many times the constant predictor's P1: a cell far above it (E1's ones x
-zeros read 1,126.6, 7.5x) is drawn cut at the top with its value written on it, so it does not flatten the rest."""
+"""The study plot's P1 axis ends at this many times the constant predictor's P1: a cell far above it is drawn cut
+at the top with its value written on it, so it does not flatten the rest."""
 E3_ZOOM_SHIFT = 0.06
 """How far apart (in padding size) E3's zoomed panel draws the modes' points at one p, so their error bars show."""
 

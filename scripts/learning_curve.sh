@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The study's learning curve (issue 12.3): random x circular against visual x circular, cpu-sweep protocol at longer
+# The study's learning curve: random x circular against visual x circular, cpu-sweep protocol at longer
 # schedules (one seed; evaluation as in cpu-sweep), each run committed when it finishes. The 400-step points are the
 # E1 cells of the same seed (results/E1/default). Each run has its own full schedule (warm-up, cosine decay and the
 # tau ramp all follow --steps), so a point is "trained for S steps", not an intermediate checkpoint of a longer run.

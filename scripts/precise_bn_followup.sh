@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The precise-BatchNorm follow-up (issue 12.2): evaluates finished study runs again with BatchNorm statistics
+# The precise-BatchNorm follow-up: evaluates finished study runs again with BatchNorm statistics
 # recomputed from N training batches, in a copy of each run, so the study's own results.json stays as trained.
 #
 #   SIMB_CODE=.study-code bash scripts/precise_bn_followup.sh E1 results/E1/default results/E1/precise-bn \

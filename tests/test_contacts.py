@@ -80,7 +80,7 @@ def test_p1_by_class_is_the_mean_over_each_class_pairs():
     ((5, 44, 3), 4, 20, "must be \\[windows, frames, balls, 2\\]"),
 ])
 def test_ball_classes_refuse_windows_too_short_or_misshapen(shape, t_ref, steps, match):
-    # The defect it guards: a slice past the window's end is silently shorter, so fewer steps would be classified.
+    # A slice past the window's end is silently shorter, so fewer steps would be classified: refused instead.
     with pytest.raises(ValueError, match=match):
         ball_classes(torch.zeros(shape), t_ref, steps)
 

@@ -1,4 +1,4 @@
-"""BilliardsEnv with TorchRL's habits (issue 14, item 4): batched envs over disjoint scenes, image transforms on
+"""BilliardsEnv with TorchRL's habits: batched envs over disjoint scenes, image transforms on
 `pixels`, no private TorchRL or tensordict API in the envs layer, and docstring examples that run."""
 
 from __future__ import annotations

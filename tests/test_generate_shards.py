@@ -1,4 +1,4 @@
-"""Generation in shards (issue 13.2): any split into shards, run in any order or at once as separate processes, gives
+"""Generation in shards: any split into shards, run in any order or at once as separate processes, gives
 the bytes, checksums and metadata of one process; a killed shard resumes; bad --shard values are one line; a dataset
 missing a shard is incomplete everywhere (verify, read_video, training); chunks as Ray tasks."""
 
@@ -316,8 +316,8 @@ def test_shards_share_the_lock_and_plain_runs_exclude_them(tmp_path, reference):
 
 
 def test_in_process_locks_do_not_drop_each_other(tmp_path):
-    """A refused second lock in the same process used to open and close the lock file, which drops every POSIX lock
-    the process holds on it: another process could then take the directory."""
+    """A refused second lock in the same process does not open and close the lock file: closing it would drop every
+    POSIX lock the process holds on it, and another process could then take the directory."""
     for first, second in ((DirLock, DirLock), (DirLock, SharedDirLock), (SharedDirLock, DirLock)):
         d = tmp_path / f"{first.__name__}-{second.__name__}"
         d.mkdir()

@@ -55,7 +55,7 @@ MACHINE_PATH = re.compile(r"(?<![\w.~-])/(?:work|tmp|root|home|check|Users|mnt|s
 
 def test_committed_results_name_no_machine_path():
     """Every committed file under results/ (configs, metrics, results, reports, the queue's logs): no absolute path
-    of the machine that made it. Earlier precision runs recorded their data root and their log lines absolute."""
+    of the machine that made it (a data root or a log line written absolute would tie the file to that machine)."""
     listed = subprocess.run(["git", "ls-files", "-z", "results"], cwd=ROOT, capture_output=True, check=True).stdout
     files = [ROOT / name for name in listed.decode().split("\0") if name and not name.endswith(".png")]
     assert files, "no committed results found"

@@ -70,8 +70,8 @@ def test_study_and_maps_commands(tmp_path):
 
 
 def test_maps_draws_the_trained_runs_of_the_seed_asked_for(tmp_path):
-    """The defect: the picture always looked for seed 0's runs, so a study folder with only seed-1 checkpoints
-    (the others' checkpoints are not kept in git) was drawn from untrained models."""
+    """The picture draws the runs of the seed asked for: a study folder may hold only seed-1 checkpoints (the others'
+    are not kept in git), and looking for seed 0's would draw untrained models."""
     r = simb("study", "--experiment", "E1", "--protocol", "tiny", "--steps", "2", "--seeds", "1", "--cells",
              "simb-visual-zeros-p1-bias", "--data-root", tmp_path / "data", "--out", tmp_path / "E1", "--quiet")
     assert r.returncode == 0, r.stderr

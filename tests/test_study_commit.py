@@ -1,6 +1,5 @@
 """scripts/study_lib.sh's commit: a stream commits its study folder's finished work, never another stream's run that
-is still training (that run's config and metrics used to be committed half-way, by whichever stream committed
-first)."""
+is still training (its config and metrics would be committed half-way, by whichever stream commits first)."""
 
 from __future__ import annotations
 

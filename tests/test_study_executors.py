@@ -162,7 +162,8 @@ def test_ray_option_values_are_checked_before_anything_runs():
 
 
 def test_a_study_with_every_run_done_starts_no_ray(tmp_path, data_root, monkeypatch):
-    """A finished study rerun with --executor ray used to start (and stop) a local Ray instance for nothing: 19 s."""
+    """A finished study rerun with --executor ray starts no Ray instance: starting and stopping one costs seconds for
+    nothing."""
     ray = pytest.importorskip("ray", reason="ray not installed (pip install -e .[cluster]); scripts/test.sh installs it")
     out = tmp_path / "E3"
     run_study_jobs("E3", out, [0], base(data_root, steps=1), progress=False, cells=CELLS[:1])

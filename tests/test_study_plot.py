@@ -33,8 +33,8 @@ def title_box(fig):
 
 
 def test_an_overflowed_last_cell_keeps_its_slot_and_label_inside_the_axes():
-    """The defect: with the last cell's P1 not finite, the axes ended at the last finite bar, and that cell's
-    'eval overflow' label sat on the right edge, half outside."""
+    """A last cell whose P1 is not finite keeps its slot: the axes do not end at the last finite bar, so that cell's
+    'eval overflow' label sits inside them, not half outside the right edge."""
     rows = [row("zeros", 65.7), row("reflect", math.nan, True), row("circular", math.nan, True), row("replicate", None)]
     ax = study_figure("E1", rows).axes[0]
     left, right = ax.get_xlim()
@@ -62,8 +62,8 @@ def test_a_results_variant_folder_is_named_with_its_experiment_and_the_default_v
 
 
 def test_a_finite_eval_overflow_is_a_label_not_a_bar_that_flattens_the_rest():
-    """The defect: exact numerics' constant cells overflow to a finite P1 of ~1e20, drawn as a bar, which made
-    the y axis 1e20 tall and flattened every other bar and the constant predictor's line to zero."""
+    """A cell that overflows to a finite P1 (~1e20 under exact numerics) is a label, not a bar: as a bar it would make
+    the y axis 1e20 tall and flatten every other bar and the constant predictor's line to zero."""
     rows = [row("zeros", 65.7), row("reflect", 2.6e20, True, verdict="eval overflow")]
     ax = study_figure("E1", rows).axes[0]
     assert ax.get_ylim()[1] < 1000, ax.get_ylim()
@@ -77,8 +77,8 @@ def test_when_every_cell_overflows_the_axes_still_hold_the_constant_line_and_the
 
 
 def test_a_bar_far_above_the_constant_is_cut_at_the_cap_with_its_value_written_on_it():
-    """The defect: E1's ones x zeros (P1 1,126.6, 7.5x the constant) set the axis to ~1,200, which squeezed every
-    other bar and the constant predictor's line into the bottom eighth of the plot."""
+    """A bar far above the constant predictor is cut at P1_AXIS_CAP with its value written on it, so it does not squeeze
+    every other bar and the constant predictor's line into the bottom of the plot."""
     from agents_free_training.plots import P1_AXIS_CAP
     rows = [row("zeros", 65.7), row("reflect", 1126.6, True, "fails"), row("circular", 138.2, True)]
     ax = study_figure("E1", rows).axes[0]
@@ -89,8 +89,8 @@ def test_a_bar_far_above_the_constant_is_cut_at_the_cap_with_its_value_written_o
 
 
 def test_the_title_says_which_seeds_how_many_cells_have_when_cells_differ():
-    """The defect: a follow-up folder whose cells ran at different seeds was titled "mean ± std over seeds 0, 1, 2,
-    all in 1/4 cells", which left the reader to guess what the other three cells had."""
+    """Where cells ran at different seeds, the title says which seeds how many cells have, so a reader need not guess
+    what the other cells had."""
     rows = [row("zeros", 65.7), row("reflect", 66.1)]
     rows[0].update(seeds=[0, 1], fails=[False, False], verdicts=["learns", "learns"], P1_std=0.6)
     title = study_figure("E1", rows).axes[0].get_title()
@@ -126,9 +126,9 @@ def test_a_flat_feature_map_panel_says_whether_it_is_constant_or_non_finite():
 
 
 def test_untrained_feature_maps_use_batch_statistics_so_exact_constant_inputs_draw_constant_maps(tmp_path):
-    """The defect: untrained models were drawn in eval mode, whose fresh running statistics (0 and 1) barely
-    normalise, so a constant input under exact numerics showed a zero-padding border pattern that training never
-    sees (a trained exact run's maps are exactly constant)."""
+    """Untrained models are drawn with batch statistics, as in training: eval mode's fresh running statistics (0 and 1)
+    barely normalise, so a constant input under exact numerics would show a zero-padding border pattern that
+    training never sees (a trained exact run's maps are exactly constant)."""
     pic = feature_map_picture(feature_map_grid(model_overrides={"norm_numerics": "exact"}), tmp_path / "maps.png")
     assert pic.path.stat().st_size > 10_000
     assert set(pic.sources.values()) == {"initialisation, batch statistics"}
@@ -151,8 +151,8 @@ def test_a_norm_shift_draws_the_zero_padding_border_of_constant_inputs_and_the_t
 
 
 def test_a_cell_whose_seeds_disagree_says_so_under_its_bar():
-    """The defect: E1's zeros x zeros (seed 0 learns at 65.3, seed 1 fails at 153.5) was drawn as one blue bar with
-    a wide error bar, nothing saying that one seed fails."""
+    """A cell with one seed that learns and one that fails says so under its bar: one bar with a wide error bar alone
+    would not show that one seed fails."""
     r = row("zeros", 109.4)
     r.update(seeds=[0, 1], verdicts=["learns", "fails"], fails=[False, True], P1_std=62.3)
     ax = study_figure("E1", [r, row("reflect", 66.1)]).axes[0]
@@ -161,8 +161,7 @@ def test_a_cell_whose_seeds_disagree_says_so_under_its_bar():
 
 
 def test_a_long_title_stays_inside_the_figure():
-    """The defect: E2-precise-bn-cpu-sweep's title ('... all in 2/4 cells; red: fails to encode position') ran past
-    the figure's right edge and was cut in the saved PNG."""
+    """A long title stays inside the figure, so the saved PNG does not cut it at the right edge."""
     first = row("zeros", 113.3)
     first.update(seeds=[0, 1], verdicts=["learns", "learns"], fails=[False, False], P1_std=1.4)
     fig = study_figure("E2", [first, row("reflect", 66.1)], "E2-precise-bn-cpu-sweep")
@@ -182,8 +181,8 @@ def test_a_three_group_seeds_note_stays_inside_the_figure():
 
 
 def test_e3_lines_are_not_drawn_in_the_red_that_marks_a_failing_cell():
-    """The defect: E3's lines took matplotlib's default colours, so circular, the fourth, was drawn red while the
-    title said red meant 'fails to encode position'."""
+    """E3's lines avoid red, which the title reserves for 'fails to encode position' (matplotlib's fourth default
+    colour is red)."""
     from matplotlib.colors import to_hex
 
     from agents_free_training.plots import FAIL_COLOUR
@@ -201,9 +200,9 @@ def test_e3_lines_are_not_drawn_in_the_red_that_marks_a_failing_cell():
 
 
 def test_e3_has_a_panel_zoomed_to_its_cells():
-    """The defect: E3's four lines were drawn only on an axis reaching to the constant predictor's 150.7, where cells
-    at 63.9-65.4 lay on one another and no difference could be read. The zoom panel's axis spans the cells (error
-    bars included) and not the constant's line, and its modes sit apart at each p."""
+    """E3 has a panel zoomed to its cells: on an axis reaching to the constant predictor's line, cells a few P1 apart
+    lie on one another. The zoom panel's axis spans the cells (error bars included) and not the constant's line,
+    and its modes sit apart at each p."""
     rows = [{**row(f"p={p}", 64.0 + 0.1 * p + 0.2 * k), "row": mode, "col": f"p={p}", "seeds": [0, 1],
              "P1_std": 0.3}
             for k, mode in enumerate(("zeros", "reflect", "replicate", "circular")) for p in (1, 2, 3, 4)]
@@ -219,8 +218,8 @@ def test_e3_has_a_panel_zoomed_to_its_cells():
 
 
 def test_the_legend_covers_no_bar():
-    """The defect: E1-backbone-cpu-sweep's legend (matplotlib's "best" place) sat over the random x circular bar,
-    the six overflowed cells' labels taking the left corners and the constant predictor's line the top."""
+    """The legend covers no bar, even when overflowed cells' labels take the left corners and the constant predictor's
+    line the top (where matplotlib's "best" place lands on a bar)."""
     rows = [row(f"{c}-{m}", math.nan, True, "eval overflow")
             for c in ("zeros", "ones") for m in ("reflect", "replicate", "circular")]
     rows += [row("random-zeros", 66.1), row("random-reflect", 141.6, True, "fails"), row("random-replicate", 108.1),

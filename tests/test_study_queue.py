@@ -14,8 +14,8 @@ CELL = "simb-fixed_random-zeros-p1-bias"
 
 
 def test_a_second_pass_keeps_the_first_pass_log_and_skips_the_finished_cell(tmp_path):
-    """Several streams pass over one cell list; a later pass over a finished cell used to overwrite the log of the
-    pass that trained it, and cost ~30 s of Python start-up and report rebuilding for nothing."""
+    """Several streams pass over one cell list; a later pass over a finished cell skips it, keeping the log of the pass
+    that trained it and not paying Python start-up and a report rebuild for nothing."""
     out = tmp_path / "E3"
     env = {**os.environ, "PY": sys.executable, "SIMB_STUDY_NO_COMMIT": "1", "STUDY_CELLS": CELL,
            "STUDY_OUT": str(out), "STUDY_FLAGS": f"--protocol tiny --steps 2 --data-root {tmp_path / 'data'}"}
@@ -69,8 +69,8 @@ def test_a_second_pass_keeps_the_first_pass_log_and_skips_the_finished_cell(tmp_
 
 
 def test_the_learning_curve_skips_a_finished_run_instead_of_training_it_again(tmp_path):
-    """The defect: learning_curve.sh trained every (steps, input) it was given; a finished run keeps only its
-    results in git (no checkpoint), so a rerun started it from step 0 and overwrote its committed results."""
+    """learning_curve.sh skips a finished run: it keeps only its results in git (no checkpoint), so training it again
+    would start from step 0 and overwrite its committed results."""
     out = tmp_path / "curve"
     done = out / "runs" / "simb-random-circular-p1-bias-steps1400-s0"
     done.mkdir(parents=True)
@@ -114,8 +114,8 @@ def test_a_pinned_checkout_trains_and_this_checkout_writes_the_report(tmp_path):
 
 
 def test_a_pass_that_finished_nothing_says_so_in_the_queue_log(tmp_path):
-    """The defect: a pass over a cell another stream was training logged "exit 0, 25 s" like a finished cell (simb
-    study exits 0 on "running elsewhere"); the queue line now says whether the cell's results exist."""
+    """A pass over a cell another stream is training says so in the queue log: simb study exits 0 on "running
+    elsewhere", so the queue line says whether the cell's results exist rather than only the exit status."""
     out = tmp_path / "E3"
     fake = tmp_path / "fake_python"  # a simb that exits 0 and writes nothing, as a run held elsewhere does
     fake.write_text("#!/bin/sh\nexit 0\n")

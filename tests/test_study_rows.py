@@ -28,8 +28,8 @@ def row(seeds: list[int], evals: list[dict], col: str = "zeros") -> dict:
 
 
 def test_one_overflowed_seed_does_not_become_the_cells_mean():
-    """The defect: the mean over seeds took an overflowed seed's P1 (~1e20, finite), so a cell whose other two
-    seeds learn at ~65 read 3e19 in summary.json and was drawn as a bar that flattened the plot."""
+    """The mean over seeds leaves out an overflowed seed's P1 (~1e20, finite): with it, a cell whose other seeds learn
+    would read ~3e19 in summary.json and be drawn as a bar that flattens the plot."""
     r = row([0, 1, 2], [result(65.0, "learns"), result(2.6e20, "eval overflow"), result(67.0, "learns")])
     assert r["P1"] == 66.0 and math.isclose(r["P1_std"], math.sqrt(2.0))
     assert r["P2"] == 132.0
@@ -50,7 +50,7 @@ def test_every_seed_overflowed_still_reads_as_eval_overflow():
 
 
 def test_seeds_that_disagree_on_the_verdict_are_named():
-    """The defect: a cell that learns at one seed and fails at another printed a plain mean, no sign of the split."""
+    """A cell that learns at one seed and fails at another names the seeds: a plain mean would hide the split."""
     r = row([0, 1], [result(65.0, "learns"), result(149.0, "fails")])
     cell = table_markdown([r], "P1").splitlines()[-1]
     assert "107.0 ± 59.4" in cell and "1/2 seeds fail" in cell and "✗" not in cell, cell
@@ -68,8 +68,8 @@ def test_one_seed_reads_as_before():
 
 
 def test_two_runs_of_one_seed_in_a_cell_are_refused(tmp_path):
-    """The defect: a run copied into a study under another folder name was averaged in as if it were a second seed
-    (a cell of two seed-0 runs printed mean ± std)."""
+    """Two runs of one seed in a cell (one copied in under another folder name) are refused, not averaged as if they
+    were two seeds."""
     cfg = resolve_config({"protocol": "tiny", "model": {"hourglass_input": "ones"}})
     for name in ("run-s0", "run-copied-s1"):
         run = tmp_path / "runs" / name
@@ -146,8 +146,8 @@ def test_cells_that_each_ran_once_at_different_seeds_are_not_called_a_mean_over_
 
 
 def test_the_report_says_which_settings_outside_the_grid_its_runs_used(tmp_path):
-    """The defect: a follow-up study's report (exact numerics, another random reading, precise statistics) read like
-    the default study's; only its folder's name said what had run."""
+    """A study's report names the settings outside the grid its runs used (exact numerics, another random reading,
+    precise statistics), so it does not read like the default study's."""
     cells = (("zeros", {"norm_numerics": "exact"}, 0), ("reflect", {"norm_numerics": "exact"}, 50),
              ("replicate", {"random_share": "sample", "random_dist": "uniform", "padding_scope": "backbone"}, 0))
     for col, knobs, precise in cells:
@@ -168,8 +168,8 @@ def test_the_report_says_which_settings_outside_the_grid_its_runs_used(tmp_path)
 
 
 def test_a_full_disk_mid_rebuild_keeps_the_old_report_summary_and_plot_whole(tmp_path, monkeypatch):
-    """The defect: report.md, summary.json and the plot were written in place, so a kill or a full disk while a
-    queue rebuilt them left half a file (a truncated table, unreadable JSON) until the next rebuild."""
+    """report.md, summary.json and the plot are written atomically: a kill or a full disk mid-rebuild leaves the old
+    files whole, never half a file (a truncated table, unreadable JSON)."""
     def add_run(col: str, p1: float) -> None:
         cfg = resolve_config({"protocol": "tiny", "model": {"hourglass_input": "ones", "padding_mode": col}})
         run = tmp_path / "runs" / col
@@ -229,9 +229,8 @@ def constant_segments(ax) -> dict[float, tuple[float, float]]:
 
 
 def test_e4_names_each_presets_own_constant_predictor_in_report_and_plot(tmp_path):
-    """The defect: E4 and E5 train on two presets whose test sets differ (SimB-Split's constant predictor read 129.3),
-    and the report printed one 'constant predictor on this test set', the mean of both, and the plot drew one
-    dashed line there: a number of neither test set, against which a reader would judge both presets' bars."""
+    """E4 and E5 train on two presets whose test sets differ, so the report and the plot give each preset its own
+    constant predictor: one mean of both would be a number of neither test set."""
     from agents_free_training.study import experiment_cells
     constants = {"simb-border": 140.0, "simb-split": 129.3}
     write_e4_runs(tmp_path, {c.name: 30.0 for c in experiment_cells("E4")}, constants)
@@ -245,8 +244,8 @@ def test_e4_names_each_presets_own_constant_predictor_in_report_and_plot(tmp_pat
 
 
 def test_e4s_legend_stays_clear_of_the_constant_lines():
-    """The defect: with E4's first three runs (these P1s and constants), the legend, top right, covered SimB-Split's
-    dashed line: the axis ended at 1.08x the tallest constant, too low for the legend's two lines above it."""
+    """With these P1s and constants the legend, top right, stays clear of the dashed constant lines: the axis leaves
+    room above the tallest constant for the legend's lines."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     rows = [{"cell": f"{d}-{i}", "row": d, "col": i, "dataset": d, **summarise_seeds([0], [result(p1, "learns", c)])}
             for d, i, p1, c in (("simb-border", "visual", 29.3, 127.1), ("simb-split", "zeros", 37.9, 129.3),
@@ -317,9 +316,8 @@ def test_the_by_ball_picture_draws_each_class_as_its_ratio_to_the_constant_and_m
 
 
 def test_the_plot_shows_each_seeds_p1_where_a_cells_seeds_disagree():
-    """The defect: E4's SimB-Border zeros x zeros drew one bar at the mean of 29.7 and 1,583.7, cut by the axis, so
-    nothing showed that seed 0 learns. Each seed's P1 is now a dot on its bar, one above the axis a triangle at the
-    axis top; an overflowed seed has none."""
+    """Where a cell's seeds disagree, each seed's P1 is a dot on its bar (one above the axis a triangle at the axis
+    top; an overflowed seed has none): a bar at the mean, cut by the axis, would not show that one seed learns."""
     rows = [{"cell": f"simb-border-{i}", "row": "simb-border", "col": i, "dataset": "simb-border",
              **summarise_seeds([0, 1], [result(a, va, 127.1), result(b, vb, 127.1)])}
             for i, (a, va), (b, vb) in (("visual", (29.3, "learns"), (29.5, "learns")),
@@ -334,9 +332,9 @@ def test_the_plot_shows_each_seeds_p1_where_a_cells_seeds_disagree():
 
 
 def test_two_writers_of_one_file_at_once_each_rename_their_own_temporary(tmp_path):
-    """The defect (CI, test_two_study_processes_on_one_directory_train_each_run_once): two study processes rebuilt
-    one report at once through one temporary name, E3_P1.png.tmp; one's rename took the other's file and the other
-    died with FileNotFoundError. Here the second writer starts and finishes while the first is mid-write."""
+    """Two writers of one file at once each rename their own temporary: with one shared temporary name, one's rename
+    would take the other's file and the other would die with FileNotFoundError. Here the second writer starts and
+    finishes while the first is mid-write."""
     from envs.atomic_files import atomic_write, atomic_write_text
     target = tmp_path / "E3_P1.png"
 

@@ -1,4 +1,4 @@
-"""BilliardsEnv under hostile input (issue 11): impulses, reset masks, rollout lengths and devices get one-line
+"""BilliardsEnv under hostile input: impulses, reset masks, rollout lengths and devices get one-line
 EnvErrors that name the field, the bad value and what is allowed, and a refused call leaves the env's state as it was."""
 
 from __future__ import annotations
@@ -86,8 +86,8 @@ def test_bad_max_impulse(bad):
         BilliardsEnv("simb", num_scenes=2, max_impulse=bad)
 
 
-def test_huge_impulse_no_longer_throws_balls_off_the_table():
-    # The hostile case of issue 11: 1e6 put a ball at x = 200040. Now it is refused; the largest allowed one stays on the table.
+def test_a_huge_impulse_is_refused_and_the_largest_allowed_keeps_balls_on_the_table():
+    # An impulse of 1e6 would put a ball at x = 200040: it is refused; the largest allowed one keeps the ball on the table.
     env, td = stepped_env()
     with pytest.raises(EnvError):
         env.step(td.set("impulse", torch.full((B, N, 2), 1e6)))

@@ -1,4 +1,4 @@
-"""The dataset generator, verify and show under hostile use (issue 11): nothing of the user's deleted, nothing replaced
+"""The dataset generator, verify and show under hostile use: nothing of the user's deleted, nothing replaced
 before the new dataset is complete, read-only verify, disk full, worker death, locks, stale generators, one-line errors."""
 
 from __future__ import annotations

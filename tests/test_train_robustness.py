@@ -59,7 +59,8 @@ def run_cli(capsys, *args) -> tuple[int, str, str]:
 
 # --------------------------------------------------------------------------------------------------
 def test_any_number_of_data_workers_trains_the_same_parameters(tmp_path, data_root):
-    """Each worker used to make every step, so N workers fed N copies of each batch (Adam made N updates a step)."""
+    """Any number of data workers gives the same steps and parameters: were each worker to make every step, N
+    workers would feed N copies of each batch (N Adam updates a step)."""
     runs = {}
     for workers in (0, 1, 2, 3):
         cfg = tiny(data_root, steps=7, log_every=1, checkpoint_every=7, data_workers=workers)
@@ -164,7 +165,7 @@ def flag_cases():
     _, commands = build_parser()
     for name, parser in commands.items():
         if name not in COMMANDS:
-            continue  # generate, verify, show: their matrix is in test_generate_hostile.py
+            continue  # generate, verify, show: their matrix is in test_generate_safety.py
         for action in parser._actions:  # argparse has no public accessor for a parser's actions
             longs = [s for s in action.option_strings if s.startswith("--")]
             if not longs or action.dest.split("__")[-1] in SKIP or action.nargs == 0:
@@ -191,7 +192,7 @@ def test_bad_flag_values_get_one_line_and_exit_2(command, flag, value, tmp_path,
 
 
 def test_a_dataset_that_does_not_fit_the_run_is_refused(tmp_path, data_root, capsys):
-    """A SimB-Border (or 96x96) test set under a SimB run used to be evaluated as if it fitted (P1 857)."""
+    """A SimB-Border (or 96x96) test set under a SimB run is refused, not evaluated as if it fitted."""
     other = generate_dataset(tmp_path / "border", PRESETS["simb-border"], "simb-border", "test", 2, 40, 0,
                              progress=False)
     run = tmp_path / "r"
@@ -310,7 +311,8 @@ def test_a_csv_logger_gets_the_evaluation_too(tmp_path, data_root, capsys):
 
 
 def test_a_csv_logger_holds_each_step_once_after_a_kill_before_any_checkpoint(tmp_path, data_root, monkeypatch):
-    """The csv files used to keep the killed run's rows, and the resumed run appended the same steps again."""
+    """A run killed before its first checkpoint resumes from step 0, and its csv files hold each step once: the
+    killed run's rows (and a row the kill cut) are not kept beside the resumed run's."""
     cfg = tiny(data_root, steps=6, log_every=1, checkpoint_every=100)
     real = kill_at_call(monkeypatch, 5)
     with pytest.raises(KeyboardInterrupt):
@@ -328,8 +330,8 @@ def test_a_csv_logger_holds_each_step_once_after_a_kill_before_any_checkpoint(tm
 
 
 def test_absurdly_large_finite_predictions_are_an_eval_overflow(data_root):
-    """A 50-step native ones+replicate run evaluated to P1 7.6e33 with every prediction finite: a blow-up, not a
-    prediction, and it used to read as an ordinary 'fails'."""
+    """Predictions that are finite but absurdly large (P1 ~1e33) are a blow-up, not a prediction: the verdict is
+    'eval overflow', not an ordinary 'fails'."""
     from agents_free_training.evaluate import evaluate_model
 
     r = evaluate_model(ConstantPredictions(1e16), tiny(data_root), progress=False)
