@@ -178,24 +178,27 @@ def add_study_parser(sub) -> argparse.ArgumentParser:
     return st
 
 
+def _add_report_parser(sub, name: str, help: str, out_help: str, runs_help: str) -> argparse.ArgumentParser:
+    """A study report drawn from runs (`maps`, `curve`): --out, --runs and the config flags (--seed: whose runs)."""
+    r = sub.add_parser(name, help=help)
+    r.add_argument("--out", metavar="DIR", help=out_help)
+    r.add_argument("--runs", metavar="DIR", help=runs_help)
+    add_config_arguments(r)
+    return r
+
+
 def add_maps_parser(sub) -> argparse.ArgumentParser:
-    m = sub.add_parser("maps", help="picture of the hourglass output of every input x padding mode (feature maps); "
-                       "--seed picks whose trained runs are drawn")
-    m.add_argument("--out", metavar="DIR", help="output directory, for OUT/feature_maps.png (default studies/maps)")
-    m.add_argument("--runs", metavar="DIR", help="a study's runs/ directory to take trained models from (default: "
-                   "every cell at initialisation)")
-    add_config_arguments(m)
-    return m
+    return _add_report_parser(
+        sub, "maps", "picture of the hourglass output of every input x padding mode (feature maps); --seed picks "
+        "whose trained runs are drawn", "output directory, for OUT/feature_maps.png (default studies/maps)",
+        "a study's runs/ directory to take trained models from (default: every cell at initialisation)")
 
 
 def add_curve_parser(sub) -> argparse.ArgumentParser:
-    c = sub.add_parser("curve", help="the learning-curve report: P1 against training steps of the "
-                       "--seed runs of scripts/learning_curve.sh")
-    c.add_argument("--out", metavar="DIR", help="curve directory: its runs/ and the report (default studies/curve)")
-    c.add_argument("--runs", metavar="DIR", help="another runs/ directory with shorter runs of the curve's cells "
-                   "(e.g. E1's)")
-    add_config_arguments(c)
-    return c
+    return _add_report_parser(
+        sub, "curve", "the learning-curve report: P1 against training steps of the --seed runs of "
+        "scripts/learning_curve.sh", "curve directory: its runs/ and the report (default studies/curve)",
+        "another runs/ directory with shorter runs of the curve's cells (e.g. E1's)")
 
 
 def add_probe_parser(sub) -> argparse.ArgumentParser:
