@@ -4,7 +4,7 @@ Safety rules: a request is validated completely (scene placement and free space 
 written; nothing simb did not write is ever deleted; a dataset is replaced (force=True) only once its successor is
 complete, by building the new one beside it (`.<name>.simb-new`) and swapping the two; a directory being generated
 is locked (envs.dir_lock). Chunks are written with pwrite, so a full disk is an OSError (turned into one
-SimbError line), not a SIGBUS. verify and the readers here only read.
+SimbError line), not a SIGBUS. verify.py and read.py only read.
 
 Shards (`shard=(i, n)`): n processes, on one machine or on several that share the file system, each write their
 share of the chunks of one dataset at the same time. They hold the directory's lock shared (a plain run holds it
