@@ -276,7 +276,7 @@ def cmd_demo(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
 
 def cmd_bench(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    script = Path(__file__).resolve().parents[1] / "benchmarks" / f"bench_{a.which}.py"
+    script = Path(__file__).resolve().parents[2] / "benchmarks" / f"bench_{a.which}.py"
     if not script.exists():
         raise StudyError(f"which={a.which!r}: {script} not found (benchmarks run from a source checkout)")
     return subprocess.call([sys.executable, str(script), *(["--quick"] if a.quick else [])])
