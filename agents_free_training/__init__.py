@@ -4,18 +4,21 @@ Layout, lowest layer first (each module imports only from modules above it in th
 - errors, seeds: the layer's error type; every random stream and how its seed is derived.
 - cli_choices: the options' fixed choice lists (import-light, for the parser).
 - study_tables: the study's table cells as text from summary.json rows (import-light, for the findings command).
-- model_config, model: RPCIN and the study's knobs.
+- model_config: the study's knobs.   norms: every normalisation layer (exact numerics, synchronised over
+  processes, precise BatchNorm statistics).   model: RPCIN.
 - run_config: TrainConfig (validates itself), the named protocols, resolve_config (the one path a knob takes).
 - windows: frames -> model input, box normalisation, flips, split_window.
 - objective: the loss and its schedules.   run_dir: a run's files, its name, loading its model.
 - batches: the dataset cache, training batches (pure functions of the step), evaluation windows.
-- distributed: one run on K processes (torchrun): global-batch BatchNorm, sharded random maps, the --nproc launcher.
+- distributed: one run on K processes (torchrun): sharded random maps, the --nproc launcher.
 - contacts: wall and bar contacts read from velocities, P1 by ball class (contact, free, rest).
 - trainer (train_step, Trainer), evaluate (P1/P2), probe (ridge read-out of position).
 - study_executors: one job per (cell, seed) under a lock, run in this process or as Ray tasks (optional extra).
-- plots: every figure.   study: E1-E5 cells and reports.   learning_curve: P1 against training steps.
+- figure_data: what the pictures of models show.   plots: every figure, drawn from what it is handed.
+- study: E1-E5 cells and reports.   learning_curve: P1 against training steps.
 - demo: the README's quick job.   findings: results/README.md's tables, index and study figure from the committed
   files.
-- cli_args (flags from the config dataclasses), commands (what each subcommand does), cli (the parser: light
-  imports only, so --help is instant; it imports commands once a command runs).
+- cli/: the command line: parsers (one function per subcommand; light imports only, so --help is instant),
+  entry (main), config_flags (flags from the config dataclasses), commands (what each subcommand does, imported
+  once a command runs).
 """

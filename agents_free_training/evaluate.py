@@ -12,12 +12,12 @@ import torch
 from torch import Tensor
 from tqdm import tqdm
 
-from kernels.atomic_files import atomic_write_text
+from envs.atomic_files import atomic_write_text
 
 from .batches import EvalWindows, TrainBatches
 from .contacts import ball_classes, p1_by_class
 from .errors import StudyError
-from .norm_statistics import recompute_batchnorm_statistics
+from .norms import recompute_batchnorm_statistics
 from .run_config import TrainConfig, autocast, config_json
 from .run_logger import check_logger, log_evaluation
 from .run_dir import METRICS, RESULTS, dataset_provenance, load_trained_model_and_checkpoint, read_json
@@ -32,7 +32,7 @@ FAILS_FRACTION = 0.9
 
 OVERFLOW_FACTOR = 1000.0
 """P1 above this multiple of the constant predictor's means predicted centres many image widths away: a numerical
-blow-up (eval-mode normalisation of a constant map measured P1 ~1e34 here), not a prediction."""
+blow-up (such as eval-mode normalisation of a constant map), not a prediction."""
 
 VERDICTS = {
     "learns": "P1 at or below 90 % of the constant predictor's: the model encodes position",

@@ -70,8 +70,8 @@ def test_study_and_maps_commands(tmp_path):
 
 
 def test_maps_draws_the_trained_runs_of_the_seed_asked_for(tmp_path):
-    """The defect: the picture always looked for seed 0's runs, so a study folder with only seed-1 checkpoints
-    (the others' checkpoints are not kept in git) was drawn from untrained models."""
+    """The picture draws the runs of the seed asked for: a study folder may hold only seed-1 checkpoints (the others'
+    are not kept in git), and looking for seed 0's would draw untrained models."""
     r = simb("study", "--experiment", "E1", "--protocol", "tiny", "--steps", "2", "--seeds", "1", "--cells",
              "simb-visual-zeros-p1-bias", "--data-root", tmp_path / "data", "--out", tmp_path / "E1", "--quiet")
     assert r.returncode == 0, r.stderr
@@ -79,6 +79,8 @@ def test_maps_draws_the_trained_runs_of_the_seed_asked_for(tmp_path):
     r = simb(*maps, tmp_path / "m1", "--seeds", "1")
     assert r.returncode == 0, r.stderr
     assert "1 of 20 cells from seed 1's trained runs" in r.stdout
+    r = simb("maps", "--protocol", "tiny", "--runs", tmp_path / "E1" / "runs", "--out", tmp_path / "m1c", "--seed", "1")
+    assert r.returncode == 0 and "1 of 20 cells from seed 1's trained runs" in r.stdout, r.stdout + r.stderr
     r = simb(*maps, tmp_path / "m0")
     assert r.returncode == 0 and "0 of 20 cells from seed 0's" in r.stdout, r.stdout + r.stderr
     r = simb(*maps[:-3], "--runs", tmp_path / "E1" / "rnus", "--out", tmp_path / "typo")
