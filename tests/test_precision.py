@@ -17,6 +17,7 @@ from agents_free_training.evaluate import evaluate_run
 from agents_free_training.run_config import autocast, bf16_support, from_dict, resolve_config, to_dict
 from agents_free_training.run_dir import build_model
 from agents_free_training.trainer import Trainer, make_optimizer, train_step
+from interrupts import interrupt_at_call
 
 needs_bf16 = pytest.mark.skipif(not bf16_support()[0], reason=f"no bf16 on this CPU ({bf16_support()[1]})")
 
@@ -74,16 +75,7 @@ def test_bf16_run_keeps_float32_weights_and_evaluates_in_bf16(tmp_path, data_roo
 def test_resumed_bf16_run_equals_an_uninterrupted_one(tmp_path, data_root, monkeypatch):
     cfg = tiny(data_root, precision="bf16", steps=12, checkpoint_every=4, model={"hourglass_input": "random"})
     Trainer(cfg, tmp_path / "full", progress=False).run()
-    real = train_mod.prediction_loss
-    calls = {"n": 0}
-
-    def dies_at_step_7(*a):
-        calls["n"] += 1
-        if calls["n"] == 7:
-            raise KeyboardInterrupt
-        return real(*a)
-
-    monkeypatch.setattr(train_mod, "prediction_loss", dies_at_step_7)
+    real = interrupt_at_call(monkeypatch, 7, "prediction_loss")
     with pytest.raises(KeyboardInterrupt):
         Trainer(cfg, tmp_path / "part", progress=False).run()
     monkeypatch.setattr(train_mod, "prediction_loss", real)

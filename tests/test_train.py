@@ -22,6 +22,7 @@ from agents_free_training.run_config import from_dict, resolve_config, to_dict
 from agents_free_training.run_dir import build_model, load_trained_model
 from agents_free_training.trainer import Trainer
 from agents_free_training.windows import flip_windows, normalise_boxes, to_model_frames
+from interrupts import interrupt_at_call
 from kernels import preset
 from kernels.videos import render_videos
 
@@ -158,16 +159,7 @@ def test_resume_reaches_the_same_parameters(tmp_path, data_root, monkeypatch):
     cfg = tiny(data_root, steps=12, checkpoint_every=4, model={"hourglass_input": "random"})
     Trainer(cfg, tmp_path / "full", progress=False).run()
 
-    real = train_mod.prediction_loss
-    calls = {"n": 0}
-
-    def dies_at_step_7(*a):
-        calls["n"] += 1
-        if calls["n"] == 7:
-            raise KeyboardInterrupt
-        return real(*a)
-
-    monkeypatch.setattr(train_mod, "prediction_loss", dies_at_step_7)
+    real = interrupt_at_call(monkeypatch, 7, "prediction_loss")
     with pytest.raises(KeyboardInterrupt):
         Trainer(cfg, tmp_path / "part", progress=False).run()
     assert torch.load(tmp_path / "part" / "checkpoint.pt", weights_only=True)["step"] == 4
@@ -190,15 +182,7 @@ def test_the_schedule_is_a_torch_scheduler_saved_with_the_checkpoint(tmp_path, d
     assert full["scheduler"]["last_epoch"] == 6 and full["optimizer"]["param_groups"][0]["lr"] == lr_at(cfg, 6)
     lrs = [json.loads(x)["lr"] for x in (tmp_path / "full" / "metrics.jsonl").read_text().splitlines()]
     assert lrs == [lr_at(cfg, s) for s in range(6)]
-    real, calls = train_mod.prediction_loss, {"n": 0}
-
-    def dies_in_step_4(*a):
-        calls["n"] += 1
-        if calls["n"] == 5:
-            raise KeyboardInterrupt
-        return real(*a)
-
-    monkeypatch.setattr(train_mod, "prediction_loss", dies_in_step_4)
+    real = interrupt_at_call(monkeypatch, 5, "prediction_loss")  # dies in step 4
     with pytest.raises(KeyboardInterrupt):
         Trainer(cfg, tmp_path / "old", progress=False).run()
     monkeypatch.setattr(train_mod, "prediction_loss", real)

@@ -18,6 +18,7 @@ from envs.dir_lock import DirLock
 from envs.datasets.write import generate_dataset
 from kernels.scene_config import PRESETS
 from kernels.simb_errors import SimbError
+from interrupts import interrupt_at_call
 
 
 @pytest.fixture(scope="module")
@@ -39,16 +40,7 @@ def metric_steps(run_dir) -> list[int]:
 
 def kill_at_call(monkeypatch, n: int):
     """Make the trainer's n-th train_step call raise KeyboardInterrupt (a kill mid-run); returns the real one."""
-    real, calls = train_mod.train_step, {"n": 0}
-
-    def dies(*a, **kw):
-        calls["n"] += 1
-        if calls["n"] == n:
-            raise KeyboardInterrupt
-        return real(*a, **kw)
-
-    monkeypatch.setattr(train_mod, "train_step", dies)
-    return real
+    return interrupt_at_call(monkeypatch, n, "train_step")
 
 
 def run_cli(capsys, *args) -> tuple[int, str, str]:
