@@ -63,11 +63,13 @@ def pixel_boxes(normalised: Tensor, height: int, width: int) -> Tensor:
 
 
 @torch.no_grad()
-def predict_trajectories(run: Run, frames: Tensor, boxes: Tensor, num_steps: int) -> Prediction:
+def predict_trajectories(run: Run, frames: Tensor, boxes: Tensor, num_steps: int, reseed: bool = True) -> Prediction:
     """Roll the run's model out `num_steps` steps from reference frames and boxes, as its evaluation does.
 
     frames: uint8 [B, t_ref, H, W, 3] (the dataset's pixels); boxes: [B, t_ref, N, 4] pixel (x1, y1, x2, y2), the
     balls' boxes in those frames. t_ref, H, W and N are the run's (config.t_ref, the preset's image size and balls).
+    reseed: restart a `random` input's stream at the evaluation's seed first; False continues it, so batches of one
+    dataset get the draws one evaluation pass gives them.
     """
     cfg = run.config
     t_ref, height, width, balls = cfg.t_ref, cfg.model.image_height, cfg.model.image_width, cfg.model.num_balls
@@ -79,7 +81,8 @@ def predict_trajectories(run: Run, frames: Tensor, boxes: Tensor, num_steps: int
         raise StudyError(f"num_steps={num_steps!r}: must be an integer >= 1")
     model = run.model.eval()
     device = next(model.parameters()).device
-    model.reseed_random_input(random_input_seed(cfg.seed, "eval"))  # `random` inputs: the evaluation's draws
+    if reseed:
+        model.reseed_random_input(random_input_seed(cfg.seed, "eval"))  # `random` inputs: the evaluation's draws
     with autocast(cfg):
         pred = model(to_model_frames(frames.to(device)), boxes.to(device).float(), num_steps).float()  # [B, T, N, 4]
     px = pixel_boxes(pred.cpu(), height, width)  # [B, T, N, 4]
@@ -98,9 +101,11 @@ def predict_dataset(run: Run, data: str | os.PathLike, out: str | os.PathLike, n
                               eval_window_stride=window_stride or run.config.eval_window_stride)
     windows = EvalWindows(cfg, progress=False)
     boxes, true = [], []
-    for pixels, window_boxes in windows.batches(batch_size):
+    for k, (pixels, window_boxes) in enumerate(windows.batches(batch_size)):
+        # One reseed for the whole pass, as the evaluator does: a reseed per batch would repeat the first batch's
+        # `random` maps in every batch.
         boxes.append(predict_trajectories(run, pixels[:, : cfg.t_ref], window_boxes[:, : cfg.t_ref],
-                                          cfg.eval_t_pred).boxes)
+                                          cfg.eval_t_pred, reseed=k == 0).boxes)
         true.append(window_boxes[:, cfg.t_ref :].as_subclass(Tensor))
     px = torch.cat(boxes)  # [W, T, N, 4]
     per_video = windows.windows.starts_per_video

@@ -46,3 +46,22 @@ def test_the_readme_quick_start_runs_and_predict_agrees_with_it(tmp_path):
     pred = predict_trajectories(run, torch.from_numpy(video["pixels"][None, :t_ref].copy()),
                                 torch.from_numpy(video["boxes"][None, :t_ref].copy()), 20)
     np.testing.assert_allclose(saved["centres"][0], pred.centres[0].numpy(), rtol=0, atol=1e-5)
+
+
+def test_predict_dataset_draws_random_maps_as_one_evaluation_pass(tmp_path):
+    """A reseed per batch gave every batch the first batch's `random` maps; the evaluator reseeds once a pass."""
+    from agents_free_training.batches import ensure_dataset
+    from agents_free_training.predict import predict_dataset
+    from agents_free_training.run_config import resolve_config
+    from agents_free_training.trainer import Trainer
+
+    data_root = tmp_path / "data"
+    cfg = resolve_config({"protocol": "tiny", "steps": 2, "data_root": str(data_root), "threads": 1,
+                          "model": {"hourglass_input": "random"}})
+    Trainer(cfg, tmp_path / "run", progress=False).run()
+    run = load_run(tmp_path / "run")
+    test_data = ensure_dataset(cfg, "test", progress=False)
+    whole = predict_dataset(run, test_data, tmp_path / "a.npz", batch_size=1024)
+    batched = predict_dataset(run, test_data, tmp_path / "b.npz", batch_size=2)
+    assert whole["boxes"].shape[0] > 2
+    np.testing.assert_allclose(batched["boxes"], whole["boxes"], rtol=0, atol=1e-4)
