@@ -56,7 +56,9 @@ class PreActBottleneck(nn.Module):
         out = self.conv2(F.relu(self.norm2(out), inplace=True))  # [B, planes, h, w]
         out = self.conv3(F.relu(self.norm3(out), inplace=True))  # [B, 2*planes, h, w]
         residual = x if self.shortcut is None else self.shortcut(x)  # [B, 2*planes, h, w]
-        return out + residual
+        # Added into conv3's fresh output (its backward needs its input, not its output): the same floats as
+        # out + residual without another map of this size to allocate and write.
+        return out.add_(residual)
 
 
 class HourglassModule(nn.Module):
@@ -110,7 +112,7 @@ class HourglassModule(nn.Module):
             lower = self.innermost(lower)
         lower = self.lower_out[level](lower)  # [B, C, h_l//2, w_l//2]
         lower = F.interpolate(lower, size=upper.shape[-2:], mode="nearest")  # [B, C, h_l, w_l]
-        return upper + lower
+        return upper.add_(lower)  # in place on the block's fresh sum, as in PreActBottleneck
 
 
 def draw_maps(shape: tuple[int, ...], dist: str, generator: torch.Generator, device: torch.device | None = None,
@@ -474,7 +476,7 @@ class FusedInteraction:
         # floats without a second buffer of each size to allocate and write.
         own = (own + self.self_bias).relu_()  # f_O(s_i)
         relations = self.relation_sum(rel_i + self.relation_bias, rel_j, pair_j, batch)  # sum_j f_R
-        effect = self.to_frequency(own + relations)  # [F, K, n, C]
+        effect = self.to_frequency(relations.add_(own))  # [F, K, n, C]; in place on the sum's fresh result
         affected = (self.to_spatial(self._conv(effect, self.affector_weight)) + self.affector_bias).relu_()  # f_A
         aggregator_in = torch.cat([self.to_frequency(affected), window], dim=-1)  # [F, K, n, 2C] = (f_A, s_i)
         block_out = self.to_spatial(self._conv(aggregator_in, self.aggregator_weight))  # [P, K, n, C]
