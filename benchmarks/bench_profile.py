@@ -171,7 +171,9 @@ def main() -> None:
     p.add_argument("--baseline", type=Path, help="checkout of the code to compare with (run in subprocesses)")
     p.add_argument("--rounds", type=int, default=3, help="alternating speed rounds (with --baseline)")
     p.add_argument("--steps", type=int, default=3, help="timed or profiled steps per measurement")
-    p.add_argument("--warmup", type=int, default=1)
+    # Two: the first steps still touch fresh pages (batch 64, 1 thread: 351k, 89k, then 8-9k page faults a step;
+    # 2.58, 2.01, then 1.85-1.87 CPU s), and the profile sums every profiled step.
+    p.add_argument("--warmup", type=int, default=2, help="untimed steps before the measured ones")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--batch", type=int, default=32, help="batch of the profile (child: of the measurement)")
     p.add_argument("--speed-batches", type=int, nargs="+", default=[32, 64])
