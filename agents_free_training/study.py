@@ -509,6 +509,9 @@ def write_report(experiment: str, out: Path, cells: list[Cell] | None = None) ->
     if len(seeds) > 1:  # where in the spread each seed sits, and which seeds a cell has so far
         lines += ["## P1 at each seed", "", "sN: seed N's P1; ✗ that seed fails, *overflow*: its evaluation "
                   "overflowed.", "", table_markdown(rows, "P1_by_seed"), ""]
+    # The grids label rows and columns by knob; --cells takes the cell's name, which the reader needs to rerun one.
+    lines += ["## Cell names", "", "The name `simb study --cells` takes for each cell of the grids above.", "",
+              table_markdown(rows, "cell"), ""]
     split = by_ball_runs(runs, cells or experiment_cells(experiment))
     by_ball_png = by_ball_plot([(by_ball_label(c, r), r.results["P1_by_ball"]) for c, r in split],
                                out / f"{experiment}_P1_by_ball.png", experiment)

@@ -50,8 +50,10 @@ def seeds_text(row: dict) -> str:
 
 
 def table_markdown(rows: list[dict], key: str) -> str:
-    """The experiment's grid (rows: hourglass input or preset, columns: padding); key 'P1', 'P2' or 'P1_by_seed'."""
-    fmt = seeds_text if key == "P1_by_seed" else (lambda row: cell_text(row, key))
+    """The experiment's grid (rows: hourglass input or preset, columns: padding); key 'P1', 'P2', 'P1_by_seed' or
+    'cell' (each cell's name, as `simb study --cells` takes it)."""
+    fmt = (seeds_text if key == "P1_by_seed" else (lambda row: f"`{row['cell']}`") if key == "cell"
+           else (lambda row: cell_text(row, key)))
     row_labels = list(dict.fromkeys(r["row"] for r in rows))
     col_labels = list(dict.fromkeys(r["col"] for r in rows))
     by = {(r["row"], r["col"]): r for r in rows}

@@ -6,16 +6,19 @@ from __future__ import annotations
 import errno
 import json
 import math
+import re
 import shutil
 from pathlib import Path
 
 import pytest
 from matplotlib.figure import Figure
 
+from agents_free_training.cli_choices import EXPERIMENTS
 from agents_free_training.errors import StudyError
 from agents_free_training.plots import study_figure
 from agents_free_training.run_config import resolve_config, to_dict
-from agents_free_training.study import collect, summarise_seeds, table_markdown, write_report
+from agents_free_training.study import (collect, experiment_cells, select_cells, summarise_seeds, table_markdown,
+                                        write_report)
 
 
 def result(p1: float, verdict: str, constant: float = 150.7) -> dict:
@@ -415,3 +418,18 @@ def test_a_class_far_worse_than_the_constant_is_cut_at_the_top_and_marked_not_lo
     assert heights[2] == top and ax.get_ylim()[1] == top, heights  # contact bars: a, b, c
     assert "8.33e+17\n(cut)\n25%" in [t.get_text() for t in ax.texts]
     assert all(t.get_position()[1] <= top for t in ax.texts)
+
+
+@pytest.mark.parametrize("experiment", EXPERIMENTS)
+def test_the_report_shows_each_cells_name_as_cells_takes_it(tmp_path, experiment):
+    """The grids label cells by row and column only, so a reader could not tell which name to give --cells to rerun
+    one: the names table puts each name where the grids put the cell, and --cells takes every name shown."""
+    report = write_report(experiment, tmp_path).read_text()
+    names = report.split("## Cell names")[1].split("\n## ")[0]
+    shown = re.findall(r"`([^`]+)`", names.split("\n\n", 2)[2])
+    assert shown == [c.name for c in experiment_cells(experiment)]
+    assert [c.name for c in select_cells(experiment, shown)] == shown
+    grid = [line for line in names.splitlines() if line.startswith("| ")]
+    p1 = [line for line in report.split("## P1 (steps 1-20)")[1].split("\n## ")[0].splitlines() if line.startswith("| ")]
+    assert [line.split(" | ")[0] for line in grid] == [line.split(" | ")[0] for line in p1]  # same rows, same order
+    assert grid[0] == p1[0]  # same columns
