@@ -153,7 +153,7 @@ def add_study_parser(sub) -> argparse.ArgumentParser:
                     help="the experiment; maps and curve are aliases of `simb maps` and `simb curve` (with --seeds "
                          "for their one seed)")
     st.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], metavar="SEED", help="run seeds (default 0 1 2)")
-    st.add_argument("--cells", nargs="+", metavar="CELL", help="only these cells (names as in the report)")
+    st.add_argument("--cells", nargs="+", metavar="CELL", help="only these cells (names as in the report's Cell names table)")
     st.add_argument("--out", metavar="DIR", help="study directory (default studies/<experiment>)")
     st.add_argument("--runs", metavar="DIR", help="maps: a study's runs/ directory to take trained models from; curve: another runs/ "
                     "directory with shorter runs of the curve's cells (e.g. E1's)")
