@@ -68,3 +68,36 @@ def test_simb_version_prints_the_package_version(capsys):
 
     assert main(["--version"]) == 0
     assert capsys.readouterr().out == f"simb {version('simb')}\n"
+
+
+@pytest.mark.parametrize("command, default_protocol", [("train", "cpu"), ("study", "cpu"), ("curve", "cpu-sweep")])
+def test_every_config_flags_help_shows_the_value_it_gets_when_not_given(command, default_protocol):
+    """The config flags default to unset and the protocol fills them, so --help showed no defaults at all: each
+    flag's help names the value of the default protocol and, where the protocols differ, each one's."""
+    import dataclasses
+
+    from agents_free_training.cli.config_flags import MODEL_DEST_PREFIX, MODEL_FIELDS_SET_BY_RUN
+    from agents_free_training.cli.parsers import build_parser
+    from agents_free_training.model_config import ModelConfig
+    from agents_free_training.run_config import PROTOCOLS, resolve_config
+
+    def shown(v):
+        return ("yes" if v else "no") if isinstance(v, bool) else "none" if v is None else \
+            f"{v:g}" if isinstance(v, float) else str(v)
+
+    helps = {a.dest: a.help for a in build_parser()[1][command]._actions}
+    configs = {p: resolve_config({"protocol": p}) for p in PROTOCOLS}
+    for f in dataclasses.fields(configs["cpu"]):
+        if f.name == "model":
+            continue
+        by = {p: shown(getattr(c, f.name)) for p, c in configs.items()}
+        if f.name == "protocol":
+            assert helps[f.name].endswith(f"(default: {default_protocol})"), helps[f.name]
+        elif len(set(by.values())) == 1:
+            assert f"(default: {by['cpu']}" in helps[f.name], (f.name, helps[f.name])
+        else:
+            assert f"(default: {default_protocol} {by[default_protocol]}; by --protocol: " in helps[f.name], helps[f.name]
+            assert all(f"{p} {v}" in helps[f.name] for p, v in by.items()), (f.name, helps[f.name])
+    for f in dataclasses.fields(ModelConfig):
+        if f.name not in MODEL_FIELDS_SET_BY_RUN:
+            assert f"(default: {shown(f.default)})" in helps[MODEL_DEST_PREFIX + f.name], f.name

@@ -17,7 +17,7 @@ from typing import get_type_hints
 
 from .. import model_config
 from ..model_config import ModelConfig
-from ..run_config import CHOICES, TrainConfig
+from ..run_config import CHOICES, PROTOCOLS, TrainConfig
 
 MODEL_FIELDS_SET_BY_RUN = {"image_height", "image_width", "num_balls", "seed", "t_ref"}
 """Model fields that follow from the scenes and the run, so they get no flag of their own."""
@@ -46,14 +46,40 @@ def field_docs(cls) -> dict[str, str]:
     return docs
 
 
+def _shown(value) -> str:
+    """A default as --help prints it: what the flag would take (yes/no for a switch, none for unset)."""
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if value is None:
+        return "none"
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def default_text(cls, name: str, default_protocol: str = TrainConfig.protocol) -> str:
+    """'default: ...' for a field's --help. A field a protocol sets shows each protocol's value, the default
+    protocol's first, since the flags themselves default to unset and the protocol fills them."""
+    if cls is TrainConfig and name == "protocol":
+        return f"default: {default_protocol}"
+    own = next(f for f in dataclasses.fields(cls) if f.name == name).default
+    if cls is not TrainConfig or not any(name in values for values in PROTOCOLS.values()):
+        return f"default: {_shown(own)}"
+    by = {p: _shown(values.get(name, own)) for p, values in PROTOCOLS.items()}
+    if len(set(by.values())) == 1:
+        return f"default: {by[default_protocol]} (every protocol)"
+    others = ", ".join(f"{p} {v}" for p, v in by.items() if p != default_protocol)
+    return f"default: {default_protocol} {by[default_protocol]}; by --protocol: {others}"
+
+
 def _optional_str(s: str) -> str | None:
     return None if s.lower() == "none" else s
 
 
-def _add_field(group, cls, f, dest: str, choices: dict[str, tuple[str, ...]]) -> None:
+def _add_field(group, cls, f, dest: str, choices: dict[str, tuple[str, ...]],
+               default_protocol: str = TrainConfig.protocol) -> None:
     tp = get_type_hints(cls)[f.name]
     flag = "--" + f.name.replace("_", "-")
-    help_text = field_docs(cls).get(f.name, "")
+    doc = field_docs(cls).get(f.name, "").replace("%", "%%")  # argparse %-formats help text
+    help_text = f"{doc} ({default_text(cls, f.name, default_protocol)})".lstrip()
     if tp is bool:
         group.add_argument(flag, dest=dest, action=argparse.BooleanOptionalAction, default=None, help=help_text)
         return
@@ -79,12 +105,13 @@ def add_model_arguments(p: argparse.ArgumentParser, skip: tuple[str, ...] = ()) 
             _add_field(m, ModelConfig, f, MODEL_DEST_PREFIX + f.name, model_choices())
 
 
-def add_config_arguments(p: argparse.ArgumentParser) -> None:
-    """One flag per TrainConfig and ModelConfig field (defaults unset: unset fields come from the protocol)."""
+def add_config_arguments(p: argparse.ArgumentParser, default_protocol: str = TrainConfig.protocol) -> None:
+    """One flag per TrainConfig and ModelConfig field (defaults unset: unset fields come from the protocol, which
+    is default_protocol when --protocol is not given)."""
     g = p.add_argument_group("run configuration (unset fields come from --protocol)")
     for f in dataclasses.fields(TrainConfig):
         if f.name != "model":
-            _add_field(g, TrainConfig, f, f.name, CHOICES)
+            _add_field(g, TrainConfig, f, f.name, CHOICES, default_protocol)
     add_model_arguments(p)
 
 

@@ -183,7 +183,7 @@ def _add_report_parser(sub, name: str, help: str, out_help: str, runs_help: str)
     r = sub.add_parser(name, help=help)
     r.add_argument("--out", metavar="DIR", help=out_help)
     r.add_argument("--runs", metavar="DIR", help=runs_help)
-    add_config_arguments(r)
+    add_config_arguments(r, default_protocol="cpu-sweep")  # the protocol the study's runs were trained with
     return r
 
 
