@@ -10,9 +10,9 @@ from pathlib import Path
 
 import torch
 from torch import Tensor
-from tqdm import tqdm
 
 from envs.atomic_files import atomic_write_text
+from envs.progress import progress_bar
 
 from .batches import EvalWindows, TrainBatches
 from .contacts import ball_classes, p1_by_class
@@ -100,7 +100,7 @@ def evaluate_model(model, cfg: TrainConfig, progress: bool = True) -> dict:
     t0 = time.perf_counter()
     # `random` hourglass inputs: the same draws at every evaluation of the run (seeds.py: random_input_eval).
     model.reseed_random_input(random_input_seed(cfg.seed, "eval"))
-    bar = tqdm(total=len(windows), desc="eval", unit="window", disable=not progress)
+    bar = progress_bar(total=len(windows), desc="eval", unit="window", disable=not progress)
     device = next(model.parameters()).device
     for pixels, boxes in windows.batches(cfg.eval_batch_size):
         window = split_window(pixels.to(device), boxes.to(device), cfg.t_ref)

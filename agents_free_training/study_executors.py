@@ -21,9 +21,8 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
-from tqdm import tqdm
-
 from envs.dir_lock import DirLock
+from envs.progress import progress_bar
 from kernels.simb_errors import SimbError
 
 from .batches import dataset_dir, ensure_dataset
@@ -177,7 +176,7 @@ class LocalExecutor:
 
     def run(self, jobs: list[Job], progress: bool, desc: str) -> list[Outcome]:
         outcomes = []
-        bar = tqdm(jobs, desc=desc, unit="run", disable=not progress)
+        bar = progress_bar(jobs, desc=desc, unit="run", disable=not progress)
         for job in bar:
             bar.set_postfix_str(job.name)
             outcomes.append(run_job(job))
@@ -304,7 +303,7 @@ class RayExecutor:
         cwd = os.getcwd()
         outcomes: dict[str, Outcome] = {}
         pending: dict = {}
-        bar = tqdm(total=len(jobs), desc=desc, unit="run", disable=not progress)
+        bar = progress_bar(total=len(jobs), desc=desc, unit="run", disable=not progress)
         try:
             pending = {remote.remote(job, cwd): job for job in jobs}
             while pending:

@@ -11,10 +11,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from tqdm import tqdm
 
 from envs.atomic_files import atomic_write_text
 from envs.dir_lock import LOCK_FILE, DirLock
+from envs.progress import progress_bar
 
 from .batches import TrainBatches
 from .distributed import World
@@ -252,8 +252,8 @@ class Trainer:
                   f"batch {cfg.batch_size}, T_pred {cfg.t_pred}, source {cfg.source}")
         model.train()
         step_model, step_kw = (model, {}) if world is None else (world.wrap(model), {"loss_mean": world.mean_loss})
-        bar = tqdm(total=cfg.steps, initial=start, desc=f"train {self.run_dir.name}", unit="step",
-                   disable=not self.progress, dynamic_ncols=True)
+        bar = progress_bar(total=cfg.steps, initial=start, desc=f"train {self.run_dir.name}", unit="step",
+                           disable=not self.progress, dynamic_ncols=True)
         last_loss = float("nan")
         nonfinite_steps, nonfinite_params = 0, 0
         t_log, n_log, wait_log = time.perf_counter(), 0, 0.0

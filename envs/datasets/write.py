@@ -37,6 +37,7 @@ from kernels.videos import placed_scenes
 
 from ..atomic_files import atomic_write_json
 from ..dir_lock import LOCK_FILE, DirLock, SharedDirLock
+from ..progress import progress_bar
 from .executors import EXECUTORS, _import_ray, _run_chunks
 from .format import (CHUNK_DIR, FORMAT, KEYS, META_KEY, STAGING_SUFFIX, _MARKER, _SIMB_FILES, GenerateRequest,
                      _differences, _done_chunks, _flat, _short, dataset_fields, default_chunk_size,
@@ -262,11 +263,9 @@ class _Target:
                executor: str, desc: str = "") -> None:
         """Generate the pending chunks (of `share`, which the progress bar counts)."""
         req, root = self.req, self.root
-        from tqdm import tqdm
-
         total = self.videos(share)
-        bar = tqdm(total=total, initial=total - self.videos(pending), unit="video",
-                   desc=f"generate {req.preset}/{req.split}{desc}", disable=not progress)
+        bar = progress_bar(total=total, initial=total - self.videos(pending), unit="video",
+                           desc=f"generate {req.preset}/{req.split}{desc}", disable=not progress)
         try:
             _run_chunks([(str(root), req, c) for c in pending], workers, bar, executor)
         except (OSError, BrokenProcessPool) as e:
