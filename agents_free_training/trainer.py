@@ -293,6 +293,8 @@ class Trainer:
                     log_record(logger, rec)
                     t_log, n_log, wait_log = now, 0, 0.0
                 if self.main and (done % cfg.checkpoint_every == 0 or done == cfg.steps):
+                    if logger is not None:  # on disk before the checkpoint: a kill after it must not lose them
+                        logger.flush()
                     self._save(model, opt, schedule, done, wall, wait, last_loss)
                 bar.set_postfix(loss=f"{last_loss:.4g}", refresh=False)
                 bar.update(1)
@@ -304,6 +306,8 @@ class Trainer:
         finally:
             bar.close()
             batches.close()
+            if logger is not None:
+                logger.close()
         if world is not None:
             world.check_replicas(model)
         return self._result(last_loss, wall, wait)
