@@ -12,6 +12,7 @@ import torch
 from torch import Tensor
 
 from envs.atomic_files import atomic_write_text
+from envs.dir_lock import DirLock
 from envs.progress import progress_bar
 
 from .batches import EvalWindows, TrainBatches
@@ -151,6 +152,15 @@ def evaluate_run(run_dir: str | os.PathLike, progress: bool = True, overrides: d
     mlflow) also log the numbers there, as eval/<name> at the checkpoint's step (run_logger.log_evaluation)."""
     check_logger(logger)
     run_dir = Path(run_dir)
+    if not run_dir.is_dir():  # the lock needs the folder; what is wrong with it is the loader's to say
+        return _evaluate_run(run_dir, progress, overrides, logger)
+    # Under the run's lock: a run being trained (its checkpoint about to move on) or evaluated by another process
+    # is refused in one line, not evaluated half-way or written over.
+    with DirLock(run_dir, "evaluating the run"):
+        return _evaluate_run(run_dir, progress, overrides, logger)
+
+
+def _evaluate_run(run_dir: Path, progress: bool, overrides: dict | None, logger: str) -> dict:
     model, cfg, ckpt = load_trained_model_and_checkpoint(run_dir)
     step = int(ckpt["step"])
     if overrides:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.metadata
+import io
 import json
 import os
 import platform
@@ -131,8 +132,13 @@ def run_meta(cfg: TrainConfig, train_dataset: Path | None = None) -> dict:
 
 
 def atomic_torch_save(obj, path: Path) -> None:
-    """torch.save through a temporary file: a kill leaves the old checkpoint or the new one, never half of one."""
-    atomic_write(path, lambda tmp: torch.save(obj, tmp))
+    """torch.save through a temporary file: a kill leaves the old checkpoint or the new one, never half of one.
+
+    Serialised in memory, then written as bytes: torch.save straight to a full disk raises a RuntimeError that
+    names neither the disk nor the file, where a plain write raises OSError(ENOSPC) with the file's name."""
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
+    atomic_write(path, lambda tmp: tmp.write_bytes(buffer.getbuffer()))
 
 
 def read_json(path: Path, what: str) -> dict:

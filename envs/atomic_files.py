@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import secrets
@@ -33,3 +34,18 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
 
 def atomic_write_json(path: str | os.PathLike, obj: dict) -> None:
     atomic_write_text(path, json.dumps(obj, indent=1))
+
+
+DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EDQUOT)
+"""No space left on the device, and a disk quota exceeded: the same to a user."""
+
+
+def is_disk_full(e: BaseException) -> bool:
+    """Whether an error is a full disk: an OSError with its errno, or the error of a library that reports it only in
+    its text (torch's memory-mapped storages raise RuntimeError '... No space left on device (28)'; HDF5 names
+    'errno = 28')."""
+    if isinstance(e, OSError) and e.errno in DISK_FULL_ERRNOS:
+        return True
+    text = str(e)
+    return isinstance(e, (OSError, RuntimeError)) and any(
+        os.strerror(n) in text or f"errno = {n}," in text for n in DISK_FULL_ERRNOS)

@@ -13,7 +13,7 @@ import pytest
 from agents_free_training.cli import main
 from kernels import preset
 from envs.datasets.export_rpin import export_rpin
-from envs.datasets.read import read_videos
+from envs.datasets.read import dataset_meta, read_videos
 from envs.datasets.write import generate_dataset
 from kernels.simb_errors import SimbError
 
@@ -72,6 +72,28 @@ def test_an_export_is_not_overwritten_without_force(tmp_path, dataset):
     (tmp_path / "val" / "notes.txt").write_text("mine")
     with pytest.raises(SimbError, match="holds files an export does not write \\(notes.txt\\)"):
         export_rpin(dataset, tmp_path, split="val", force=True)
+
+
+def test_a_forced_export_stopped_midway_reads_as_unfinished_and_the_plain_command_finishes_it(tmp_path, dataset,
+                                                                                                 monkeypatch):
+    """A forced re-export replaced the folder first and the .hkl last: stopped between, the old .hkl stood beside
+    half of the new annotations, an export that looked finished."""
+    pytest.importorskip("hickle")
+    import envs.datasets.export_rpin as export_mod
+
+    export_rpin(dataset, tmp_path, split="val")
+
+    def stops(*args, **kwargs):
+        raise KeyboardInterrupt  # a kill midway, after the folder was emptied
+
+    monkeypatch.setattr(export_mod, "read_videos", stops)
+    with pytest.raises(KeyboardInterrupt):
+        export_rpin(dataset, tmp_path, split="val", force=True)
+    assert not (tmp_path / "val.hkl").exists()
+    monkeypatch.undo()
+    export_rpin(dataset, tmp_path, split="val")  # unfinished: replaced without force
+    videos = dataset_meta(dataset)["videos"]
+    assert (tmp_path / "val.hkl").exists() and len(glob(str(tmp_path / "val" / "*.pkl"))) == videos
 
 
 def test_without_hickle_the_command_says_which_extra_to_install(tmp_path, dataset, monkeypatch, capsys):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 
+from envs.atomic_files import is_disk_full
 from kernels.simb_errors import SimbError
 
 from .config_flags import flag_for_fields, message_for_cli
@@ -23,6 +24,12 @@ LIBRARY_FIELD_FLAGS = {
 
 
 
+def disk_full_line(e: BaseException) -> str:
+    """One line for a full disk, naming the file being written where the error knows it."""
+    where = f" (writing {e.filename})" if isinstance(e, OSError) and e.filename else ""
+    return f"No space left on device{where}; free some space, then rerun the same command"
+
+
 def main(argv: list[str] | None = None) -> int:
     parser, subparsers = build_parser()
     try:
@@ -38,6 +45,11 @@ def main(argv: list[str] | None = None) -> int:
         message = message_for_cli(str(e), flags)
         print(f"simb {a.command}: error: {message}", file=sys.stderr)
         return getattr(e, "exit_status", 2)
+    except (OSError, RuntimeError) as e:
+        if not is_disk_full(e):
+            raise
+        print(f"simb {a.command}: error: {disk_full_line(e)}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print(f"simb {a.command}: interrupted; rerun the same command to resume", file=sys.stderr)
         return 130

@@ -19,17 +19,23 @@ hickle lays out (its group, attributes and type table are hickle's own), so ``hi
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import importlib
+import io
 import os
 import pickle
 import re
 import shutil
+import sys
 from pathlib import Path
 
 import numpy as np
 
 from kernels.simb_errors import SimbError
 
+from ..atomic_files import is_disk_full
+from ..dir_lock import DirLock
 from .read import dataset_meta, read_videos
 
 EXPORT_FORMATS = ("rpin",)
@@ -58,8 +64,9 @@ def default_chunk_videos(frames: int, height: int, width: int, budget_bytes: int
 def export_rpin(root: str | os.PathLike, out: str | os.PathLike, split: str | None = None,
                 chunk_videos: int | None = None, force: bool = False) -> Path:
     """Write dataset `root` as RPIN's SimB split `split` (default: the dataset's own split) under `out`; returns
-    the .hkl path. Refuses (SimbError) an incomplete dataset, or an existing export unless force."""
-    hickle, h5py = import_hickle()
+    the .hkl path. Refuses (SimbError) an incomplete dataset, or an existing export unless force; an unfinished
+    one (killed, or stopped by a full disk) is replaced."""
+    import_hickle()
     meta = dataset_meta(root)
     if not meta.get("complete"):
         raise SimbError(f"root={str(root)!r}: incomplete dataset; finish it with the same generate command first")
@@ -74,15 +81,63 @@ def export_rpin(root: str | os.PathLike, out: str | os.PathLike, split: str | No
     if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
         raise SimbError(f"chunk_videos={chunk!r}: must be an integer >= 1")
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise SimbError(f"out={str(out)!r}: exists and is not a directory")
+    out.mkdir(parents=True, exist_ok=True)
+    with DirLock(out, "exporting a dataset"):  # two exports into one folder would interleave their files
+        return _export_locked(root, out, split, chunk, force, (V, T, H, W, N), float(sc["radius"]))
+
+
+def _export_locked(root, out: Path, split: str, chunk: int, force: bool, sizes: tuple, radius: float) -> Path:
     hkl, folder = out / f"{split}.hkl", out / split
-    if not force and (hkl.exists() or folder.exists()):
-        raise SimbError(f"out={str(out)!r}: already holds {hkl.name if hkl.exists() else folder.name}; "
-                        f"use force to replace it")
+    # The .hkl is renamed in place last: an export without it (killed, or out of disk space) is unfinished, and
+    # the same command replaces it without --force. A finished one is kept unless forced.
+    if not force and hkl.exists():
+        raise SimbError(f"out={str(out)!r}: already holds {hkl.name}; use force to replace it")
+    hkl.unlink(missing_ok=True)  # forced: from here on the export reads as unfinished until it is whole again
     if folder.exists():
         _remove_export_folder(folder)
     folder.mkdir(parents=True)
-    shapes = {"X": ((V, T, H, W, 3), np.float32), "y": ((V, T, N, 2), np.float64), "r": ((V, N), np.float64)}
     partial = hkl.with_name(hkl.name + ".partial")
+    failed, noise, hook = None, io.StringIO(), sys.unraisablehook
+    sys.unraisablehook = _quiet_hdf5_close(hook)
+    try:
+        # h5py prints a traceback for each of its objects that cannot close once the disk is full: kept from the
+        # user when that is the error (the one line below says it), passed on otherwise.
+        with contextlib.redirect_stderr(noise):
+            try:
+                _write_export(root, partial, folder, chunk, sizes, radius)
+            except (OSError, RuntimeError) as e:
+                if not is_disk_full(e):
+                    raise
+                failed = (f"out={str(out)!r}: No space left on device writing {partial.name}; free some space, then "
+                          f"rerun the same command")
+            gc.collect()  # the failed file's objects close here, inside the redirection
+    finally:
+        sys.unraisablehook = hook
+        if failed is None:
+            sys.stderr.write(noise.getvalue())
+    if failed:
+        partial.unlink(missing_ok=True)
+        raise SimbError(failed)
+    os.replace(partial, hkl)
+    return hkl
+
+
+def _quiet_hdf5_close(hook):
+    """An unraisable-exception hook that drops h5py's objects' failures to close (they raise in __dealloc__ once the
+    disk is full) and passes anything else on."""
+    def quiet(unraisable) -> None:
+        if "h5py" not in repr(getattr(unraisable, "object", "")):
+            hook(unraisable)
+    return quiet
+
+
+def _write_export(root, partial: Path, folder: Path, chunk: int, sizes: tuple, radius: float) -> None:
+    """The hickle file (at `partial`) and the box annotations, one chunk of videos at a time."""
+    hickle, h5py = import_hickle()
+    V, T, H, W, N = sizes
+    shapes = {"X": ((V, T, H, W, 3), np.float32), "y": ((V, T, N, 2), np.float64), "r": ((V, N), np.float64)}
     # hickle lays out the dict (group, per-key attributes, type table) with one-video stand-ins; each stand-in is
     # then replaced by a full-size dataset with the same attributes, filled one chunk at a time.
     hickle.dump({k: np.zeros((1, *shape[1:]), dtype) for k, (shape, dtype) in shapes.items()}, partial, mode="w")
@@ -95,7 +150,7 @@ def export_rpin(root: str | os.PathLike, out: str | os.PathLike, split: str | No
             ds = group.create_dataset(name, shape=shape, dtype=dtype)
             for k, v in attrs.items():
                 ds.attrs[k] = v
-        radii = np.full((chunk, N), float(sc["radius"]))  # [chunk, N]
+        radii = np.full((chunk, N), radius)  # [chunk, N]
         index = np.broadcast_to(np.arange(N, dtype=np.float64)[None, :, None], (T, N, 1))  # [T, N, 1]
         for v0 in range(0, V, chunk):
             v1 = min(V, v0 + chunk)
@@ -109,8 +164,6 @@ def export_rpin(root: str | os.PathLike, out: str | os.PathLike, split: str | No
                 rois = np.concatenate([index, boxes.astype(np.float64)], -1)
                 with open(folder / f"{video:05d}.pkl", "wb") as fh:  # [T, N, 5]
                     pickle.dump(rois, fh, pickle.HIGHEST_PROTOCOL)
-    os.replace(partial, hkl)
-    return hkl
 
 
 def _remove_export_folder(folder: Path) -> None:
