@@ -8,8 +8,6 @@ damaged input datasets, tests/test_cli_damaged_datasets.py."""
 
 from __future__ import annotations
 
-import contextlib
-import errno
 import hashlib
 import json
 import os
@@ -27,6 +25,7 @@ from agents_free_training.cli import main
 from envs.datasets import verify
 from envs.datasets.write import generate_dataset
 from envs.dir_lock import LOCK_FILE, DirLock
+from full_disk import fill, tmpfs
 from kernels.scene_config import preset
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -181,29 +180,6 @@ def test_sigkill_of_the_main_process_then_the_same_command_finishes_the_output(n
 
 
 # --------------------------------------------------------------------------------------------------------------------
-@contextlib.contextmanager
-def tmpfs(path: Path, size: str):
-    """A small tmpfs at path (root only); skips the test where mounting is not allowed."""
-    path.mkdir(parents=True, exist_ok=True)
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)], capture_output=True)
-    if r.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.decode().strip()}")
-    try:
-        yield path
-    finally:
-        subprocess.run(["umount", "-l", str(path)], check=False)
-
-
-def fill(mnt: Path, leave_bytes: int) -> Path:
-    """Fill the filesystem at mnt until leave_bytes are free; returns the filler file."""
-    filler = mnt / "filler"
-    left = shutil.disk_usage(mnt).free - leave_bytes
-    with open(filler, "wb") as f:
-        while left > 0:
-            left -= f.write(b"\1" * min(left, 1 << 20))
-    return filler
-
-
 @pytest.mark.parametrize("name", NAMES)
 def test_a_full_disk_is_one_line_and_the_same_command_then_finishes(name, ctx, tmp_path, capsys, monkeypatch):
     """The output's filesystem full mid-write: one line naming the full disk (no traceback), no temporary left

@@ -3,7 +3,6 @@ before the new dataset is complete, read-only verify, disk full, worker death, l
 
 from __future__ import annotations
 
-import contextlib
 import os
 import subprocess
 import sys
@@ -19,6 +18,7 @@ from envs.datasets import executors, verify, write
 from envs.datasets import format as dataset_format
 from kernels import SimbError, preset, videos
 from envs.dir_lock import DirLock
+from full_disk import tmpfs
 
 KEYS = ["pixels", "boxes", "position", "velocity", "ball_mask", "env_mask", "borders", "bar_center", "seed", "scene_index"]
 SIMB = dict(scene_config=preset("simb"), preset_name="simb", split="train", seed=0, progress=False)
@@ -48,19 +48,6 @@ def one_line(e: BaseException) -> str:
     msg = str(e)
     assert "\n" not in msg, msg
     return msg
-
-
-@contextlib.contextmanager
-def tmpfs(path: Path, size: str):
-    """A small tmpfs at path (root only); skips the test where mounting is not allowed."""
-    path.mkdir(parents=True, exist_ok=True)
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)], capture_output=True)
-    if r.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.decode().strip()}")
-    try:
-        yield path
-    finally:
-        subprocess.run(["umount", "-l", str(path)], check=False)
 
 
 # --- item 2 and 14: validate before touching anything; replace only when the new dataset is complete -------------
