@@ -10,9 +10,10 @@ from pathlib import Path
 
 import torch
 from torch import Tensor
-from tqdm import tqdm
 
 from envs.atomic_files import atomic_write_text
+from envs.dir_lock import DirLock
+from envs.progress import progress_bar
 
 from .batches import EvalWindows, TrainBatches
 from .contacts import ball_classes, p1_by_class
@@ -100,7 +101,7 @@ def evaluate_model(model, cfg: TrainConfig, progress: bool = True) -> dict:
     t0 = time.perf_counter()
     # `random` hourglass inputs: the same draws at every evaluation of the run (seeds.py: random_input_eval).
     model.reseed_random_input(random_input_seed(cfg.seed, "eval"))
-    bar = tqdm(total=len(windows), desc="eval", unit="window", disable=not progress)
+    bar = progress_bar(total=len(windows), desc="eval", unit="window", disable=not progress)
     device = next(model.parameters()).device
     for pixels, boxes in windows.batches(cfg.eval_batch_size):
         window = split_window(pixels.to(device), boxes.to(device), cfg.t_ref)
@@ -151,6 +152,15 @@ def evaluate_run(run_dir: str | os.PathLike, progress: bool = True, overrides: d
     mlflow) also log the numbers there, as eval/<name> at the checkpoint's step (run_logger.log_evaluation)."""
     check_logger(logger)
     run_dir = Path(run_dir)
+    if not run_dir.is_dir():  # the lock needs the folder; what is wrong with it is the loader's to say
+        return _evaluate_run(run_dir, progress, overrides, logger)
+    # Under the run's lock: a run being trained (its checkpoint about to move on) or evaluated by another process
+    # is refused in one line, not evaluated half-way or written over.
+    with DirLock(run_dir, "evaluating the run"):
+        return _evaluate_run(run_dir, progress, overrides, logger)
+
+
+def _evaluate_run(run_dir: Path, progress: bool, overrides: dict | None, logger: str) -> dict:
     model, cfg, ckpt = load_trained_model_and_checkpoint(run_dir)
     step = int(ckpt["step"])
     if overrides:

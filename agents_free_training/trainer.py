@@ -11,10 +11,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from tqdm import tqdm
 
 from envs.atomic_files import atomic_write_text
 from envs.dir_lock import LOCK_FILE, DirLock
+from envs.progress import progress_bar
 
 from .batches import TrainBatches
 from .distributed import World
@@ -252,8 +252,8 @@ class Trainer:
                   f"batch {cfg.batch_size}, T_pred {cfg.t_pred}, source {cfg.source}")
         model.train()
         step_model, step_kw = (model, {}) if world is None else (world.wrap(model), {"loss_mean": world.mean_loss})
-        bar = tqdm(total=cfg.steps, initial=start, desc=f"train {self.run_dir.name}", unit="step",
-                   disable=not self.progress, dynamic_ncols=True)
+        bar = progress_bar(total=cfg.steps, initial=start, desc=f"train {self.run_dir.name}", unit="step",
+                           disable=not self.progress, dynamic_ncols=True)
         last_loss = float("nan")
         nonfinite_steps, nonfinite_params = 0, 0
         t_log, n_log, wait_log = time.perf_counter(), 0, 0.0
@@ -293,6 +293,8 @@ class Trainer:
                     log_record(logger, rec)
                     t_log, n_log, wait_log = now, 0, 0.0
                 if self.main and (done % cfg.checkpoint_every == 0 or done == cfg.steps):
+                    if logger is not None:  # on disk before the checkpoint: a kill after it must not lose them
+                        logger.flush()
                     self._save(model, opt, schedule, done, wall, wait, last_loss)
                 bar.set_postfix(loss=f"{last_loss:.4g}", refresh=False)
                 bar.update(1)
@@ -304,6 +306,8 @@ class Trainer:
         finally:
             bar.close()
             batches.close()
+            if logger is not None:
+                logger.close()
         if world is not None:
             world.check_replicas(model)
         return self._result(last_loss, wall, wait)
