@@ -90,6 +90,8 @@ TABLES = {
     "symmetry-E1": lambda root: variants(root, "E1", ["exact-precise-bn", "exact-shift-1e-2", "exact-shift-1e-2-precise-bn",
                                                       "backbone-exact-shift-1e-2", "backbone-exact-shift-1e-2-precise-bn",
                                                       "precise-bn"], ("zeros", "ones")),
+    "symmetry-E2": lambda root: variants(root, "E2", ["exact-precise-bn", "exact-shift-1e-2", "exact-shift-1e-2-precise-bn",
+                                                      "precise-bn"], ("zeros", "ones")),
     "random-E1": lambda root: variants(root, "E1", ["default", "random-share-sample", "random-share-batch",
                                                     "random-uniform"], ("random",)),
     "random-E2": lambda root: variants(root, "E2", ["default", "random-share-sample", "random-share-batch",
