@@ -18,3 +18,6 @@ PROBE_SOURCES = ("features", "hourglass_output", "hourglass_input")
 
 NORM_STATISTICS = ("calibrated", "running")
 """BatchNorm statistics in the probe's eval-mode passes: recomputed from probe batches, or the model's own."""
+
+SCALING_AXES = ("samples", "scenes", "width")
+"""What a scaling study varies: training steps (samples seen), distinct training scenes, or the backbone's width."""

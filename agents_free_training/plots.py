@@ -363,3 +363,59 @@ def by_ball_plot(entries: list[tuple[str, dict]], path: Path, experiment: str) -
     fig.tight_layout()
     save_figure(fig, path, dpi=120)
     return path
+
+
+def scaling_plot(axis: str, rows: list[dict], fits: dict[str, dict], path: Path, n_words: str,
+                 target: float | None = None) -> Path | None:
+    """A scaling study's P1 against N on log-log axes, one colour per cell: each seed's reading (small dots), the
+    seeds' mean with its spread (min to max), the fit and its bootstrap band, each cell's verdict line (0.9 x the
+    constant predictor's P1) and the extrapolation target. None when no point has a reading yet.
+
+    rows: scaling.scaling_rows; fits: cell -> scaling.scaling_fits' entry (its band: N, lo, hi)."""
+    cells = list(dict.fromkeys(r["cell"] for r in rows if any(p is not None for p in r["P1_by_seed"])))
+    if not cells:
+        return None
+    fig = Figure(figsize=(10, 4.8))
+    ax = fig.subplots()
+    lines = set()
+    for k, cell in enumerate(cells):
+        colour = LINE_COLOURS[k % len(LINE_COLOURS)]
+        mine = [r for r in rows if r["cell"] == cell]
+        for r in mine:
+            seeds = [p for p in r["P1_by_seed"] if p is not None and p > 0]
+            ax.scatter([r["N"]] * len(seeds), seeds, s=9, color=colour, alpha=0.45, lw=0)
+            if seeds:
+                mean = sum(seeds) / len(seeds)
+                ax.errorbar([r["N"]], [mean], yerr=[[mean - min(seeds)], [max(seeds) - mean]], fmt="o", ms=5,
+                            color=colour, capsize=3, mfc="white" if r.get("source") == "env" else colour)
+        fit = fits.get(cell) or {}
+        band = fit.get("band")
+        if band:
+            ax.fill_between(band["N"], band["lo"], band["hi"], color=colour, alpha=0.15, lw=0)
+        if fit.get("b") is not None:
+            n = band["N"] if band else [r["N"] for r in mine]
+            ax.plot(n, [fit["c"] + fit["a"] * x ** -fit["b"] for x in n], color=colour, lw=1.3,
+                    label=f"{cell}: c={fit['c']:.1f}, b={fit['b']:.2f}")
+        else:
+            ax.plot([], [], color=colour, marker="o", label=f"{cell} (no fit: < 3 points)")
+        line = round(0.9 * sum(r["P1_constant"] for r in mine) / len(mine), 3)
+        if line not in lines:  # one preset's cells share their test set, so their line
+            ax.axhline(line, color=FAIL_COLOUR, ls=":", lw=1,
+                       label=f"verdict line {line:.1f} (0.9 x constant; fails above)")
+            lines.add(line)
+    if target is not None:
+        ax.axvline(target, color="k", ls="--", lw=1, label=f"target: {target / 1e6:g} M samples (published)")
+    if any(r.get("source") == "env" for r in rows):
+        ax.plot([], [], "o", mfc="white", color="grey", label="live scenes (one per window)")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel(n_words)
+    ax.set_ylabel("P1 (lower is better)")
+    protocol = rows[0].get("protocol", "")
+    ax.set_title(f"Scaling study, {axis} axis ({protocol} protocol)\npoints: each seed (dots), mean and range; "
+                 f"lines: fit P1 = c + a N^-b with its 90 % bootstrap band", fontsize=9)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+    ax.grid(True, which="both", alpha=0.25)
+    fig.tight_layout()
+    save_figure(fig, path, dpi=120)
+    return path

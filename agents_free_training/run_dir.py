@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.metadata
 import json
 import os
@@ -19,7 +20,7 @@ from envs.datasets.format import generator_fingerprint, read_meta
 from .errors import StudyError
 from .model import RPCIN
 from .model_config import ModelConfig
-from .run_config import TrainConfig, bf16_support, config_json, from_dict, portable_path
+from .run_config import PROTOCOLS, TrainConfig, bf16_support, config_json, from_dict, portable_path
 
 CHECKPOINT = "checkpoint.pt"
 CONFIG = "config.json"
@@ -34,9 +35,29 @@ KNOB_LABELS = {"norm_numerics": ("numerics", "native"), "random_share": ("share"
 """Model knobs a run name carries only away from their default: field -> (the label its name part starts with, the
 default). A labelled part (`share-batch`) cannot be read as the norm (`batch`) or as another knob's value."""
 
+SCALE_LABELS = {"steps": "steps", "train_videos": "videos", "source": "source"}
+"""Run fields a scaling study varies, named in a run's name only away from their protocol's value (or, for a field
+the protocol leaves alone, TrainConfig's default): field -> the label its name part starts with (`steps-4000`)."""
+WIDTH_LABELS = {"stem_channels": "stem", "hourglass_planes": "planes", "hourglass_depth": "depth",
+                "feature_channels": "features", "state_channels": "state"}
+"""Model sizes, named in a run's name only away from ModelConfig's published default (`stem-32-planes-64`)."""
+
+
+def scale_parts(cfg: TrainConfig) -> list[str]:
+    """`<label>-<value>` for each run length, scene count, source and model size away from its default: two points of
+    a scaling study (or a curve run and a cpu-sweep cell) never share a run folder."""
+    protocol = PROTOCOLS[cfg.protocol]
+    train_defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig) if f.name in SCALE_LABELS}
+    parts = [f"{label}-{getattr(cfg, k)}" for k, label in SCALE_LABELS.items()
+             if getattr(cfg, k) != protocol.get(k, train_defaults[k])]
+    model_defaults = {f.name: f.default for f in dataclasses.fields(ModelConfig)}
+    return parts + [f"{label}-{getattr(cfg.model, k)}" for k, label in WIDTH_LABELS.items()
+                    if getattr(cfg.model, k) != model_defaults[k]]
+
 
 def cell_name(cfg: TrainConfig) -> str:
-    """Everything that tells runs apart except the seed: preset, the study's knobs, norm and protocol.
+    """Everything that tells runs apart except the seed: preset, the study's knobs, norm, run length, scenes, model
+    sizes and protocol.
 
     Knobs at their defaults are left out, so names stay short and stable; the others read `<label>-<value>`."""
     return _cell_name(cfg, labelled=True)
@@ -56,7 +77,7 @@ def _cell_name(cfg: TrainConfig, labelled: bool) -> str:
               for k, (label, default) in KNOB_LABELS.items() if getattr(m, k) != default]
     if m.norm_shift_init:
         parts.append(f"shift-{m.norm_shift_init:g}" if labelled else f"shift{m.norm_shift_init:g}")
-    return "-".join([*parts, cfg.protocol])
+    return "-".join([*parts, *scale_parts(cfg), cfg.protocol])
 
 
 def run_name(cfg: TrainConfig) -> str:

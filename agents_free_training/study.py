@@ -65,7 +65,7 @@ class Cell:
         return all(getattr(cfg.model, k) == v for k, v in self.overrides.get("model", {}).items())
 
 
-def _cell(preset: str, hourglass_input: str, padding_mode: str, bias: bool = True, padding_size: int = 1,
+def make_cell(preset: str, hourglass_input: str, padding_mode: str, bias: bool = True, padding_size: int = 1,
           row: str | None = None, col: str | None = None) -> Cell:
     name = f"{preset}-{hourglass_input}-{padding_mode}-p{padding_size}-{'bias' if bias else 'nobias'}"
     model = dict(hourglass_input=hourglass_input, padding_mode=padding_mode, hourglass_bias=bias,
@@ -76,15 +76,15 @@ def _cell(preset: str, hourglass_input: str, padding_mode: str, bias: bool = Tru
 def experiment_cells(experiment: str) -> list[Cell]:
     """The cells of one experiment."""
     if experiment == "E1":
-        return [_cell("simb", i, m, True) for i in HOURGLASS_INPUTS for m in PADDING_MODES]
+        return [make_cell("simb", i, m, True) for i in HOURGLASS_INPUTS for m in PADDING_MODES]
     if experiment == "E2":
-        return [_cell("simb", i, m, False) for i in HOURGLASS_INPUTS for m in PADDING_MODES]
+        return [make_cell("simb", i, m, False) for i in HOURGLASS_INPUTS for m in PADDING_MODES]
     if experiment == "E3":
-        return [_cell("simb", "fixed_random", m, True, p, row=m, col=f"p={p}") for m in PADDING_MODES for p in (1, 2, 3, 4)]
+        return [make_cell("simb", "fixed_random", m, True, p, row=m, col=f"p={p}") for m in PADDING_MODES for p in (1, 2, 3, 4)]
     if experiment == "E4":
-        return [_cell(s, i, "zeros", True, row=s, col=i) for s in CONTEXT_PRESETS for i in ("visual", "zeros", "fixed_random")]
+        return [make_cell(s, i, "zeros", True, row=s, col=i) for s in CONTEXT_PRESETS for i in ("visual", "zeros", "fixed_random")]
     if experiment == "E5":
-        return [_cell(s, "fixed_random", m, True, row=s, col=m) for s in CONTEXT_PRESETS for m in PADDING_MODES]
+        return [make_cell(s, "fixed_random", m, True, row=s, col=m) for s in CONTEXT_PRESETS for m in PADDING_MODES]
     raise StudyError(f"experiment={experiment!r}: not one of {', '.join(EXPERIMENTS)}")
 
 
@@ -187,15 +187,15 @@ ADOPTED = "adopted.json"
 """In a run copied from another study: where it was trained (a path relative to the study directory)."""
 
 
-def _flat(d: dict, prefix: str = "") -> dict:
+def flat_fields(d: dict, prefix: str = "") -> dict:
     """{'model': {'padding_mode': 'zeros'}} -> {'model.padding_mode': 'zeros'}: names a differing field in full."""
     flat = {}
     for key, value in d.items():
-        flat.update(_flat(value, f"{prefix}{key}.") if isinstance(value, dict) else {prefix + key: value})
+        flat.update(flat_fields(value, f"{prefix}{key}.") if isinstance(value, dict) else {prefix + key: value})
     return flat
 
 
-def _same_paths(flat: dict) -> dict:
+def same_paths(flat: dict) -> dict:
     """flat with each data location as the folder it names, from the current directory: two spellings of one folder
     (relative and absolute, or through a link) are one run."""
     return {k: os.path.realpath(v) if k in LOCATION_FIELDS and isinstance(v, str) else v for k, v in flat.items()}
@@ -223,7 +223,7 @@ def adopt_runs(experiment: str, out: str | Path, seeds: list[int], base_override
         theirs = run_folder(source / "runs", job.cfg)
         if job.run_dir.exists() or not has_results(theirs):
             continue
-        mine_fields, their_fields = (_same_paths(_flat(to_dict(c))) for c in (job.cfg, read_run_config(theirs)))
+        mine_fields, their_fields = (same_paths(flat_fields(to_dict(c))) for c in (job.cfg, read_run_config(theirs)))
         fields = sorted(k for k in mine_fields.keys() | their_fields.keys() if mine_fields.get(k) != their_fields.get(k))
         if fields:  # e.g. another --data-root or --threads: not the run this study would train
             skipped.append(f"{job.name}: its config differs: " + ", ".join(
@@ -238,7 +238,7 @@ def adopt_runs(experiment: str, out: str | Path, seeds: list[int], base_override
         try:
             if job.run_dir.exists():  # trained or adopted by another process since the check above
                 continue
-            _copy_run(theirs, source / JOBS_DIR / theirs.name, job, out)
+            copy_run(theirs, source / JOBS_DIR / theirs.name, job, out)
         finally:
             lock.release()
         adopted.append(job.name)
@@ -249,7 +249,7 @@ NOT_COPIED = shutil.ignore_patterns(LOCK_FILE, "*.tmp")
 """What an adopted run's copy leaves out: the source's lock file (the copy has its own) and half-written temporaries."""
 
 
-def _copy_run(theirs: Path, their_job: Path, job: Job, out: Path) -> None:
+def copy_run(theirs: Path, their_job: Path, job: Job, out: Path) -> None:
     """Copy one finished run (and its job log) into job.run_dir; called holding the run's job lock."""
     # Copied under a hidden name, then renamed: a kill mid-copy leaves no half run that would read as finished. The
     # job lock makes the name this process's alone, so a staging folder found here is a killed adopter's: removed.

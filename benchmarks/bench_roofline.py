@@ -1,6 +1,6 @@
 """How fast a cpu-sweep cell could be on this machine: its floating-point work against the CPU's measured peak.
 
-Counts the FLOPs of one cpu-sweep cell with torch's FlopCounterMode (convolutions and matrix products, forward and
+Counts the FLOPs of one cpu-sweep cell with torch's FlopCounterMode (agents_free_training/flops.py) (convolutions and matrix products, forward and
 backward; RoIAlign, norms, activations and Adam are not counted, so the count is a lower bound): one real training
 step of batch 32 times the protocol's steps, plus one evaluation forward per test window. Then measures what this
 machine's cores reach on the best case for its math libraries, a large float32 matrix product (oneDNN/MKL run the
@@ -25,24 +25,15 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import torch  # noqa: E402
-from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
 
+from agents_free_training.flops import eval_window_flops, eval_windows, fake_batch, train_step_flops  # noqa: E402
 from agents_free_training.run_config import resolve_config  # noqa: E402
 from agents_free_training.run_dir import build_model  # noqa: E402
 from agents_free_training.seeds import random_input_seed  # noqa: E402
 from agents_free_training.trainer import make_optimizer, train_step  # noqa: E402
-from agents_free_training.windows import split_window  # noqa: E402
 
 TARGET_CELL_MINUTES = 1.5
 """Issue 10's target for one cpu-sweep cell on this 2-core machine."""
-
-
-def fake_batch(batch: int, frames: int, balls: int = 3, size: int = 64) -> tuple[torch.Tensor, torch.Tensor]:
-    """uint8 frames [B, L, H, W, 3] and pixel boxes [B, L, N, 4]: FLOPs do not depend on what the pixels show."""
-    g = torch.Generator().manual_seed(0)
-    pixels = torch.randint(0, 256, (batch, frames, size, size, 3), dtype=torch.uint8, generator=g)
-    centres = torch.rand(batch, frames, balls, 2, generator=g) * (size - 24) + 12  # [B, L, N, 2]
-    return pixels, torch.cat([centres - 5, centres + 5], -1)
 
 
 def matmul_gflops(threads: int, n: int, repeats: int) -> float:
@@ -70,23 +61,9 @@ def main() -> None:
         a.n, a.repeats, a.train_steps = 256, 1, 1
     cores = os.cpu_count() or 1
     cfg = resolve_config({"protocol": "tiny" if a.quick else "cpu-sweep"})
-    model = build_model(cfg).train()
-    model.reseed_random_input(random_input_seed(cfg.seed, "train"))
-    opt = make_optimizer(model, cfg)
-    pixels, boxes = fake_batch(cfg.batch_size, cfg.t_ref + cfg.t_pred)
-    with FlopCounterMode(display=False) as counter:
-        train_step(model, opt, cfg, 0, pixels, boxes)
-    step_flops = counter.get_total_flops()
-
-    eval_frames = cfg.t_ref + cfg.eval_t_pred
-    windows_per_video = (cfg.frames - eval_frames) // cfg.eval_window_stride + 1
-    windows = cfg.test_videos * windows_per_video
-    model.eval()
-    e_pixels, e_boxes = fake_batch(1, eval_frames)
-    window = split_window(e_pixels, e_boxes, cfg.t_ref)
-    with torch.no_grad(), FlopCounterMode(display=False) as counter:
-        model(window.frames, window.ref_boxes, cfg.eval_t_pred)
-    eval_flops = counter.get_total_flops() * windows
+    step_flops = train_step_flops(cfg)
+    windows = eval_windows(cfg)
+    eval_flops = eval_window_flops(cfg) * windows
     cell_flops = cfg.steps * step_flops + eval_flops
     print(f"protocol {cfg.protocol}: one training step (batch {cfg.batch_size}, T_pred {cfg.t_pred}, forward + "
           f"backward) {step_flops / 1e9:.1f} GFLOP, {step_flops / cfg.batch_size / 1e9:.2f} GFLOP a sample; "
@@ -99,7 +76,10 @@ def main() -> None:
     print(f"float32 {a.n} x {a.n} matrix product: {peak_1:.1f} GFLOP/s on 1 thread, {peak_all:.1f} GFLOP/s on "
           f"{cores} threads (fastest of {a.repeats})", flush=True)
 
-    model.train()
+    model = build_model(cfg).train()
+    model.reseed_random_input(random_input_seed(cfg.seed, "train"))
+    opt = make_optimizer(model, cfg)
+    pixels, boxes = fake_batch(cfg.batch_size, cfg.t_ref + cfg.t_pred)
     torch.set_num_threads(cores)
     train_step(model, opt, cfg, 1, pixels, boxes)  # warm-up at this thread count
     times = []

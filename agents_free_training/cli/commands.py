@@ -36,6 +36,7 @@ from ..plots import feature_map_picture
 from ..probe import format_probe_table, probe_grid, probe_position, scene_frames
 from ..run_config import config_json, resolve_config
 from ..run_dir import CHECKPOINT, load_trained_model, read_json, run_name
+from ..scaling import run_scaling, scaling_plan, write_scaling_report
 from ..study import adopt_runs, run_study_jobs, select_cells, write_report
 from ..study_executors import make_executor
 from ..trainer import Trainer
@@ -235,6 +236,51 @@ def cmd_study(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     return summary.exit_status
 
 
+def listed(name: str, words: list[str] | None, kind=str, what: str = "") -> list | None:
+    """A flag's comma- or space-separated values (`--seeds 0,1`, `--seeds 0 1`) as kind, or a one-line StudyError
+    naming the value that is not one."""
+    if words is None:
+        return None
+    values = []
+    for word in (w for text in words for w in text.split(",") if w.strip()):
+        try:
+            values.append(kind(word.strip()))
+        except ValueError:
+            raise StudyError(f"{name}={word.strip()!r}: must be {what}") from None
+    return values
+
+
+def cmd_scaling(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    out = Path(a.out) if a.out else Path("studies") / f"scaling-{a.axis}"
+    if out.exists() and not out.is_dir():
+        raise StudyError(f"out={str(out)!r}: exists and is not a directory; give a study directory")
+    seeds = listed("seeds", a.seeds, int, "a whole number >= 0")
+    cells = listed("cells", a.cells)
+    budgets = listed("budgets", a.budgets, int, "a whole number of steps >= 1")
+    budget = listed("budget", [a.budget] if a.budget is not None else None, int, "a whole number of steps >= 1")
+    widths = listed("widths", a.widths, float, "a number > 0")
+    executor = make_executor(a.executor, a.address, a.cpus_per_task, a.gpus_per_task, a.max_retries)
+    base = executor.config_overrides(overrides_from_args(a))
+    plan = scaling_plan(a.axis, out, seeds, base, cells, budgets, budget[0] if budget else None,
+                        listed("scenes", a.scenes), widths)
+    if a.report_only:
+        report = write_scaling_report(a.axis, out, plan.cells if cells else None, a.runs or [])
+        summary = None
+    else:
+        if not cells:
+            raise StudyError("cells=None: give the cells to scale, e.g. --cells visual-circular,random-circular")
+        summary = run_scaling(plan, out, a.runs or [], a.reuse_runs, executor, progress=not a.quiet)
+        report = summary.report
+    print(report.read_text())
+    print(f"wrote {report}")
+    if summary is None:
+        return 0
+    print(summary.line())
+    for line in summary.details():
+        print(f"simb scaling: {line}", file=sys.stderr if line.startswith("failed") else sys.stdout)
+    return summary.exit_status
+
+
 def check_out_file(out: str | None) -> None:
     """StudyError unless `out` (an --out FILE) can be written: checked before the work whose result it keeps."""
     if out is None:
@@ -303,6 +349,6 @@ def cmd_predict(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
 COMMANDS = {"generate": cmd_generate, "verify": cmd_verify, "show": cmd_show, "train": cmd_train, "eval": cmd_eval,
             "export": cmd_export, "predict": cmd_predict,
-            "study": cmd_study, "maps": cmd_maps, "curve": cmd_curve, "probe": cmd_probe, "demo": cmd_demo, "bench": cmd_bench}
+            "study": cmd_study, "scaling": cmd_scaling, "maps": cmd_maps, "curve": cmd_curve, "probe": cmd_probe, "demo": cmd_demo, "bench": cmd_bench}
 """Subcommand name -> its function, called with the parsed flags and the subcommand's own parser (train re-emits
 its flags from it for the processes of --nproc)."""

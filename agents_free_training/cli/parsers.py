@@ -11,7 +11,7 @@ from kernels.scene_config import PRESETS, SPLIT_STREAMS
 # Only import-light modules here (no torch, warp, torchrl, matplotlib): `simb --help` and a mistyped flag answer
 # at once. The commands' bodies, and the library they call, are in .commands, which .entry imports once a
 # command runs.
-from ..cli_choices import EXPERIMENTS, LOGGERS, NORM_STATISTICS, PROBE_SOURCES, STUDY_EXECUTORS
+from ..cli_choices import EXPERIMENTS, LOGGERS, NORM_STATISTICS, PROBE_SOURCES, SCALING_AXES, STUDY_EXECUTORS
 from ..model_config import HOURGLASS_INPUTS, PADDING_MODES
 from .config_flags import add_config_arguments, add_model_arguments
 
@@ -65,6 +65,7 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
     p.add_argument("--version", action="version", version=f"simb {package_version()}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for add in (add_generate_parser, add_verify_parser, add_show_parser, add_train_parser, add_eval_parser, add_study_parser,
+                add_scaling_parser,
                 add_maps_parser, add_curve_parser, add_probe_parser, add_bench_parser, add_demo_parser, add_export_parser,
                 add_predict_parser):
         add(sub)
@@ -162,20 +163,59 @@ def add_study_parser(sub) -> argparse.ArgumentParser:
                     help="first copy in another study's finished runs that are exactly runs of this one (same config "
                          "field for field), e.g. E3 --adopt-from results/E1/default: E3's p = 1 row is E1's "
                          "fixed_random row; with --report-only, adopt and report without training")
-    st.add_argument("--executor", default="local", choices=STUDY_EXECUTORS,
-                    help="local: one run after another here (default); ray: one Ray task per run (pip install -e "
-                         ".[cluster]); runs another study process is on are skipped, failed runs reported")
-    st.add_argument("--address", metavar="ADDR",
-                    help="ray: join this Ray cluster (host:port, or auto); default: start a local Ray instance")
-    st.add_argument("--cpus-per-task", type=float, metavar="N",
-                    help="ray: CPUs each run asks for; its torch threads follow (default: --threads if given, else 1)")
-    st.add_argument("--gpus-per-task", type=float, metavar="N",
-                    help="ray: GPUs each run asks for, a fraction shares one (default 0; >0 needs --device cuda)")
-    st.add_argument("--max-retries", type=int, metavar="N",
-                    help="ray: reruns of a run whose worker died; it resumes from its checkpoint (default 3)")
+    _add_executor_arguments(st)
     _add_quiet(st)
     add_config_arguments(st)
     return st
+
+
+def _add_executor_arguments(p: argparse.ArgumentParser) -> None:
+    """--executor and the Ray options of `simb study` and `simb scaling`."""
+    p.add_argument("--executor", default="local", choices=STUDY_EXECUTORS,
+                   help="local: one run after another here (default); ray: one Ray task per run (pip install -e "
+                        ".[cluster]); runs another study process is on are skipped, failed runs reported")
+    p.add_argument("--address", metavar="ADDR",
+                   help="ray: join this Ray cluster (host:port, or auto); default: start a local Ray instance")
+    p.add_argument("--cpus-per-task", type=float, metavar="N",
+                   help="ray: CPUs each run asks for; its torch threads follow (default: --threads if given, else 1)")
+    p.add_argument("--gpus-per-task", type=float, metavar="N",
+                   help="ray: GPUs each run asks for, a fraction shares one (default 0; >0 needs --device cuda)")
+    p.add_argument("--max-retries", type=int, metavar="N",
+                   help="ray: reruns of a run whose worker died; it resumes from its checkpoint (default 3)")
+
+
+def add_scaling_parser(sub) -> argparse.ArgumentParser:
+    sc = sub.add_parser("scaling", help="a scaling study: P1 of a few cells against samples seen, distinct training "
+                                        "scenes or width, with fits (resumable; one run per point and seed)")
+    sc.add_argument("--axis", required=True, choices=SCALING_AXES,
+                    help="samples: one run per budget (--budgets); scenes: training videos or live scenes at one "
+                         "budget (--scenes, --budget); width: the backbone's planes times a factor (--widths, --budget)")
+    sc.add_argument("--cells", nargs="+", metavar="CELLS",
+                    help="cells, comma- or space-separated: <input>-<mode> (visual-circular) or a study's cell name "
+                         "(simb-visual-circular-p1-bias); needed to train, optional with --report-only")
+    sc.add_argument("--seeds", nargs="+", default=["0"], metavar="SEEDS", help="run seeds, e.g. 0,1 (default 0)")
+    sc.add_argument("--out", metavar="DIR", help="study directory (default studies/scaling-<axis>)")
+    sc.add_argument("--budgets", nargs="+", metavar="STEPS",
+                    help="samples axis: run lengths in steps of the protocol's batch, e.g. 1000,2000,4000 (default "
+                         "1000,2000,4000,8000,16000; paper 6250,...,100000)")
+    sc.add_argument("--budget", type=str, metavar="STEPS",
+                    help="scenes and width axes: the one run length (default 4000; paper 25000)")
+    sc.add_argument("--scenes", nargs="+", metavar="VIDEOS",
+                    help="scenes axis: training videos, or env for live scenes (default 100,1000,10000,env)")
+    sc.add_argument("--widths", nargs="+", metavar="FACTORS",
+                    help="width axis: factors of stem_channels and hourglass_planes (default 0.5,1,2)")
+    sc.add_argument("--runs", nargs="+", metavar="DIR",
+                    help="runs/ folders of other studies: a finished run there whose config is a point's (but for "
+                         "where it ran: threads, data root, ...) counts as that point, and the report compares "
+                         "the points this study trained itself with such runs")
+    sc.add_argument("--reuse-runs", action=argparse.BooleanOptionalAction, default=True,
+                    help="copy a --runs run in as its point instead of training it (default: yes); --no-reuse-runs "
+                         "trains every point here and the report checks it against the given run")
+    sc.add_argument("--report-only", action="store_true", help="rebuild the report from finished runs")
+    _add_executor_arguments(sc)
+    _add_quiet(sc)
+    add_config_arguments(sc)
+    return sc
 
 
 def _add_report_parser(sub, name: str, help: str, out_help: str, runs_help: str) -> argparse.ArgumentParser:
