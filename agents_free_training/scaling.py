@@ -372,26 +372,35 @@ def point_label(axis: str, cfg: TrainConfig) -> str:
     return f"{cfg.model.stem_channels / ModelConfig.stem_channels:g}"
 
 
-_model_counts: dict[str, tuple[int, float, float]] = {}
+_model_counts: dict[str, list] = {}
+"""This process's counts by model (model_counts)."""
+FLOP_COUNTS = "flop_counts.json"
+"""In a scaling study's directory: the counts its reports measured, by model (counting one takes seconds)."""
 
 
-def model_counts(cfg: TrainConfig) -> tuple[int, float, float]:
+def model_counts(cfg: TrainConfig, cache: Path | None = None) -> tuple[int, float, float]:
     """(parameters, counted training FLOPs per sample, counted FLOPs per evaluation window) of a run's model,
-    computed once per model and window length."""
+    measured once per model and window lengths, in this process and, with cache (a JSON file), across processes."""
     key = json.dumps([to_dict(cfg.model), cfg.t_pred, cfg.eval_t_pred], sort_keys=True)
+    if key not in _model_counts and cache is not None and cache.exists():
+        _model_counts.update(read_json(cache, "FLOP counts"))
     if key not in _model_counts:
-        _model_counts[key] = (parameter_count(cfg), train_sample_flops(cfg), float(eval_window_flops(cfg)))
-    return _model_counts[key]
+        _model_counts[key] = [parameter_count(cfg), train_sample_flops(cfg), float(eval_window_flops(cfg))]
+    if cache is not None and (not cache.exists() or key not in read_json(cache, "FLOP counts")):
+        known = read_json(cache, "FLOP counts") if cache.exists() else {}
+        atomic_write_text(cache, json.dumps({**known, key: _model_counts[key]}, indent=0))
+    params, train_flops, window_flops = _model_counts[key]
+    return int(params), float(train_flops), float(window_flops)
 
 
-def resource(axis: str, cfg: TrainConfig) -> float:
+def resource(axis: str, cfg: TrainConfig, cache: Path | None = None) -> float:
     """A point's N on its axis: samples seen (steps x batch); distinct training scenes (videos, or for live scenes
     one per window: steps x batch); parameters."""
     if axis == "samples":
         return float(cfg.steps * cfg.batch_size)
     if axis == "scenes":
         return float(cfg.steps * cfg.batch_size if cfg.source == "env" else cfg.train_videos)
-    return float(model_counts(cfg)[0])
+    return float(model_counts(cfg, cache)[0])
 
 
 def by_ball_means(evals: list[dict]) -> dict | None:
@@ -427,9 +436,9 @@ def scaling_rows(axis: str, cells: list[Cell], runs: list[FinishedRun], out: Pat
                 raise StudyError(f"out={str(out)!r}: cell {cell.name} has several runs of seed {twice} at one point "
                                  f"({', '.join(r.folder for r in mine if r.config.seed == twice)})")
             cfg = mine[0].config
-            params, train_flops, _ = model_counts(cfg)
-            row = {"cell": cell.name, "point": point_label(axis, cfg), "N": resource(axis, cfg), "steps": cfg.steps,
-                   "batch_size": cfg.batch_size, "samples": cfg.steps * cfg.batch_size, "source": cfg.source,
+            params, train_flops, _ = model_counts(cfg, out / FLOP_COUNTS)
+            row = {"cell": cell.name, "point": point_label(axis, cfg), "N": resource(axis, cfg, out / FLOP_COUNTS),
+                   "steps": cfg.steps, "batch_size": cfg.batch_size, "samples": cfg.steps * cfg.batch_size, "source": cfg.source,
                    "train_videos": cfg.train_videos, "stem_channels": cfg.model.stem_channels,
                    "hourglass_planes": cfg.model.hourglass_planes, "parameters": params,
                    "train_flops_per_sample": train_flops, "protocol": cfg.protocol, "preset": cfg.preset,
@@ -495,7 +504,7 @@ def reproducibility(rows: list[dict], out: Path, runs: list[str | Path]) -> list
 # --------------------------------------------------------------------------------------------------
 # Cost at paper scale
 def paper_scale_cost(axis: str, cells: list[Cell], seeds: list[int], base: dict | None = None,
-                     tflops: float = ASSUMED_GPU_TFLOPS) -> dict:
+                     tflops: float = ASSUMED_GPU_TFLOPS, cache: Path | None = None) -> dict:
     """An ESTIMATE of the same study at the paper protocol (its default points, these cells and seeds): counted FLOPs
     of training (steps x batch x FLOPs per sample) and evaluation (test windows x FLOPs per window), over an assumed
     GPU rate. Counted FLOPs leave out norms, RoIAlign and Adam, and data generation is not included: a lower bound."""
@@ -504,7 +513,7 @@ def paper_scale_cost(axis: str, cells: list[Cell], seeds: list[int], base: dict 
     total, per_point = 0.0, {}
     for point, _, job in plan.jobs:
         cfg = job.cfg
-        _, train_flops, window_flops = model_counts(cfg)
+        _, train_flops, window_flops = model_counts(cfg, cache)
         flops = cfg.steps * cfg.batch_size * train_flops + eval_windows(cfg) * window_flops
         per_point[point.label] = per_point.get(point.label, 0.0) + flops
         total += flops
@@ -640,7 +649,7 @@ def write_scaling_report(axis: str, out: str | Path, cells: list[Cell] | None = 
     seeds = sorted({s for r in rows for s in r["seeds"]})
     with_rows = [c for c in cells if any(r["cell"] == c.name for r in rows)]
     cost = paper_scale_cost(axis, with_rows, seeds_for_cost or seeds or [0],
-                            {"preset": with_rows[0].overrides["preset"]} if with_rows else None) if with_rows else None
+                            {"preset": with_rows[0].overrides["preset"]}, cache=out / FLOP_COUNTS) if with_rows else None
     cpu_rate = measured_cpu_rate(rows)
     summary = {"axis": axis, "N": N_WORDS[axis], "target": TARGET_SAMPLES if axis == "samples" else None,
                "protocol": rows[0]["protocol"] if rows else None, "cells": [c.name for c in cells],

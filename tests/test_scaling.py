@@ -1,0 +1,172 @@
+"""Scaling studies: the power-law fit and its bootstrap, a tiny study end to end through a SIGKILL and its resume,
+runs given with --runs counting as points, and bad input refused in one line."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agents_free_training.cli.entry import main
+from agents_free_training.errors import StudyError
+from agents_free_training.run_config import resolve_config
+from agents_free_training.run_dir import run_name
+from agents_free_training.scaling import axis_points, scaling_plan, select_scaling_cells
+from agents_free_training.scaling_fit import fit_points, fit_power_law
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["--protocol", "tiny", "--threads", "1", "--data-root", "data", "--quiet"]
+
+
+def synthetic(c: float, a: float, b: float, ns, seeds: int, noise: float, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    return [(n, list(c + a * n ** -b + rng.normal(0, noise, seeds))) for n in ns]
+
+
+def test_the_fit_recovers_a_known_law_and_its_interval_covers_it():
+    c, a, b = 20.0, 3000.0, 0.5
+    ns = [32e3, 64e3, 128e3, 256e3, 512e3]
+    exact = fit_power_law(np.repeat(ns, 2), np.repeat([c + a * n ** -b for n in ns], 2))
+    assert exact.c == pytest.approx(c, abs=0.05) and exact.b == pytest.approx(b, rel=0.01)
+    assert exact.a == pytest.approx(a, rel=0.02)
+    report = fit_points(synthetic(c, a, b, ns, 2, 0.3), verdict_line=60.0, target=20e6, resamples=1000)
+    truth_at_target = c + a * 20e6 ** -b
+    assert report.c["lo"] <= c <= report.c["hi"] and report.b["lo"] <= b <= report.b["hi"]
+    p = report.p1_target
+    assert p["lo"] <= truth_at_target <= p["hi"] and p["hi"] < 60.0
+    assert report.quotable and report.fitted_decades == pytest.approx(np.log10(16))
+    assert report.extrapolated_decades == pytest.approx(np.log10(20e6 / 512e3))
+    # Seeded: the same call gives the same interval.
+    again = fit_points(synthetic(c, a, b, ns, 2, 0.3), verdict_line=60.0, target=20e6, resamples=1000)
+    assert again.c == report.c and again.p1_target == report.p1_target
+
+
+def test_the_floor_is_never_negative_and_the_flags_say_what_the_data_cannot_carry():
+    # A straight fall in log-log (no floor) whose free least-squares floor would be negative: clamped to 0.
+    ns = [1e3, 2e3, 4e3, 8e3]
+    fit = fit_power_law(ns, [100 * n ** -0.3 - 2 for n in ns])
+    assert fit.c == 0.0 and fit.b > 0
+    steep = fit_points([(n, [1000 * n ** -0.5]) for n in ns], verdict_line=5.0, target=20e6, resamples=1000)
+    assert any(f.startswith("still falling steeply") for f in steep.flags)
+    spans = fit_points(synthetic(50.0, 5000.0, 0.4, ns, 3, 8.0), verdict_line=52.0, target=20e6, resamples=1000)
+    assert any(f.startswith("interval spans the verdict line") for f in spans.flags) and not spans.quotable
+    three = fit_points([(n, [10 + 100 * n ** -0.5]) for n in ns[:3]])
+    assert any(f.startswith("too few points") for f in three.flags) and not three.quotable
+    assert fit_points([(n, [1.0]) for n in ns[:2]]) is None
+
+
+def test_points_run_in_ascending_cost_and_never_share_a_run_folder(tmp_path):
+    base = {"protocol": "tiny", "data_root": "data", "threads": 1}
+    plan = scaling_plan("samples", tmp_path, [0, 1], base, ["random-circular"], budgets=[40, 3, 12])
+    assert [p.label for p in plan.points] == ["3", "12", "40"]
+    assert len({j.name for _, _, j in plan.jobs}) == 6
+    assert plan.jobs[0][2].name == "simb-random-circular-p1-bias-batch-steps-3-tiny-s0"
+    scenes = scaling_plan("scenes", tmp_path, [0], base, ["simb-visual-zeros-p1-bias"], budget=5,
+                          scenes=["4", "env"])
+    assert [j.name for _, _, j in scenes.jobs] == ["simb-visual-zeros-p1-bias-batch-steps-5-videos-4-tiny-s0",
+                                                  "simb-visual-zeros-p1-bias-batch-steps-5-source-env-tiny-s0"]
+    width = axis_points("width", "cpu-sweep", widths=[2, 0.5, 1])
+    assert [p.overrides["model"] for p in width] == [{"stem_channels": 8, "hourglass_planes": 16},
+                                                      {"stem_channels": 16, "hourglass_planes": 32},
+                                                      {"stem_channels": 32, "hourglass_planes": 64}]
+    # The protocol's own run length and the published widths leave the name as every earlier run has it.
+    assert run_name(resolve_config(base)) == "simb-visual-zeros-p1-bias-batch-tiny-s0"
+    border = select_scaling_cells("simb-border", ["visual-zeros"])
+    assert [c.name for c in border] == ["simb-border-visual-zeros-p1-bias"]
+
+
+def simb_process(args: list[str], cwd: Path) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "agents_free_training.cli", *args], cwd=cwd,
+                            env={**os.environ, "PYTHONPATH": str(ROOT)}, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+
+
+def test_a_tiny_study_killed_in_its_last_point_resumes_without_retraining_the_others(tmp_path, monkeypatch, capsys):
+    args = ["scaling", "--axis", "samples", "--cells", "visual-circular", "--seeds", "0", "--budgets", "2,3,8",
+            "--checkpoint-every", "2", "--out", "st", *TINY]
+    runs = tmp_path / "st" / "runs"
+    last = runs / "simb-visual-circular-p1-bias-batch-steps-8-tiny-s0"
+    proc = simb_process(args, tmp_path)
+    try:
+        deadline = time.monotonic() + 240
+        while not (last / "checkpoint.pt").exists():  # the 8-step run wrote its step-2 checkpoint
+            assert proc.poll() is None, f"the study exited ({proc.returncode}) first: {proc.stdout.read()[-2000:]}"
+            assert time.monotonic() < deadline, "the last point wrote no checkpoint in 240 s"
+            time.sleep(0.05)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert not (last / "results.json").exists()
+    first = sorted(p for p in runs.glob("*/checkpoint.pt") if p.parent != last)
+    assert len(first) == 2 and all((p.parent / "results.json").exists() for p in first)
+    before = {p: (p.stat().st_mtime_ns, p.read_bytes()) for p in first}
+    monkeypatch.chdir(tmp_path)
+    assert main(args) == 0  # the rerun, in this process (a second interpreter would start for ~15 s)
+    out = capsys.readouterr().out
+    assert {p: (p.stat().st_mtime_ns, p.read_bytes()) for p in first} == before  # not retrained
+    assert "3 runs" in out and "2 done before, 1 trained" in out, out[-2000:]
+    resumes = json.loads((last / "config.json").read_text())["resumes"]
+    assert resumes and resumes[0]["step"] > 0  # it went on from its checkpoint
+    summary = json.loads((tmp_path / "st" / "summary.json").read_text())
+    assert [p["steps"] for p in summary["points"]] == [2, 3, 8]
+    fit = summary["fits"]["simb-visual-circular-p1-bias"]
+    assert fit["n_points"] == 3 and fit["P1_target"] is not None and fit["resamples"] >= 1000
+    assert summary["paper_scale_cost"]["estimate"] and summary["paper_scale_cost"]["gpu_hours"] > 0
+    report = (tmp_path / "st" / "report.md").read_text()
+    assert "## Fits" in report and "Paper-scale cost (an estimate" in report
+    assert (tmp_path / "st" / "scaling_samples_P1.png").stat().st_size > 5000
+    # A run given with --runs that is a point (but ran with other threads) counts as it: nothing is trained.
+    src = next(r for r in runs.iterdir() if r.name.endswith("steps-3-tiny-s0"))
+    (tmp_path / "other").mkdir()  # the FLOP counts the first study measured (seconds each) are the same models'
+    shutil.copy(tmp_path / "st" / "flop_counts.json", tmp_path / "other")
+    assert main(["scaling", "--axis", "samples", "--cells", "visual-circular", "--budgets", "3", "--out",
+                 str(tmp_path / "other"), "--runs", str(runs), *TINY[:2], "--threads", "2", *TINY[4:]]) == 0
+    copied = tmp_path / "other" / "runs" / src.name
+    assert json.loads((copied / "adopted.json").read_text())["from"] == os.path.relpath(src, tmp_path / "other")
+    assert (copied / "results.json").read_text() == (src / "results.json").read_text()
+
+
+BAD = [
+    (["--axis", "time"], "argument --axis: invalid choice: 'time'"),
+    (["--axis", "samples", "--budgets", "1000,0"], "--budgets 0: must be a whole number >= 1"),
+    (["--axis", "samples", "--budgets", "-5"], "--budgets -5: must be a whole number >= 1"),
+    (["--axis", "samples", "--budgets", "1000,2.5"], "--budgets '2.5': must be a whole number of steps >= 1"),
+    (["--axis", "scenes", "--budget", "x"], "--budget 'x': must be a whole number of steps >= 1"),
+    (["--axis", "width", "--widths", "0.5,0"], "--widths 0.0: a width factor must be a number > 0"),
+    (["--axis", "width", "--widths", "-1"], "--widths -1.0: a width factor must be a number > 0"),
+    (["--axis", "width", "--widths", "0.3"], "--widths 0.3: stem_channels 16 x 0.3 = 4.8 is not a whole number"),
+    (["--axis", "samples", "--cells", "nope-circular"], "--cells ['nope-circular']: not a cell of preset simb"),
+    (["--axis", "samples", "--steps", "100"], "--steps 100: set by the scaling study's samples axis"),
+    (["--axis", "scenes", "--scenes", "100,lots"], "--scenes 'lots': must be a whole number of training videos"),
+    (["--axis", "samples", "--seeds", "0,a"], "--seeds 'a': must be a whole number >= 0"),
+]
+
+
+@pytest.mark.parametrize("args,message", BAD, ids=[" ".join(a) for a, _ in BAD])
+def test_bad_input_is_one_line_and_exit_2(args, message, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    cells = [] if "--cells" in args else ["--cells", "visual-circular"]
+    assert main(["scaling", *args, *cells, *TINY]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
+    assert not (tmp_path / "studies").exists()  # nothing trained, nothing written
+
+
+def test_a_study_without_cells_or_a_report_without_a_study_is_one_line(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert main(["scaling", "--axis", "samples", *TINY]) == 2
+    assert "--cells None: give the cells to scale" in capsys.readouterr().err
+    assert main(["scaling", "--axis", "samples", "--report-only", "--out", "none", *TINY]) == 2
+    assert "no such directory: no scaling study there" in capsys.readouterr().err
+    with pytest.raises(StudyError, match="seeds=\\[0, 0\\]: give each seed once"):
+        scaling_plan("samples", tmp_path, [0, 0], {"protocol": "tiny"}, ["visual-circular"])
