@@ -3,6 +3,7 @@ padding mode, and a test window's true and predicted ball paths (plots.py draws 
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import NamedTuple
 
@@ -13,8 +14,8 @@ from kernels.videos import render_videos
 
 from .batches import EvalWindows
 from .model_config import HOURGLASS_INPUTS, PADDING_MODES
-from .run_config import resolve_config
-from .run_dir import CHECKPOINT, build_model, load_trained_model, run_folder
+from .run_config import TrainConfig, resolve_config
+from .run_dir import CHECKPOINT, build_model, cell_name, load_trained_model, run_folder
 from .seeds import PICTURE_SCENE_SEED, random_input_seed
 from .windows import normalise_boxes, split_window, to_model_frames
 
@@ -40,6 +41,19 @@ class FeatureMapGrid(NamedTuple):
     """Model knobs given beside the grid's own (they change every panel, so the title names them)."""
 
 
+def trained_run(runs_dir: str | Path, cfg: TrainConfig) -> Path | None:
+    """The trained run of cfg's cell under runs_dir: the one of the protocol's own length, else the longest run of
+    the cell trained with another `--steps` (whose name carries its length); None when there is none."""
+    run = run_folder(runs_dir, cfg)
+    if (run / CHECKPOINT).exists():
+        return run
+    stem = re.escape(cell_name(cfg).removesuffix(f"-{cfg.protocol}"))
+    lengths = re.compile(f"{stem}-steps-([0-9]+)-{re.escape(cfg.protocol)}-s{cfg.seed}")
+    found = [(int(m.group(1)), p) for p in Path(runs_dir).glob("*") if (m := lengths.fullmatch(p.name))
+             and (p / CHECKPOINT).exists()]
+    return max(found)[1] if found else None
+
+
 @torch.no_grad()
 def feature_map_grid(preset: str = "simb", runs_dir: str | Path | None = None, seed: int = 0,
                      protocol: str = "cpu-sweep", channels: int = 3, bias: bool = True,
@@ -57,8 +71,8 @@ def feature_map_grid(preset: str = "simb", runs_dir: str | Path | None = None, s
         for mode in PADDING_MODES:
             knobs = {**(model_overrides or {}), "hourglass_input": hin, "padding_mode": mode, "hourglass_bias": bias}
             cfg = resolve_config({"preset": preset, "seed": seed, "protocol": protocol, "model": knobs})
-            run = run_folder(runs_dir, cfg) if runs_dir else None
-            if run is not None and (run / CHECKPOINT).exists():
+            run = trained_run(runs_dir, cfg) if runs_dir else None
+            if run is not None:
                 model, _, step = load_trained_model(run)
                 sources[(hin, mode)] = f"trained {step} steps"
             else:
