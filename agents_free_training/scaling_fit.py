@@ -120,7 +120,8 @@ class FitReport:
     def quotable(self) -> bool:
         """Whether the report may quote the extrapolated P1 (a fit that is good and whose interval sits on one side
         of the verdict line)."""
-        return not any(f.startswith(("poor fit", "too few", "b at the edge", "interval spans")) for f in self.flags)
+        return not any(f.startswith(("poor fit", "too few", "b at the edge", "interval spans", "P1 rises"))
+                       for f in self.flags)
 
     def as_dict(self) -> dict:
         f = self.fit
@@ -189,6 +190,8 @@ def fit_flags(r: FitReport, verdict_line: float | None) -> list[str]:
         flags.append(f"poor fit: the point means sit {100 * r.rms:.0f} % (rms) from it")
     if r.fit.b in (float(B_GRID[0]), float(B_GRID[-1])):
         flags.append(f"b at the edge of its range ({r.fit.b:g}): the data do not fix the exponent")
+    if r.fit.a_ref < 0:
+        flags.append("P1 rises with N (a < 0): the law's floor is a ceiling here")
     if r.c is None:
         flags.append("too few points in every resample: no interval")
     p = r.p1_target
