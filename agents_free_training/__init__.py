@@ -13,9 +13,12 @@ Layout, lowest layer first (each module imports only from modules above it in th
 - distributed: one run on K processes (torchrun): sharded random maps, the --nproc launcher.
 - contacts: wall and bar contacts read from velocities, P1 by ball class (contact, free, rest).
 - trainer (train_step, Trainer), evaluate (P1/P2), probe (ridge read-out of position).
+- flops: a model's counted FLOPs per training sample and evaluation window, and its parameters.
+- scaling_fit: P1(N) = c + a N^(-b) by least squares, and its bootstrap over points and seeds.
 - study_executors: one job per (cell, seed) under a lock, run in this process or as Ray tasks (optional extra).
 - figure_data: what the pictures of models show.   plots: every figure, drawn from what it is handed.
 - study: E1-E5 cells and reports.   learning_curve: P1 against training steps.
+- scaling: scaling studies (samples seen, training scenes, width): points as study jobs, fits, report.
 - demo: the README's quick job.   findings: results/README.md's tables, index and study figure from the committed
   files.
 - cli/: the command line: parsers (one function per subcommand; light imports only, so --help is instant),
