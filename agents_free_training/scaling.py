@@ -36,8 +36,8 @@ from .plots import by_ball_plot, scaling_plot
 from .run_config import PROTOCOLS, TrainConfig, to_dict
 from .run_dir import CONFIG, RESULTS, read_json, read_run_config, run_folder
 from .scaling_fit import fit_points
-from .study import (Cell, FinishedRun, check_eval, copy_run, finished_runs, flat_fields, make_cell, same_paths,
-                    summarise_seeds, verdict_of)
+from .study import (Cell, FinishedRun, StudySummary, check_eval, copy_run, finished_runs, flat_fields, make_cell,
+                    same_paths, summarise_seeds, verdict_of)
 from .study_executors import JOBS_DIR, Job, LocalExecutor, Outcome, ensure_datasets, evaluated, has_results
 
 AXES = SCALING_AXES
@@ -289,42 +289,8 @@ def adopt_given(job: Job, given: GivenRun, out: Path) -> bool:
 
 # --------------------------------------------------------------------------------------------------
 # Running
-@dataclass
-class ScalingSummary:
-    """What one run_scaling call did."""
-
-    axis: str
-    report: Path
-    executor: str
-    outcomes: list[Outcome]
-    wall_s: float
-
-    @property
-    def failed(self) -> list[Outcome]:
-        return [o for o in self.outcomes if o.status == "failed"]
-
-    @property
-    def exit_status(self) -> int:
-        return (self.failed[0].exit_status or 1) if self.failed else 0
-
-    def line(self) -> str:
-        counts = {}
-        for o in self.outcomes:
-            counts[o.status] = counts.get(o.status, 0) + 1
-        parts = ", ".join(f"{n} {s}" for s, n in counts.items()) or "nothing to do"
-        text = f"scaling {self.axis} ({self.executor}): {len(self.outcomes)} runs in {self.wall_s:.0f} s: {parts}"
-        if counts.get("running elsewhere"):
-            text += " (those join the report once they finish: rerun, or --report-only)"
-        return text
-
-    def details(self) -> list[str]:
-        jobs = self.report.parent / JOBS_DIR
-        return [f"{o.status}: {o.run}: {o.message} (log: {jobs / o.run / 'task.log'})" for o in self.outcomes
-                if o.status in ("running elsewhere", "failed")]
-
-
 def run_scaling(plan: ScalingPlan, out: str | Path, runs: list[str | Path] = (), reuse: bool = True,
-                executor=None, progress: bool = True) -> ScalingSummary:
+                executor=None, progress: bool = True) -> StudySummary:
     """Train and evaluate every job of the plan that has no results yet, point by point (ascending cost), rebuilding
     the report after each point. A job whose run is given under `runs` (same config but for execution fields) is
     copied in instead of trained when reuse is set; without reuse it is trained and the report compares the two."""
@@ -351,8 +317,8 @@ def run_scaling(plan: ScalingPlan, out: str | Path, runs: list[str | Path] = (),
             ensure_datasets([j.cfg for j in left], progress)
             outcomes += executor.run(left, progress, f"scaling {plan.axis} {point.label}")
         report = write_scaling_report(plan.axis, out, plan.cells, runs)
-    return ScalingSummary(plan.axis, report or write_scaling_report(plan.axis, out, plan.cells, runs),
-                          executor.name, outcomes, time.perf_counter() - t0)
+    return StudySummary(plan.axis, report or write_scaling_report(plan.axis, out, plan.cells, runs), executor.name,
+                        outcomes, time.perf_counter() - t0, kind="scaling")
 
 
 # --------------------------------------------------------------------------------------------------

@@ -107,6 +107,8 @@ class StudySummary:
     executor: str
     outcomes: list[Outcome]
     wall_s: float
+    kind: str = "study"
+    """What ran: "study" (experiment: E1-E5) or "scaling" (experiment: the axis)."""
 
     def count(self, status: str) -> int:
         return sum(o.status == status for o in self.outcomes)
@@ -121,9 +123,11 @@ class StudySummary:
         return (self.failed[0].exit_status or 1) if self.failed else 0
 
     def line(self) -> str:
-        """One line: how many runs were trained, found done, left to another process, failed."""
-        counts = ", ".join(f"{self.count(s)} {s}" for s in STATUSES)
-        text = f"study {self.experiment} ({self.executor}): {len(self.outcomes)} runs in {self.wall_s:.0f} s: {counts}"
+        """One line: how many runs were trained, found done, left to another process, failed (and any other outcome,
+        e.g. a scaling study's runs adopted from --runs)."""
+        others = dict.fromkeys(o.status for o in self.outcomes if o.status not in STATUSES)
+        counts = ", ".join(f"{self.count(s)} {s}" for s in (*STATUSES, *others))
+        text = f"{self.kind} {self.experiment} ({self.executor}): {len(self.outcomes)} runs in {self.wall_s:.0f} s: {counts}"
         if self.count("running elsewhere"):
             text += " (those join the report once they finish: rerun, or --report-only)"
         return text

@@ -1,7 +1,9 @@
-"""Test helper: start `simb generate` as a real process and SIGKILL it once some chunks are finished."""
+"""Test helpers: SIGKILL a real process (`simb generate` once some chunks are finished, or any once a file exists)."""
 
 from __future__ import annotations
 
+import os
+import signal
 import subprocess
 import sys
 import time
@@ -21,3 +23,19 @@ def kill_generate_mid_run(args: list[str], out: Path, after_chunks: int = 2, tim
         p.kill()
         p.wait()
     return sorted(int(q.name[:6]) for q in (out / "chunks").glob("*.json"))
+
+
+def sigkill_when_exists(proc: subprocess.Popen, path: Path, what: str, timeout_s: float = 120) -> None:
+    """SIGKILL proc once path exists; fails the test if proc exits first or path does not appear in timeout_s
+    seconds (what: the event path marks, for the message)."""
+    try:
+        deadline = time.monotonic() + timeout_s
+        while not path.exists():
+            assert proc.poll() is None, f"the process exited ({proc.returncode}) before {what}"
+            assert time.monotonic() < deadline, f"no {what} in {timeout_s:.0f} s"
+            time.sleep(0.05)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()

@@ -6,14 +6,13 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_kill import sigkill_when_exists
 
 from agents_free_training.cli.entry import main
 from agents_free_training.errors import StudyError
@@ -95,17 +94,7 @@ def test_a_tiny_study_killed_in_its_last_point_resumes_without_retraining_the_ot
     runs = tmp_path / "st" / "runs"
     last = runs / "simb-visual-circular-p1-bias-batch-steps-8-tiny-s0"
     proc = simb_process(args, tmp_path)
-    try:
-        deadline = time.monotonic() + 240
-        while not (last / "checkpoint.pt").exists():  # the 8-step run wrote its step-2 checkpoint
-            assert proc.poll() is None, f"the study exited ({proc.returncode}) first: {proc.stdout.read()[-2000:]}"
-            assert time.monotonic() < deadline, "the last point wrote no checkpoint in 240 s"
-            time.sleep(0.05)
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    sigkill_when_exists(proc, last / "checkpoint.pt", "the last point's step-2 checkpoint", timeout_s=240)
     assert not (last / "results.json").exists()
     first = sorted(p for p in runs.glob("*/checkpoint.pt") if p.parent != last)
     assert len(first) == 2 and all((p.parent / "results.json").exists() for p in first)
@@ -114,7 +103,7 @@ def test_a_tiny_study_killed_in_its_last_point_resumes_without_retraining_the_ot
     assert main(args) == 0  # the rerun, in this process (a second interpreter would start for ~15 s)
     out = capsys.readouterr().out
     assert {p: (p.stat().st_mtime_ns, p.read_bytes()) for p in first} == before  # not retrained
-    assert "3 runs" in out and "2 done before, 1 trained" in out, out[-2000:]
+    assert "3 runs" in out and "1 trained, 2 done before" in out, out[-2000:]
     resumes = json.loads((last / "config.json").read_text())["resumes"]
     assert resumes and resumes[0]["step"] > 0  # it went on from its checkpoint
     summary = json.loads((tmp_path / "st" / "summary.json").read_text())

@@ -5,13 +5,12 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
+from cli_kill import sigkill_when_exists
 
 from agents_free_training import study as study_mod
 from agents_free_training.cli import main
@@ -149,17 +148,7 @@ def test_an_adopter_sigkilled_mid_copy_leaves_no_run_and_the_next_one_adopts(tmp
     root = Path(__file__).resolve().parents[1]
     proc = subprocess.Popen([sys.executable, "-c", SLOW_ADOPTER, str(e1), str(e3), str(marker)], cwd=root,
                             env={**os.environ, "PYTHONPATH": str(root)})
-    try:
-        deadline = time.monotonic() + 120
-        while not marker.exists():
-            assert proc.poll() is None, f"the adopter exited ({proc.returncode}) before copying a file"
-            assert time.monotonic() < deadline, "the adopter copied nothing in 120 s"
-            time.sleep(0.05)
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    sigkill_when_exists(proc, marker, "the adopter copied a file")
     staging = e3 / "runs" / f".adopting-{name}"
     assert staging.is_dir() and not (e3 / "runs" / name).exists()  # killed mid-copy: a hidden half copy only
     assert finished_runs(e3) == []

@@ -226,13 +226,18 @@ def cmd_study(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         summary = run_study_jobs(a.experiment, out, a.seeds, base, progress=not a.quiet, cells=a.cells,
                                  executor=executor)
         report = summary.report
+    return print_outcome("study", report, summary)
+
+
+def print_outcome(command: str, report: Path, summary) -> int:
+    """Print a study's report, where it was written and, after runs, what each did; the exit status."""
     print(report.read_text())
     print(f"wrote {report}")
     if summary is None:
         return 0
     print(summary.line())
     for line in summary.details():
-        print(f"simb study: {line}", file=sys.stderr if line.startswith("failed") else sys.stdout)
+        print(f"simb {command}: {line}", file=sys.stderr if line.startswith("failed") else sys.stdout)
     return summary.exit_status
 
 
@@ -271,14 +276,7 @@ def cmd_scaling(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
             raise StudyError("cells=None: give the cells to scale, e.g. --cells visual-circular,random-circular")
         summary = run_scaling(plan, out, a.runs or [], a.reuse_runs, executor, progress=not a.quiet)
         report = summary.report
-    print(report.read_text())
-    print(f"wrote {report}")
-    if summary is None:
-        return 0
-    print(summary.line())
-    for line in summary.details():
-        print(f"simb scaling: {line}", file=sys.stderr if line.startswith("failed") else sys.stdout)
-    return summary.exit_status
+    return print_outcome("scaling", report, summary)
 
 
 def check_out_file(out: str | None) -> None:
