@@ -123,6 +123,21 @@ def test_a_tiny_study_killed_in_its_last_point_resumes_without_retraining_the_ot
     copied = tmp_path / "other" / "runs" / src.name
     assert json.loads((copied / "adopted.json").read_text())["from"] == os.path.relpath(src, tmp_path / "other")
     assert (copied / "results.json").read_text() == (src / "results.json").read_text()
+    # Without reuse the point is trained here and the report compares the two (one thread each: the same floats).
+    capsys.readouterr()
+    assert main(["scaling", "--axis", "samples", "--cells", "visual-circular", "--budgets", "2", "--out",
+                 str(tmp_path / "other"), "--runs", str(runs), "--no-reuse-runs", *TINY]) == 0
+    checks = json.loads((tmp_path / "other" / "summary.json").read_text())["reproducibility"]
+    assert [(c["steps"], c["difference"]) for c in checks] == [(2, 0.0)], checks
+    assert "## Reproducibility" in (tmp_path / "other" / "report.md").read_text()
+
+
+def test_the_paper_scale_study_is_the_same_command_at_the_paper_protocol(tmp_path):
+    plan = scaling_plan("samples", tmp_path, [0], {"protocol": "paper", "device": "cuda"}, ["visual-circular"])
+    cfgs = [j.cfg for _, _, j in plan.jobs]
+    assert [c.steps for c in cfgs] == [6250, 12500, 25000, 50000, 100000]
+    assert {(c.batch_size, c.device, c.test_videos, c.eval_window_stride) for c in cfgs} == {(200, "cuda", 1000, 1)}
+    assert cfgs[-1].steps * cfgs[-1].batch_size == 20_000_000  # the last point is the published budget
 
 
 BAD = [
