@@ -18,6 +18,7 @@ import math
 import os
 import statistics
 import time
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -302,23 +303,40 @@ def run_scaling(plan: ScalingPlan, out: str | Path, runs: list[str | Path] = (),
     out.mkdir(parents=True, exist_ok=True)
     outcomes = []
     report = None
-    for point in plan.points:
-        left = []
-        for _, _, job in (t for t in plan.jobs if t[0] == point):
-            if has_results(job.run_dir):
-                outcomes.append(Outcome(job.name, "done before"))
-                continue
-            match = matching_given(job.cfg, given) if reuse else None
-            if match and adopt_given(job, match[0], out):
-                outcomes.append(Outcome(job.name, "adopted", os.path.relpath(match[0].folder, out)))
-                continue
-            left.append(job)
-        if left:
-            ensure_datasets([j.cfg for j in left], progress)
-            outcomes += executor.run(left, progress, f"scaling {plan.axis} {point.label}")
-        report = write_scaling_report(plan.axis, out, plan.cells, runs)
+    session, started = ExitStack(), []
+
+    def start() -> None:  # the executor's session (a Ray instance) starts with the first job to run, once
+        if not started:
+            session.enter_context(executor.session(progress))
+            started.append(True)
+
+    with session:
+        for point in plan.points:
+            outcomes += _run_point(plan, point, out, given, reuse, executor, progress, start)
+            report = write_scaling_report(plan.axis, out, plan.cells, runs)
     return StudySummary(plan.axis, report or write_scaling_report(plan.axis, out, plan.cells, runs), executor.name,
                         outcomes, time.perf_counter() - t0, kind="scaling")
+
+
+def _run_point(plan: ScalingPlan, point: Point, out: Path, given: list[GivenRun], reuse: bool, executor,
+               progress: bool, start) -> list[Outcome]:
+    """One point's jobs: those finished are skipped, those given (with reuse) copied in, the rest run (start():
+    the executor's session, before the first)."""
+    outcomes, left = [], []
+    for _, _, job in (t for t in plan.jobs if t[0] == point):
+        if has_results(job.run_dir):
+            outcomes.append(Outcome(job.name, "done before"))
+            continue
+        match = matching_given(job.cfg, given) if reuse else None
+        if match and adopt_given(job, match[0], out):
+            outcomes.append(Outcome(job.name, "adopted", os.path.relpath(match[0].folder, out)))
+            continue
+        left.append(job)
+    if left:
+        ensure_datasets([j.cfg for j in left], progress)
+        start()
+        outcomes += executor.run(left, progress, f"scaling {plan.axis} {point.label}")
+    return outcomes
 
 
 # --------------------------------------------------------------------------------------------------

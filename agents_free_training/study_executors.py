@@ -175,6 +175,11 @@ class LocalExecutor:
     def check(self, cfgs: list[TrainConfig]) -> None:
         pass
 
+    @contextmanager
+    def session(self, progress: bool):
+        """Nothing to start: jobs run in this process."""
+        yield
+
     def run(self, jobs: list[Job], progress: bool, desc: str) -> list[Outcome]:
         outcomes = []
         bar = tqdm(jobs, desc=desc, unit="run", disable=not progress)
@@ -295,6 +300,18 @@ class RayExecutor:
                 first = (str(e).splitlines() or [""])[0]
                 raise StudyError(f"address={self.address!r}: cannot join that Ray cluster ({first})") from None
         return True
+
+    @contextmanager
+    def session(self, progress: bool):
+        """Ray connected (or started) once for several run() calls, e.g. a scaling study's points, and stopped at
+        the end: each run() would otherwise start and stop its own instance."""
+        import ray  # noqa: F811  (the optional extra, checked in __init__)
+        started = self._connect(progress)
+        try:
+            yield
+        finally:
+            if started:
+                ray.shutdown()
 
     def run(self, jobs: list[Job], progress: bool, desc: str) -> list[Outcome]:
         import ray  # noqa: F811  (the optional extra, checked in __init__)
