@@ -661,7 +661,8 @@ def write_scaling_report(axis: str, out: str | Path, cells: list[Cell] | None = 
                   f"{', '.join(f'{0.9 * c:.1f}' for c in constants)}.", ""]
     adopted = sorted({a for r in rows for a in r["adopted_from"] if a})
     if adopted:
-        lines += [f"Points copied in from runs given with --runs (same config but where they ran; not retrained): "
+        lines += [f"Points copied in from runs given with --runs (same config but where they ran; not retrained, so "
+                  f"they check nothing: `--no-reuse-runs` trains such a point here and compares the two): "
                   f"{', '.join(adopted)}.", ""]
     lines += ["## Points", "", *(table_lines(axis, rows) if rows else ["No finished runs yet."]), ""]
     lines += by_ball_table(rows)

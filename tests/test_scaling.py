@@ -76,6 +76,8 @@ def test_points_run_in_ascending_cost_and_never_share_a_run_folder(tmp_path):
     assert [p.overrides["model"] for p in width] == [{"stem_channels": 8, "hourglass_planes": 16},
                                                       {"stem_channels": 16, "hourglass_planes": 32},
                                                       {"stem_channels": 32, "hourglass_planes": 64}]
+    wide = scaling_plan("width", tmp_path, [0], base, ["visual-zeros"], budget=5, widths=[2])
+    assert wide.jobs[0][2].name == "simb-visual-zeros-p1-bias-batch-steps-5-stem-32-planes-64-tiny-s0"
     # The protocol's own run length and the published widths leave the name as every earlier run has it.
     assert run_name(resolve_config(base)) == "simb-visual-zeros-p1-bias-batch-tiny-s0"
     border = select_scaling_cells("simb-border", ["visual-zeros"])
@@ -174,3 +176,19 @@ def test_a_study_without_cells_or_a_report_without_a_study_is_one_line(tmp_path,
     assert "no such directory: no scaling study there" in capsys.readouterr().err
     with pytest.raises(StudyError, match="seeds=\\[0, 0\\]: give each seed once"):
         scaling_plan("samples", tmp_path, [0, 0], {"protocol": "tiny"}, ["visual-circular"])
+
+
+@pytest.mark.slow
+def test_the_queue_script_runs_a_study_point_by_point(tmp_path):
+    out = tmp_path / "scaling"
+    env = {**os.environ, "PY": sys.executable, "SIMB_STUDY_NO_COMMIT": "1", "SCALING_OUT": str(out),
+           "SCALING_FLAGS": f"--protocol tiny --data-root {tmp_path / 'data'}"}
+    r = subprocess.run(["bash", str(ROOT / "scripts" / "scaling_queue.sh"), "samples:visual-circular:0:2,3"],
+                       cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    queue = (out / "logs" / "queue.log").read_text().splitlines()
+    assert [line.split(": exit")[0][20:] for line in queue] == ["samples visual-circular point 2 seed 0",
+                                                                "samples visual-circular point 3 seed 0"], queue
+    assert all("1 trained" in line for line in queue), queue
+    summary = json.loads((out / "summary.json").read_text())
+    assert [p["steps"] for p in summary["points"]] == [2, 3]
