@@ -590,6 +590,12 @@ def table_lines(axis: str, rows: list[dict]) -> list[str]:
     return lines
 
 
+def short_cell(row: dict) -> str:
+    """A plot label for a row's cell: its input and padding mode on two lines (the preset is the study's)."""
+    name = row["cell"].removeprefix(row["preset"] + "-").removesuffix("-p1-bias")
+    return name.replace("-", "\n", 1)
+
+
 def by_ball_table(rows: list[dict]) -> list[str]:
     """Per (cell, point) of a split evaluation: each ball class's P1 over its constant's (mean over seeds)."""
     split = [r for r in rows if r.get("P1_by_ball")]
@@ -684,7 +690,7 @@ def write_scaling_report(axis: str, out: str | Path, cells: list[Cell] | None = 
         lines += cost_lines(cost, cpu_rate)
     if plot:
         lines += [f"![scaling {axis}]({plot.name})", ""]
-    split = [(f"{r['cell']}\n{r['point']}", r["P1_by_ball"]) for r in rows if r.get("P1_by_ball")]
+    split = [(f"{short_cell(r)}\n{r['point']}", r["P1_by_ball"]) for r in rows if r.get("P1_by_ball")]
     ball_png = by_ball_plot([(label, {k: {key: v[key] for key in ("share", "P1", "P1_constant")}
                                       for k, v in by.items()}) for label, by in split],
                             out / f"scaling_{axis}_P1_by_ball.png", f"scaling {axis}")
