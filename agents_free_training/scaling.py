@@ -365,7 +365,8 @@ FLOP_COUNTS = "flop_counts.json"
 def model_counts(cfg: TrainConfig, cache: Path | None = None) -> tuple[int, float, float]:
     """(parameters, counted training FLOPs per sample, counted FLOPs per evaluation window) of a run's model,
     measured once per model and window lengths, in this process and, with cache (a JSON file), across processes."""
-    key = json.dumps([to_dict(cfg.model), cfg.t_pred, cfg.eval_t_pred], sort_keys=True)
+    model = {k: v for k, v in to_dict(cfg.model).items() if k != "seed"}  # the seed changes weights, not sizes
+    key = json.dumps([model, cfg.t_pred, cfg.eval_t_pred], sort_keys=True)
     if key not in _model_counts and cache is not None and cache.exists():
         _model_counts.update(read_json(cache, "FLOP counts"))
     if key not in _model_counts:
