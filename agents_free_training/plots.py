@@ -394,8 +394,15 @@ def scaling_plot(axis: str, rows: list[dict], fits: dict[str, dict], path: Path,
             ax.fill_between(band["N"], band["lo"], band["hi"], color=colour, alpha=0.15, lw=0)
         if fit.get("b") is not None:
             n = band["N"] if band else [r["N"] for r in mine]
-            ax.plot(n, [fit["c"] + fit["a"] * x ** -fit["b"] for x in n], color=colour, lw=1.3,
-                    label=f"{cell}: c={fit['c']:.1f}, b={fit['b']:.2f}")
+            last = max(r["N"] for r in mine)
+
+            def law(xs):
+                return [fit["c"] + fit["a"] * x ** -fit["b"] for x in xs]
+            inside = [x for x in n if x <= last] + [last]
+            ax.plot(inside, law(inside), color=colour, lw=1.3, label=f"{cell}: c={fit['c']:.1f}, b={fit['b']:.2f}")
+            beyond = [last] + [x for x in n if x > last]
+            if len(beyond) > 1:  # past the last point the line is an extrapolation: dashed
+                ax.plot(beyond, law(beyond), color=colour, lw=1.1, ls="--")
         else:
             ax.plot([], [], color=colour, marker="o", label=f"{cell} (no fit: < 3 points)")
         line = round(0.9 * sum(r["P1_constant"] for r in mine) / len(mine), 3)
@@ -413,7 +420,7 @@ def scaling_plot(axis: str, rows: list[dict], fits: dict[str, dict], path: Path,
     ax.set_ylabel("P1 (lower is better)")
     protocol = rows[0].get("protocol", "")
     ax.set_title(f"Scaling study, {axis} axis ({protocol} protocol)\npoints: each seed (dots), mean and range; "
-                 f"lines: fit P1 = c + a N^-b with its 90 % bootstrap band", fontsize=9)
+                 f"lines: fit P1 = c + a N^-b (dashed: extrapolated) with its 90 % bootstrap band", fontsize=9)
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     ax.grid(True, which="both", alpha=0.25)
     fig.tight_layout()

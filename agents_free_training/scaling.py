@@ -291,10 +291,11 @@ def adopt_given(job: Job, given: GivenRun, out: Path) -> bool:
 # --------------------------------------------------------------------------------------------------
 # Running
 def run_scaling(plan: ScalingPlan, out: str | Path, runs: list[str | Path] = (), reuse: bool = True,
-                executor=None, progress: bool = True) -> StudySummary:
+                executor=None, progress: bool = True, train: bool = True) -> StudySummary:
     """Train and evaluate every job of the plan that has no results yet, point by point (ascending cost), rebuilding
     the report after each point. A job whose run is given under `runs` (same config but for execution fields) is
-    copied in instead of trained when reuse is set; without reuse it is trained and the report compares the two."""
+    copied in instead of trained when reuse is set; without reuse it is trained and the report compares the two.
+    train False: only copy the given runs in, and report (the jobs left are not run)."""
     t0 = time.perf_counter()
     executor = executor or LocalExecutor()
     out = Path(out)
@@ -312,7 +313,7 @@ def run_scaling(plan: ScalingPlan, out: str | Path, runs: list[str | Path] = (),
 
     with session:
         for point in plan.points:
-            outcomes += _run_point(plan, point, out, given, reuse, executor, progress, start)
+            outcomes += _run_point(plan, point, out, given, reuse, executor if train else None, progress, start)
             report = write_scaling_report(plan.axis, out, plan.cells, runs)
     return StudySummary(plan.axis, report or write_scaling_report(plan.axis, out, plan.cells, runs), executor.name,
                         outcomes, time.perf_counter() - t0, kind="scaling")
@@ -321,7 +322,7 @@ def run_scaling(plan: ScalingPlan, out: str | Path, runs: list[str | Path] = (),
 def _run_point(plan: ScalingPlan, point: Point, out: Path, given: list[GivenRun], reuse: bool, executor,
                progress: bool, start) -> list[Outcome]:
     """One point's jobs: those finished are skipped, those given (with reuse) copied in, the rest run (start():
-    the executor's session, before the first)."""
+    the executor's session, before the first; executor None: not run)."""
     outcomes, left = [], []
     for _, _, job in (t for t in plan.jobs if t[0] == point):
         if has_results(job.run_dir):
@@ -332,7 +333,7 @@ def _run_point(plan: ScalingPlan, point: Point, out: Path, given: list[GivenRun]
             outcomes.append(Outcome(job.name, "adopted", os.path.relpath(match[0].folder, out)))
             continue
         left.append(job)
-    if left:
+    if left and executor is not None:
         ensure_datasets([j.cfg for j in left], progress)
         start()
         outcomes += executor.run(left, progress, f"scaling {plan.axis} {point.label}")

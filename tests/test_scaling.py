@@ -132,6 +132,10 @@ def test_a_tiny_study_killed_in_its_last_point_resumes_without_retraining_the_ot
     checks = json.loads((tmp_path / "other" / "summary.json").read_text())["reproducibility"]
     assert [(c["steps"], c["difference"]) for c in checks] == [(2, 0.0)], checks
     assert "## Reproducibility" in (tmp_path / "other" / "report.md").read_text()
+    # --report-only copies the given runs of the cells named in (training nothing), then reports.
+    assert main(["scaling", "--axis", "samples", "--cells", "visual-circular", "--budgets", "2,3,999", "--out",
+                 str(tmp_path / "third"), "--runs", str(runs), "--report-only", *TINY]) == 0
+    assert sorted(p["steps"] for p in json.loads((tmp_path / "third" / "summary.json").read_text())["points"]) == [2, 3]
 
 
 def test_the_paper_scale_study_is_the_same_command_at_the_paper_protocol(tmp_path):

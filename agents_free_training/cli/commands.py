@@ -269,6 +269,8 @@ def cmd_scaling(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     plan = scaling_plan(a.axis, out, seeds, base, cells, budgets, budget[0] if budget else None,
                         listed("scenes", a.scenes), widths)
     if a.report_only:
+        if cells and a.runs and a.reuse_runs:  # the given runs that are points of the cells named count as them
+            run_scaling(plan, out, a.runs, executor=executor, progress=not a.quiet, train=False)
         report = write_scaling_report(a.axis, out, plan.cells if cells else None, a.runs or [])
         summary = None
     else:
