@@ -14,6 +14,7 @@ import torch
 from matplotlib.figure import Figure  # the object API: no pyplot state, no display backend to choose
 from matplotlib.lines import Line2D
 from matplotlib.patches import Rectangle
+from matplotlib.ticker import FuncFormatter
 
 from envs.atomic_files import atomic_write
 
@@ -416,6 +417,10 @@ def scaling_plot(axis: str, rows: list[dict], fits: dict[str, dict], path: Path,
         ax.plot([], [], "o", mfc="white", color="grey", label="live scenes (one per window)")
     ax.set_xscale("log")
     ax.set_yscale("log")
+    # P1 spans well under a decade: plain numbers on the y axis, not 9 x 10^1
+    ax.yaxis.set_major_formatter(FuncFormatter(lambda y, _: f"{y:g}"))
+    ax.yaxis.set_minor_formatter(FuncFormatter(lambda y, _: f"{y:g}"))
+    ax.tick_params(axis="y", which="minor", labelsize=7)
     ax.set_xlabel(n_words)
     ax.set_ylabel("P1 (lower is better)")
     protocol = rows[0].get("protocol", "")
