@@ -5,14 +5,17 @@
 #   bash scripts/setup.sh --cluster   also the optional cluster extra, Ray (requirements-cluster.lock; tests use it)
 #   bash scripts/setup.sh --rpin      also the optional rpin extra, h5py and hickle (requirements-rpin.lock), for
 #                                     `simb export --format rpin`
+#   bash scripts/setup.sh --tensorboard   also TensorBoard (requirements-tensorboard.lock), for `--logger tensorboard`
 set -euo pipefail
 cluster=0
 rpin=0
+tensorboard=0
 for arg in "$@"; do
   case $arg in
     --cluster) cluster=1 ;;
     --rpin) rpin=1 ;;
-    *) echo "setup: unknown argument '$arg' (allowed: --cluster, --rpin)" >&2; exit 2 ;;
+    --tensorboard) tensorboard=1 ;;
+    *) echo "setup: unknown argument '$arg' (allowed: --cluster, --rpin, --tensorboard)" >&2; exit 2 ;;
   esac
 done
 cd "$(dirname "$0")/.."
@@ -43,18 +46,17 @@ if [ ! -f "$stamp" ] || ! cmp -s requirements.lock "$stamp"; then
   step "installing pinned packages" python -m pip install -q --disable-pip-version-check -r requirements.lock
   cp requirements.lock "$stamp"
 fi
-cluster_stamp=.venv/.simb-requirements-cluster
-if [ "$cluster" = 1 ] && { [ ! -f "$cluster_stamp" ] || ! cmp -s requirements-cluster.lock "$cluster_stamp"; }; then
-  echo "setup: installing the cluster extra (Ray, about 80 MB download, 250 MB installed; log in $log)"
-  step "installing the cluster extra" python -m pip install -q --disable-pip-version-check -r requirements-cluster.lock
-  cp requirements-cluster.lock "$cluster_stamp"
-fi
-rpin_stamp=.venv/.simb-requirements-rpin
-if [ "$rpin" = 1 ] && { [ ! -f "$rpin_stamp" ] || ! cmp -s requirements-rpin.lock "$rpin_stamp"; }; then
-  echo "setup: installing the rpin extra (h5py, hickle; log in $log)"
-  # -c: the extra must not move a pinned core package (numpy above all).
-  step "installing the rpin extra" python -m pip install -q --disable-pip-version-check -r requirements-rpin.lock -c requirements.lock
-  cp requirements-rpin.lock "$rpin_stamp"
-fi
+install_extra() {  # install_extra NAME WHAT [pip args...]: the extra's lock file, once per change of that file
+  local lock=requirements-$1.lock stamp=.venv/.simb-requirements-$1
+  if [ ! -f "$stamp" ] || ! cmp -s "$lock" "$stamp"; then
+    echo "setup: installing the $1 extra ($2; log in $log)"
+    step "installing the $1 extra" python -m pip install -q --disable-pip-version-check -r "$lock" "${@:3}"
+    cp "$lock" "$stamp"
+  fi
+}
+[ "$cluster" = 1 ] && install_extra cluster "Ray, about 80 MB download, 250 MB installed"
+# -c: an extra must not move a pinned core package (numpy above all).
+[ "$rpin" = 1 ] && install_extra rpin "h5py, hickle" -c requirements.lock
+[ "$tensorboard" = 1 ] && install_extra tensorboard "TensorBoard, about 55 MB installed" -c requirements.lock
 step "installing simb (editable)" python -m pip install -q --disable-pip-version-check --no-deps --no-build-isolation -e .
 echo "setup: .venv ready"
