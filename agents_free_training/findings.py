@@ -77,6 +77,31 @@ def cross_machine(root: Path, experiment: str, check: str) -> str:
     return "\n".join(lines)
 
 
+def scaling(root: Path, folder: str) -> str:
+    """A scaling study's points (each seed's P1 at each budget, from its summary.json) and each cell's fit: the floor
+    and the P1 at the published budget with their 90 % intervals where the fit may be quoted, else why not."""
+    study = json.loads((root / folder / "summary.json").read_text())
+    points = sorted({p["steps"] for p in study["points"]}) if study["axis"] == "samples" else \
+        list(dict.fromkeys(p["point"] for p in study["points"]))
+    key = "steps" if study["axis"] == "samples" else "point"
+    by = {(p["cell"], p[key]): p for p in study["points"]}
+    head = [f"{v:,} steps" if key == "steps" else str(v) for v in points]
+    lines = ["| cell | " + " | ".join(head) + " | fit |", "|---" * (len(points) + 2) + "|"]
+    for cell in study["cells"]:
+        fit = study["fits"].get(cell, {})
+        if fit.get("fit", True) is None:
+            fit_text = "no fit yet (fewer than three points)"
+        else:
+            c, t = fit["c_interval"], fit.get("P1_target")
+            fit_text = f"floor {c['median']:.1f} [{c['lo']:.1f}, {c['hi']:.1f}]"
+            fit_text += (f"; at 20 M samples {t['median']:.1f} [{t['lo']:.1f}, {t['hi']:.1f}]" if fit.get("quotable")
+                         else "; P1 at 20 M samples not quoted: " + "; ".join(fit["flags"]))
+        parts = [seeds_text(by[(cell, v)]) if (cell, v) in by else "–" for v in points]
+        name = cell.removeprefix("simb-border-").removeprefix("simb-").removesuffix("-p1-bias").replace("-", " x ", 1)
+        lines.append(f"| {name} | " + " | ".join(parts) + f" | {fit_text} |")
+    return "\n".join(lines)
+
+
 TABLES = {
     "E1": lambda root: grid(root, "E1/default"),
     "E2": lambda root: grid(root, "E2/default"),
@@ -99,6 +124,7 @@ TABLES = {
     "scope-E1": lambda root: variants(root, "E1", ["default", "backbone"], ("random", "zeros", "ones")),
     "scope-E2": lambda root: variants(root, "E2", ["default", "backbone"], ("random", "zeros", "ones")),
     "budget": lambda root: curve(root, ["curve/default", "curve/s1"]),
+    "scaling-samples": lambda root: scaling(root, "scaling/simb-samples"),
     "machine": lambda root: cross_machine(root, "E1", "cross-machine") + "\n\n" + cross_machine(root, "E2", "cross-machine"),
 }
 """Region name -> the table it holds, written from the committed files under root."""

@@ -645,7 +645,10 @@ def write_scaling_report(axis: str, out: str | Path, cells: list[Cell] | None = 
     cpu_rate = measured_cpu_rate(rows)
     summary = {"axis": axis, "N": N_WORDS[axis], "target": TARGET_SAMPLES if axis == "samples" else None,
                "protocol": rows[0]["protocol"] if rows else None, "cells": [c.name for c in cells],
-               "points": rows, "fits": fits, "reproducibility": checks, "paper_scale_cost": cost,
+               "points": rows, "fits": fits, "reproducibility": checks,
+               # relative to out, so the report can be rebuilt from a clone (tests/test_results_tree.py does)
+               "given_runs": [os.path.relpath(Path(r).resolve(), out.resolve()) for r in runs],
+               "paper_scale_cost": cost,
                "measured_cpu_flops_per_s": cpu_rate, "written": time.strftime("%Y-%m-%d %H:%M")}
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=1))
     plot = scaling_plot(axis, rows, fits, out / f"scaling_{axis}_P1.png", N_WORDS[axis],

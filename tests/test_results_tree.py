@@ -11,13 +11,16 @@ from pathlib import Path
 import pytest
 
 import agents_free_training.learning_curve as curve_mod
+import agents_free_training.scaling as scaling_mod
 import agents_free_training.study as study_mod
 from agents_free_training.learning_curve import CURVE_CELLS
 from agents_free_training.run_dir import legacy_cell_name, read_run_config, run_name
 
 RESULTS = Path(__file__).resolve().parents[1] / "results"
 STAMP = re.compile(r"Written \d{4}-\d\d-\d\d \d\d:\d\d; ")
-STUDIES = sorted(p.parent.relative_to(RESULTS).as_posix() for p in RESULTS.rglob("summary.json"))
+SUMMARIES = sorted(p.parent.relative_to(RESULTS).as_posix() for p in RESULTS.rglob("summary.json"))
+STUDIES = [f for f in SUMMARIES if not f.startswith("scaling/")]
+SCALING = [f for f in SUMMARIES if f.startswith("scaling/")]
 CURVES = {"curve/default": 0, "curve/s1": 1}
 """Curve folder -> its seed; its 400-step points are E1's runs of that seed."""
 
@@ -45,6 +48,25 @@ def test_a_study_folder_is_what_its_runs_give(folder, captured):
     assert STAMP.sub("", captured[out / "report.md"]) == STAMP.sub("", committed)
 
 
+@pytest.mark.parametrize("folder", SCALING)
+def test_a_scaling_folder_is_what_its_runs_give(folder, monkeypatch):
+    """summary.json (every point, fit and check) and report.md as the scaling code rebuilds them from the runs
+    beside them and the runs the study was given (`given_runs`); the plots are not redrawn."""
+    out = RESULTS / folder
+    written = {}
+    monkeypatch.setattr(scaling_mod, "atomic_write_text", lambda p, text: written.__setitem__(Path(p), text))
+    monkeypatch.setattr(scaling_mod, "scaling_plot", lambda axis, rows, fits, path, *args: path)
+    monkeypatch.setattr(scaling_mod, "by_ball_plot", lambda items, path, title: path if items else None)
+    committed = json.loads((out / "summary.json").read_text())
+    preset = committed["points"][0]["preset"]
+    scaling_mod.write_scaling_report(committed["axis"], out,
+                                     scaling_mod.select_scaling_cells(preset, committed["cells"]),
+                                     [out / r for r in committed["given_runs"]])
+    rebuilt = json.loads(written[out / "summary.json"])
+    assert {k: v for k, v in rebuilt.items() if k != "written"} == {k: v for k, v in committed.items() if k != "written"}
+    assert STAMP.sub("", written[out / "report.md"]) == STAMP.sub("", (out / "report.md").read_text())
+
+
 @pytest.mark.parametrize("folder", sorted(CURVES))
 def test_a_curve_folder_is_what_its_runs_give(folder, captured):
     out = RESULTS / folder
@@ -69,6 +91,6 @@ def test_no_run_folder_is_named_with_a_bare_knob_value():
 
 def test_every_folder_follows_experiment_slash_variant():
     tops = {p.name for p in RESULTS.iterdir() if p.is_dir()}
-    assert tops <= {"E1", "E2", "E3", "E4", "E5", "curve", "maps"}, tops
+    assert tops <= {"E1", "E2", "E3", "E4", "E5", "curve", "maps", "scaling"}, tops
     loose = [p.name for p in RESULTS.iterdir() if p.is_file() and p.name not in ("README.md", "study_overview.png")]
     assert not loose, loose
