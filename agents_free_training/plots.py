@@ -14,7 +14,7 @@ import torch
 from matplotlib.figure import Figure  # the object API: no pyplot state, no display backend to choose
 from matplotlib.lines import Line2D
 from matplotlib.patches import Rectangle
-from matplotlib.ticker import FuncFormatter
+from matplotlib.ticker import FuncFormatter, LogFormatter
 
 from envs.atomic_files import atomic_write
 
@@ -417,9 +417,10 @@ def scaling_plot(axis: str, rows: list[dict], fits: dict[str, dict], path: Path,
         ax.plot([], [], "o", mfc="white", color="grey", label="live scenes (one per window)")
     ax.set_xscale("log")
     ax.set_yscale("log")
-    # P1 spans well under a decade: plain numbers on the y axis, not 9 x 10^1
+    # plain numbers on the y axis (not 9 x 10^1); minor ticks labelled only where the axis spans about a decade or
+    # less (LogFormatter's thresholds), so an extrapolated band down to 0.05 does not stack labels
     ax.yaxis.set_major_formatter(FuncFormatter(lambda y, _: f"{y:g}"))
-    ax.yaxis.set_minor_formatter(FuncFormatter(lambda y, _: f"{y:g}"))
+    ax.yaxis.set_minor_formatter(LogFormatter(labelOnlyBase=False, minor_thresholds=(1.2, 0.6)))
     ax.tick_params(axis="y", which="minor", labelsize=7)
     ax.set_xlabel(n_words)
     ax.set_ylabel("P1 (lower is better)")
