@@ -255,9 +255,11 @@ def given_runs(run_dirs: list[str | Path]) -> list[GivenRun]:
 
 def config_differences(mine: TrainConfig, theirs: TrainConfig) -> tuple[list[str], list[str]]:
     """(fields that make two configs different runs, execution fields that differ): each "field theirs -> mine"."""
-    a, b = (same_paths(flat_fields(to_dict(c))) for c in (mine, theirs))
+    raw = [flat_fields(to_dict(c)) for c in (mine, theirs)]
+    a, b = (same_paths(flat) for flat in raw)  # compared resolved, so 'data' and './data' are one folder
     keys = sorted(k for k in a.keys() | b.keys() if a.get(k) != b.get(k))
-    lines = [f"{k} {b.get(k)!r} there, {a.get(k)!r} here" for k in keys]
+    # written as each config spells it: resolved paths would put this machine's folders into committed reports
+    lines = [f"{k} {raw[1].get(k)!r} there, {raw[0].get(k)!r} here" for k in keys]
     run = [line for k, line in zip(keys, lines) if k not in EXECUTION_FIELDS]
     return run, [line for k, line in zip(keys, lines) if k in EXECUTION_FIELDS]
 

@@ -196,3 +196,20 @@ def test_the_queue_script_runs_a_study_point_by_point(tmp_path):
     assert all("1 trained" in line for line in queue), queue
     summary = json.loads((out / "summary.json").read_text())
     assert [p["steps"] for p in summary["points"]] == [2, 3]
+
+
+def test_execution_differences_are_written_as_each_config_spells_its_paths(tmp_path, monkeypatch):
+    """A report's "where they ran differently" goes into committed files: it names a data root as the run's config
+    spells it, never resolved to this machine's absolute folder (paths are still compared resolved)."""
+    from agents_free_training.run_config import resolve_config
+    from agents_free_training.scaling import config_differences
+
+    monkeypatch.chdir(tmp_path)
+    mine = resolve_config({"protocol": "tiny", "data_root": "data"})
+    theirs = resolve_config({"protocol": "tiny", "data_root": "../data"})
+    run, execution = config_differences(mine, theirs)
+    assert not run
+    assert execution == ["data_root '../data' there, 'data' here"]
+    assert not any(str(tmp_path) in line for line in execution)
+    same = resolve_config({"protocol": "tiny", "data_root": "./data"})
+    assert config_differences(mine, same) == ([], [])
