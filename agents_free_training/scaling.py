@@ -471,6 +471,19 @@ def scaling_fits(axis: str, rows: list[dict], cells: list[Cell]) -> dict[str, di
     return fits
 
 
+def provenance_differences(mine: Path, theirs: Path) -> list[str]:
+    """The code commit and CPU each run's config.json records, where they differ ("code 7a612f6 there, 7223b54 here"):
+    what float rounding, and so a native-numerics P1, can depend on beside the config."""
+    a, b = (read_json(run / CONFIG, "run config") for run in (mine, theirs))
+    lines = []
+    if a.get("git_commit") != b.get("git_commit"):
+        lines.append(f"code {str(b.get('git_commit'))[:7]} there, {str(a.get('git_commit'))[:7]} here")
+    cpu_a, cpu_b = ((c.get("machine") or {}).get("cpu") for c in (a, b))
+    if cpu_a != cpu_b:
+        lines.append(f"CPU {cpu_b!r} there, {cpu_a!r} here")
+    return lines
+
+
 def reproducibility(rows: list[dict], out: Path, runs: list[str | Path]) -> list[dict]:
     """Each run this study trained itself that a run given with --runs repeats (same config but execution fields):
     its P1, the given run's P1 and the difference."""
@@ -485,7 +498,8 @@ def reproducibility(rows: list[dict], out: Path, runs: list[str | Path]) -> list
             checks.append({"run": run.folder, "seed": run.config.seed, "steps": run.config.steps,
                            "P1": run.results["P1"], "given": os.path.relpath(g.folder, out),
                            "given_P1": g.results["P1"], "difference": run.results["P1"] - g.results["P1"],
-                           "execution_differences": execution})
+                           "execution_differences": execution + provenance_differences(out / "runs" / run.folder,
+                                                                                       g.folder)})
     return checks
 
 

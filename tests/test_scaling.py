@@ -213,3 +213,15 @@ def test_execution_differences_are_written_as_each_config_spells_its_paths(tmp_p
     assert not any(str(tmp_path) in line for line in execution)
     same = resolve_config({"protocol": "tiny", "data_root": "./data"})
     assert config_differences(mine, same) == ([], [])
+
+
+def test_a_reproducibility_check_names_the_code_and_cpu_that_differ(tmp_path):
+    from agents_free_training.scaling import provenance_differences
+
+    for name, commit, cpu in (("mine", "7223b549", "AMD EPYC"), ("theirs", "7a612f6e", "Intel Xeon"),
+                              ("twin", "7223b549", "AMD EPYC")):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "config.json").write_text(json.dumps({"git_commit": commit, "machine": {"cpu": cpu}}))
+    assert provenance_differences(tmp_path / "mine", tmp_path / "theirs") == [
+        "code 7a612f6 there, 7223b54 here", "CPU 'Intel Xeon' there, 'AMD EPYC' here"]
+    assert provenance_differences(tmp_path / "mine", tmp_path / "twin") == []
