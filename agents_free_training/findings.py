@@ -38,9 +38,11 @@ def grid(root: Path, folder: str, key: str = "P1") -> str:
     return table_markdown(summary(root, folder), key)
 
 
-def variants(root: Path, experiment: str, names: list[str], inputs: tuple[str, ...], label: str = "") -> str:
-    """One row per cell (input x padding) of `inputs`, one column per variant folder of the experiment: each seed's
-    P1 (sN: seed N; ✗ that seed fails; – not run). Seeds, not means: variants ran different seeds."""
+def variants(root: Path, experiment: str, names: list[str], inputs: tuple[str, ...], label: str = "",
+             only: tuple[tuple[str, str], ...] = ()) -> str:
+    """One row per cell (input x padding) of `inputs` (or only the (input, padding) cells in `only`), one column per
+    variant folder of the experiment: each seed's P1 (sN: seed N; ✗ that seed fails; – not run). Seeds, not means:
+    variants ran different seeds."""
     # A variant still running has no summary.json yet: its column reads – until its first cell is reported.
     by_variant = {v: {(r["row"], r["col"]): r for r in summary(root, f"{experiment}/{v}")}
                   if (root / experiment / v / "summary.json").exists() else {} for v in names}
@@ -48,6 +50,8 @@ def variants(root: Path, experiment: str, names: list[str], inputs: tuple[str, .
              "|---" * (len(names) + 1) + "|"]
     for i in inputs:
         for m in MODES:
+            if only and (i, m) not in only:
+                continue
             cells = [seeds_text(by_variant[v][(i, m)]) if (i, m) in by_variant[v] else "–" for v in names]
             lines.append(f"| {i} x {m} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -117,6 +121,8 @@ TABLES = {
                                                       "precise-bn"], ("zeros", "ones")),
     "symmetry-E2": lambda root: variants(root, "E2", ["exact-precise-bn", "exact-shift-1e-2", "exact-shift-1e-2-precise-bn",
                                                       "precise-bn"], ("zeros", "ones")),
+    "symmetry-controls": lambda root: variants(root, "E1", ["default", "native-shift-1e-2"], ("visual", "fixed_random"),
+                                               only=(("visual", "zeros"), ("fixed_random", "circular"))),
     "random-E1": lambda root: variants(root, "E1", ["default", "random-share-sample", "random-share-batch",
                                                     "random-uniform"], ("random",)),
     "random-E2": lambda root: variants(root, "E2", ["default", "random-share-sample", "random-share-batch",
