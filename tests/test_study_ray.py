@@ -101,6 +101,29 @@ def test_ray_runs_match_the_sequential_runner_exactly(tmp_path, data_root, ray_c
         (tmp_path / "seq" / "report.md").read_text().split("\n")[3:]  # the same tables (line 3 dates the report)
 
 
+def test_a_scaling_study_on_ray_matches_the_local_one_exactly(tmp_path, data_root, ray_cluster):
+    """`simb scaling --executor ray`: each point a Ray task, the same runs, fit and tables as the local executor."""
+    from agents_free_training.scaling import run_scaling, scaling_plan
+    cfg = base(data_root, threads=1)
+    cfg.pop("steps")  # the samples axis sets each run's steps
+
+    def study(name: str, executor=None):
+        plan = scaling_plan("samples", tmp_path / name, [0], cfg, ["fixed_random-zeros"], budgets=[2, 3, 4])
+        return run_scaling(plan, tmp_path / name, executor=executor, progress=False)
+
+    local, par = study("local"), study("ray", make_executor("ray", cpus_per_task=1))
+    assert [o.status for o in local.outcomes] == [o.status for o in par.outcomes] == ["trained"] * 3
+    assert "(ray): 3 runs in " in par.line()
+    for run in (tmp_path / "local" / "runs").iterdir():
+        a, b = (json.loads((d / "results.json").read_text())["eval"] for d in (run, tmp_path / "ray" / "runs" / run.name))
+        assert {k: v for k, v in a.items() if k not in TIMING_KEYS} == {k: v for k, v in b.items() if k not in TIMING_KEYS}
+        assert ": trained in " in (tmp_path / "ray" / "jobs" / run.name / "task.log").read_text()
+    fits = [json.loads((tmp_path / d / "summary.json").read_text())["fits"] for d in ("local", "ray")]
+    assert fits[0] == fits[1] and fits[0]["simb-fixed_random-zeros-p1-bias"]["n_points"] == 3
+    points = [(tmp_path / d / "report.md").read_text().split("## Points")[1].split("## Paper")[0] for d in ("local", "ray")]
+    assert points[0] == points[1]
+
+
 def test_a_killed_worker_is_retried_and_the_run_resumes_from_its_checkpoint(tmp_path, data_root, ray_cluster):
     out = tmp_path / "E3"
     cfg = base(data_root, steps=8, checkpoint_every=2, log_every=1)
