@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from envs.atomic_files import atomic_write_text
-from envs.dir_lock import DirLock
+from envs.dir_lock import DirLock, is_locked
 from kernels.scene_config import PRESETS
 from kernels.simb_errors import SimbError
 
@@ -288,6 +288,92 @@ def adopt_given(job: Job, given: GivenRun, out: Path) -> bool:
         return True
     finally:
         lock.release()
+
+
+# --------------------------------------------------------------------------------------------------
+# Planning: what is left, and what it costs, without training or writing anything
+def _checkpoint_step(run_dir: Path) -> int:
+    """The step a killed or stopped run would resume from (0: no checkpoint)."""
+    path = run_dir / "checkpoint.pt"
+    if not path.exists():
+        return 0
+    import torch  # only here: the rest of the planner stays free of torch's load
+    try:
+        return int(torch.load(path, weights_only=True, map_location="cpu")["step"])
+    except Exception:  # a damaged checkpoint: training says so in one line; the plan counts it from the start
+        return 0
+
+
+def _train_flops(cfg: TrainConfig, cache: Path) -> float:
+    """Counted training FLOPs per sample of cfg's model, from the study's FLOP cache when it has them (read, never
+    written: the plan leaves the study directory as it found it)."""
+    if cache.exists():
+        _model_counts.update(read_json(cache, "FLOP counts"))
+    return model_counts(cfg, None)[1]
+
+
+def plan_status(plan: ScalingPlan, out: str | Path, runs: list[str | Path] = (), reuse: bool = True) -> list[dict]:
+    """Where each job of the plan stands (kind): finished; given (a --runs run that would be copied in); running
+    elsewhere (another process holds its lock); resumable (a checkpoint, no results); to train. With the steps and
+    counted FLOPs each has left."""
+    out = Path(out)
+    given = given_runs(runs) if reuse else []
+    rows = []
+    for point, cell, job in plan.jobs:
+        steps, kind, status, done = job.cfg.steps, "to train", "to train", 0
+        if has_results(job.run_dir):
+            kind, status, done = "finished", "finished", steps
+        elif match := matching_given(job.cfg, given):
+            kind, status, done = "given", f"given: {os.path.relpath(match[0].folder, out)}", steps
+        else:
+            done = min(_checkpoint_step(job.run_dir), steps)
+            if is_locked(job.job_dir) or is_locked(job.run_dir):
+                kind = status = "running elsewhere"
+                status += f" (checkpoint at step {done})" if done else ""
+            elif done:
+                kind, status = "resumable", f"resumes from its step-{done} checkpoint"
+        left = (steps - done) * job.cfg.batch_size
+        rows.append({"point": point.label, "cell": cell.name, "seed": job.cfg.seed, "run": job.name, "kind": kind,
+                     "status": status, "steps_left": steps - done,
+                     "flops_left": left * _train_flops(job.cfg, out / FLOP_COUNTS) if left else 0.0})
+    return rows
+
+
+def own_training_rate(out: Path) -> tuple[float | None, int]:
+    """(counted training FLOP/s, runs) over the runs this study trained itself (copied-in runs ran elsewhere)."""
+    work, wall, n = 0.0, 0.0, 0
+    for run in finished_runs(out) if (out / "runs").is_dir() else []:
+        t = run.results.get("train_wall_time_s")
+        if run.adopted_from or not t:
+            continue
+        work += run.config.steps * run.config.batch_size * _train_flops(run.config, out / FLOP_COUNTS)
+        wall, n = wall + t, n + 1
+    return (work / wall if wall else None), n
+
+
+def plan_lines(plan: ScalingPlan, out: str | Path, rows: list[dict]) -> list[str]:
+    """The plan as printed by `simb scaling --plan`: one line a run in the order they would run, then the totals
+    and, from the rate this study's own runs sustained, the hours left (an estimate)."""
+    out = Path(out)
+    width = max(len(r["run"]) for r in rows)
+    lines = [f"scaling {plan.axis} plan for {out} (protocol {plan.protocol}; runs in this order, one at a time):"]
+    lines += [f"  {r['run']:<{width}}  {r['status']}" + (f", {r['steps_left']:,} steps left" if r["steps_left"] else "")
+              for r in rows]
+    counts: dict[str, int] = {}
+    for r in rows:
+        counts[r["kind"]] = counts.get(r["kind"], 0) + 1
+    left = [r for r in rows if r["steps_left"]]
+    lines.append(f"{len(rows)} runs: " + ", ".join(f"{n} {k}" for k, n in counts.items())
+                 + (f"; {sum(r['steps_left'] for r in left):,} steps left in {len(left)}" if left else "; nothing left"))
+    rate, n = own_training_rate(out)
+    if left and rate:
+        hours = sum(r["flops_left"] for r in left) / rate / 3600
+        lines.append(f"about {hours:.1f} hours of training left, one run at a time, at the {rate / 1e9:.1f} GFLOP/s "
+                     f"of counted work this study's {n} own run{'s' if n != 1 else ''} sustained (an estimate: "
+                     "evaluation, data and another machine's speed not counted)")
+    elif left:
+        lines.append("no run trained here yet: no measured rate to estimate the time left from")
+    return lines
 
 
 # --------------------------------------------------------------------------------------------------

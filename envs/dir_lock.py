@@ -7,6 +7,7 @@ import fcntl
 import json
 import os
 import socket
+import struct
 import sys
 import threading
 import time
@@ -76,6 +77,37 @@ class DirLock:
 
     def __exit__(self, *exc) -> None:
         self.release()
+
+
+_FLOCK = "hhqqii"
+"""struct flock on 64-bit Linux: short l_type, l_whence; off_t l_start, l_len; pid_t l_pid; padding."""
+
+
+def is_locked(directory: str | os.PathLike) -> bool:
+    """Whether a process holds the lock of directory (a DirLock or a SharedDirLock), found without taking it: a probe
+    that took the lock, however briefly, could make a process starting at that moment find the directory in use. On
+    64-bit Linux it asks the kernel (F_GETLK) and writes nothing; elsewhere it takes the lock and drops it at once."""
+    path = Path(directory) / LOCK_FILE
+    if not path.exists():
+        return False
+    key = str(path.resolve())
+    if key in _HELD or key in _SHARED:
+        return True
+    if sys.platform.startswith("linux") and struct.calcsize(_FLOCK) == 32:
+        try:
+            fd = os.open(path, os.O_RDONLY | os.O_CLOEXEC)
+        except FileNotFoundError:
+            return False
+        try:
+            answer = fcntl.fcntl(fd, fcntl.F_GETLK, struct.pack(_FLOCK, fcntl.F_WRLCK, os.SEEK_SET, 0, 0, 0, 0))
+            return struct.unpack(_FLOCK, answer)[0] != fcntl.F_UNLCK
+        finally:
+            os.close(fd)
+    try:
+        DirLock(directory, "checking the lock").acquire().release()
+    except SimbError:
+        return True
+    return False
 
 
 class SharedDirLock:

@@ -225,3 +225,61 @@ def test_a_reproducibility_check_names_the_code_and_cpu_that_differ(tmp_path):
     assert provenance_differences(tmp_path / "mine", tmp_path / "theirs") == [
         "code 7a612f6 there, 7223b54 here", "CPU 'Intel Xeon' there, 'AMD EPYC' here"]
     assert provenance_differences(tmp_path / "mine", tmp_path / "twin") == []
+
+
+def _tree(root: Path) -> dict:
+    return {p: (p.stat().st_mtime_ns, p.stat().st_size) for p in sorted(root.rglob("*"))}
+
+
+def test_the_plan_says_where_each_run_stands_and_writes_nothing(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    study = ["scaling", "--axis", "samples", "--cells", "visual-circular", "--out", "st", *TINY]
+    assert main([*study, "--budgets", "2"]) == 0
+    runs = tmp_path / "st" / "runs"
+    trained = runs / "simb-visual-circular-p1-bias-batch-steps-2-tiny-s0"
+    # A run killed after its step-2 checkpoint (a copy of the trained run's, which is at step 2).
+    (runs / "simb-visual-circular-p1-bias-batch-steps-3-tiny-s0").mkdir()
+    shutil.copy(trained / "checkpoint.pt", runs / "simb-visual-circular-p1-bias-batch-steps-3-tiny-s0")
+    # A run another process holds (its job's lock, as a study process holds it while it trains the run).
+    held = tmp_path / "st" / "jobs" / "simb-visual-circular-p1-bias-batch-steps-4-tiny-s0"
+    held.mkdir(parents=True)
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from envs.dir_lock import DirLock; "
+                               "DirLock(sys.argv[1], 'training').acquire(); print('held', flush=True); time.sleep(60)",
+                               str(held)], env={**os.environ, "PYTHONPATH": str(ROOT)}, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        before = _tree(tmp_path / "st")
+        capsys.readouterr()
+        assert main([*study, "--budgets", "2,3,4,5", "--plan"]) == 0
+        out = capsys.readouterr().out
+        assert _tree(tmp_path / "st") == before  # nothing written, no lock file made, no FLOP cache updated
+    finally:
+        holder.kill()
+        holder.wait()
+    lines = {line.split()[0]: line for line in out.splitlines() if line.startswith("  ")}
+    assert lines["simb-visual-circular-p1-bias-batch-steps-2-tiny-s0"].endswith("finished")
+    assert lines["simb-visual-circular-p1-bias-batch-steps-3-tiny-s0"].endswith(
+        "resumes from its step-2 checkpoint, 1 steps left")
+    assert lines["simb-visual-circular-p1-bias-batch-steps-4-tiny-s0"].endswith("running elsewhere, 4 steps left")
+    assert lines["simb-visual-circular-p1-bias-batch-steps-5-tiny-s0"].endswith("to train, 5 steps left")
+    assert "4 runs: 1 finished, 1 resumable, 1 running elsewhere, 1 to train; 10 steps left in 3" in out, out
+    assert "hours of training left, one run at a time" in out and "this study's 1 own run sustained" in out
+    # Once the holder is gone the run is one to train; a --runs run of the same config would be copied in.
+    capsys.readouterr()
+    assert main(["scaling", "--axis", "samples", "--cells", "visual-circular", "--out", "fresh", "--budgets", "2,4",
+                 "--runs", str(runs), "--plan", *TINY]) == 0
+    out = capsys.readouterr().out
+    assert "given: ../st/runs/simb-visual-circular-p1-bias-batch-steps-2-tiny-s0" in out
+    assert "2 runs: 1 given, 1 to train; 4 steps left in 1" in out
+    assert "no run trained here yet" in out and not (tmp_path / "fresh").exists()
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--plan", "--report-only"], "--plan with --report-only: give one"),
+    (["--plan"], "--plan without --cells: give the cells to plan"),
+])
+def test_a_plan_asked_wrongly_is_one_line(extra, message, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert main(["scaling", "--axis", "samples", *extra, *TINY]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1, err

@@ -36,7 +36,7 @@ from ..plots import feature_map_picture
 from ..probe import format_probe_table, probe_grid, probe_position, scene_frames
 from ..run_config import config_json, resolve_config
 from ..run_dir import CHECKPOINT, load_trained_model, read_json, run_name
-from ..scaling import run_scaling, scaling_plan, write_scaling_report
+from ..scaling import plan_lines, plan_status, run_scaling, scaling_plan, write_scaling_report
 from ..study import adopt_runs, run_study_jobs, select_cells, write_report
 from ..study_executors import make_executor
 from ..trainer import Trainer
@@ -268,6 +268,14 @@ def cmd_scaling(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     base = executor.config_overrides(overrides_from_args(a))
     plan = scaling_plan(a.axis, out, seeds, base, cells, budgets, budget[0] if budget else None,
                         listed("scenes", a.scenes), widths)
+    if a.plan:
+        if a.report_only:
+            raise StudyError("--plan with --report-only: give one (--plan prints what is left; --report-only "
+                             "rebuilds the report)")
+        if not cells:
+            raise StudyError("--plan without --cells: give the cells to plan, e.g. --cells visual-circular,random-circular")
+        print("\n".join(plan_lines(plan, out, plan_status(plan, out, a.runs or [], a.reuse_runs))))
+        return 0
     if a.report_only:
         if cells and a.runs and a.reuse_runs:  # the given runs that are points of the cells named count as them
             run_scaling(plan, out, a.runs, executor=executor, progress=not a.quiet, train=False)

@@ -212,6 +212,10 @@ def add_scaling_parser(sub) -> argparse.ArgumentParser:
                     help="copy a --runs run in as its point instead of training it (default: yes); --no-reuse-runs "
                          "trains every point here and the report checks it against the given run")
     sc.add_argument("--report-only", action="store_true", help="rebuild the report from finished runs")
+    sc.add_argument("--plan", action="store_true",
+                    help="print each run of the study with where it stands (finished, given, running elsewhere, "
+                         "resumes from a checkpoint, to train), the steps left and an estimate of the hours left; "
+                         "trains and writes nothing")
     _add_executor_arguments(sc)
     _add_quiet(sc)
     add_config_arguments(sc)
