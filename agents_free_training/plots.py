@@ -366,11 +366,26 @@ def by_ball_plot(entries: list[tuple[str, dict]], path: Path, experiment: str) -
     return path
 
 
+def scaling_cell_label(row: dict, sep: str = " x ") -> str:
+    """A scaling row's cell as a plot names it: input and padding mode (the preset is the study's, the bias on)."""
+    return row["cell"].removeprefix(row["preset"] + "-").removesuffix("-p1-bias").replace("-", sep, 1)
+
+
 def scaling_plot(axis: str, rows: list[dict], fits: dict[str, dict], path: Path, n_words: str,
                  target: float | None = None) -> Path | None:
-    """A scaling study's P1 against N on log-log axes, one colour per cell: each seed's reading (small dots), the
-    seeds' mean with its spread (min to max), the fit and its bootstrap band, each cell's verdict line (0.9 x the
-    constant predictor's P1) and the extrapolation target. None when no point has a reading yet.
+    """A scaling study's P1 against N on log-log axes (scaling_figure), saved to path; None when no point has a
+    reading yet."""
+    fig = scaling_figure(axis, rows, fits, n_words, target)
+    if fig is None:
+        return None
+    save_figure(fig, path, dpi=120)
+    return path
+
+
+def scaling_figure(axis: str, rows: list[dict], fits: dict[str, dict], n_words: str,
+                   target: float | None = None) -> Figure | None:
+    """One colour per cell: each seed's reading (small dots), the seeds' mean with its spread (min to max), the fit
+    and its bootstrap band, each cell's verdict line (0.9 x the constant predictor's P1) and the extrapolation target.
 
     rows: scaling.scaling_rows; fits: cell -> scaling.scaling_fits' entry (its band: N, lo, hi)."""
     cells = list(dict.fromkeys(r["cell"] for r in rows if any(p is not None for p in r["P1_by_seed"])))
@@ -382,6 +397,7 @@ def scaling_plot(axis: str, rows: list[dict], fits: dict[str, dict], path: Path,
     for k, cell in enumerate(cells):
         colour = LINE_COLOURS[k % len(LINE_COLOURS)]
         mine = [r for r in rows if r["cell"] == cell]
+        name = scaling_cell_label(mine[0])
         for r in mine:
             seeds = [p for p in r["P1_by_seed"] if p is not None and p > 0]
             ax.scatter([r["N"]] * len(seeds), seeds, s=9, color=colour, alpha=0.45, lw=0)
@@ -400,12 +416,12 @@ def scaling_plot(axis: str, rows: list[dict], fits: dict[str, dict], path: Path,
             def law(xs):
                 return [fit["c"] + fit["a"] * x ** -fit["b"] for x in xs]
             inside = [x for x in n if x <= last] + [last]
-            ax.plot(inside, law(inside), color=colour, lw=1.3, label=f"{cell}: c={fit['c']:.1f}, b={fit['b']:.2f}")
+            ax.plot(inside, law(inside), color=colour, lw=1.3, label=f"{name}: c={fit['c']:.1f}, b={fit['b']:.2f}")
             beyond = [last] + [x for x in n if x > last]
             if len(beyond) > 1:  # past the last point the line is an extrapolation: dashed
                 ax.plot(beyond, law(beyond), color=colour, lw=1.1, ls="--")
         else:
-            ax.plot([], [], color=colour, marker="o", label=f"{cell} (no fit: < 3 points)")
+            ax.plot([], [], color=colour, marker="o", label=f"{name} (no fit: < 3 points)")
         line = round(0.9 * sum(r["P1_constant"] for r in mine) / len(mine), 3)
         if line not in lines:  # one preset's cells share their test set, so their line
             ax.axhline(line, color=FAIL_COLOUR, ls=":", lw=1,
@@ -425,10 +441,16 @@ def scaling_plot(axis: str, rows: list[dict], fits: dict[str, dict], path: Path,
     ax.set_xlabel(n_words)
     ax.set_ylabel("P1 (lower is better)")
     protocol = rows[0].get("protocol", "")
-    ax.set_title(f"Scaling study, {axis} axis ({protocol} protocol)\npoints: each seed (dots), mean and range; "
-                 f"lines: fit P1 = c + a N^-b (dashed: extrapolated) with its 90 % bootstrap band", fontsize=9)
-    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+    preset = rows[0].get("preset", "")
+    # three short lines: one long line ran past the figure's left edge once the legend took the right-hand side
+    ax.set_title(f"Scaling study on {preset}, {axis} axis ({protocol} protocol)\npoints: each seed (dots), mean and "
+                 f"range (bar)\nlines: fit P1 = c + a N^-b (dashed: extrapolated), shaded: its 90 % bootstrap band",
+                 fontsize=9)
+    # the cells first, in study order, then the reference lines
+    handles, texts = ax.get_legend_handles_labels()
+    order = sorted(range(len(texts)), key=lambda i: texts[i].startswith(("verdict line", "target", "live scenes")))
+    ax.legend([handles[i] for i in order], [texts[i] for i in order], fontsize=7, loc="upper left",
+              bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     ax.grid(True, which="both", alpha=0.25)
     fig.tight_layout()
-    save_figure(fig, path, dpi=120)
-    return path
+    return fig

@@ -33,7 +33,7 @@ from .errors import StudyError
 from .evaluate import VERDICTS
 from .flops import eval_window_flops, eval_windows, parameter_count, train_sample_flops
 from .model_config import HOURGLASS_INPUTS, PADDING_MODES, ModelConfig
-from .plots import by_ball_plot, scaling_plot
+from .plots import by_ball_plot, scaling_cell_label, scaling_plot
 from .run_config import PROTOCOLS, TrainConfig, to_dict
 from .run_dir import CONFIG, RESULTS, read_json, read_run_config, run_folder
 from .scaling_fit import fit_points
@@ -696,8 +696,7 @@ def table_lines(axis: str, rows: list[dict]) -> list[str]:
 
 def short_cell(row: dict) -> str:
     """A plot label for a row's cell: its input and padding mode on two lines (the preset is the study's)."""
-    name = row["cell"].removeprefix(row["preset"] + "-").removesuffix("-p1-bias")
-    return name.replace("-", "\n", 1)
+    return scaling_cell_label(row, "\n")
 
 
 def by_ball_table(rows: list[dict]) -> list[str]:

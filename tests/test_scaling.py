@@ -283,3 +283,29 @@ def test_a_plan_asked_wrongly_is_one_line(extra, message, tmp_path, monkeypatch,
     assert main(["scaling", "--axis", "samples", *extra, *TINY]) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1, err
+
+
+def test_the_scaling_plot_keeps_every_label_inside_the_picture(tmp_path):
+    """The title ran past the picture's left edge once the legend took the right-hand side (seen in a committed PNG)."""
+    from agents_free_training.plots import scaling_figure
+    rows = [{"cell": f"simb-{cell}-p1-bias", "preset": "simb", "protocol": "cpu-sweep", "N": n,
+             "P1_by_seed": [p, p * 1.1], "P1_constant": 150.7}
+            for cell, base in (("visual-circular", 60.0), ("fixed_random-circular", 62.0), ("random-circular", 130.0))
+            for n, p in ((12800, base), (32000, base * 0.7), (128000, base * 0.5))]
+    fits = {"simb-visual-circular-p1-bias": {"c": 1.0, "a": 5e4, "b": 0.7,
+                                             "band": {"N": [12800, 2e7], "lo": [50.0, 0.1], "hi": [70.0, 9.0]}}}
+    fig = scaling_figure("samples", rows, fits, "samples seen (steps x batch)", target=2e7)
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()  # as saving lays it out
+    renderer = canvas.get_renderer()
+    box = fig.bbox
+    ax = fig.axes[0]
+    texts = [ax.title, *ax.get_legend().get_texts(), ax.xaxis.label, ax.yaxis.label]
+    for text in texts:
+        extent = text.get_window_extent(renderer)
+        assert box.x0 <= extent.x0 and extent.x1 <= box.x1 and box.y0 <= extent.y0 and extent.y1 <= box.y1, \
+            (text.get_text()[:60], extent, box)
+    assert [t.get_text() for t in ax.get_legend().get_texts()][:3] == [
+        "visual x circular: c=1.0, b=0.70", "fixed_random x circular (no fit: < 3 points)",
+        "random x circular (no fit: < 3 points)"]  # cells first, named by input and padding
