@@ -352,8 +352,10 @@ def by_ball_plot(entries: list[tuple[str, dict]], path: Path, experiment: str) -
                 ax.text(x, 0.98 * top, f"{r:.3g}\n(cut)\n{100 * s:.0f}%", ha="center", va="top", fontsize=6,
                         color="white", fontweight="bold")
             else:
-                ax.text(x, r + 0.02, f"{r:.2f}\n{100 * s:.0f}%", ha="center", va="bottom", fontsize=6)
-    ax.axhline(1.0, color="k", ls="--", lw=1, label="constant predictor on the same balls")
+                # on a white patch above the reference line: a ratio near 1 sat on the dashed line, unreadable
+                ax.text(x, r + 0.02, f"{r:.2f}\n{100 * s:.0f}%", ha="center", va="bottom", fontsize=6, zorder=3,
+                        bbox={"facecolor": "white", "edgecolor": "none", "pad": 0.6})
+    ax.axhline(1.0, color="k", ls="--", lw=1, label="constant predictor on the same balls", zorder=2)
     ax.set_xticks(range(len(entries)), [label for label, _ in entries], rotation=0, fontsize=7)
     ax.set_ylabel("P1 / constant predictor's P1 (lower is better)")
     ax.set_ylim(0, top)
