@@ -90,7 +90,7 @@ def _shard_process(root: str, i: int, n: int, barrier, out) -> None:
     from agents_free_training.cli import main
 
     barrier.wait()  # all shards start at the same moment, on a directory that does not exist yet
-    sys.stdout = open(out, "w")
+    sys.stdout = sys.stderr = open(out, "w")  # what it said, errors included, for the test to read
     code = main(["generate", "--preset", "simb", "--videos", "5", "--frames", "3", "--seed", "4", "--chunk-size", "1",
                  "--out", root, "--shard", f"{i}/{n}"])
     sys.stdout.close()
@@ -115,8 +115,8 @@ def test_shards_as_concurrent_processes_give_the_bytes_of_one_process(tmp_path, 
         p.start()
     for p in procs:
         p.join(120)
-    assert [p.exitcode for p in procs] == [0] * n
-    said = [(tmp_path / f"out{i}").read_text() for i in range(1, n + 1)]
+    said = [(tmp_path / f"out{i}").read_text() if (tmp_path / f"out{i}").exists() else "" for i in range(1, n + 1)]
+    assert [p.exitcode for p in procs] == [0] * n, said
     assert sum("the dataset is complete (5 chunk(s))" in t for t in said) == 1, said
     # The others finished before every chunk was (or after the dataset was completed, if they reached the last
     # locked section later): what each says is what it saw under the lock, not what the directory shows afterwards.
