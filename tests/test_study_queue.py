@@ -128,3 +128,22 @@ def test_a_pass_that_finished_nothing_says_so_in_the_queue_log(tmp_path):
     line = (out / "logs" / "queue.log").read_text().splitlines()[-1]
     assert f"E3 {CELL} seed 0: exit 0, " in line and line.endswith(
         f", no results yet (running elsewhere, or see logs/{CELL}-s0.log)"), line
+
+
+def test_the_symmetry_items_are_every_cell_of_the_issue_once_per_seed():
+    """scripts/symmetry_items.sh: the controls, E1 and E2's constant rows at shift 0.01 (exact), E1's at padding scope
+    backbone (zeros x zeros left out: it builds the hourglass-scope network), at shift 0.1 and under native numerics."""
+    run = lambda *a: subprocess.run(["bash", str(ROOT / "scripts" / "symmetry_items.sh"), *a], capture_output=True,
+                                    text=True, timeout=60)
+    items = run("0", "1").stdout.split()
+    assert len(items) == len(set(items)) == 2 * (2 + 8 + 8 + 7 + 8 + 8)
+    assert items[:2] == ["native-shift-1e-2:E1:0:simb-visual-zeros-p1-bias",
+                         "native-shift-1e-2:E1:0:simb-fixed_random-circular-p1-bias"]
+    assert "exact-shift-1e-2:E2:1:simb-ones-circular-p1-nobias" in items
+    assert "backbone-exact-shift-1e-2:E1:0:simb-zeros-zeros-p1-bias" not in items
+    variants = {i.split(":")[0] for i in items}
+    flags = (ROOT / "scripts" / "symmetry_queue.sh").read_text()
+    assert all(f"{v})" in flags for v in variants), variants  # every variant is one the queue knows
+    bad = run("x")
+    assert bad.returncode == 2 and "seed 'x': must be a whole number >= 0" in bad.stderr
+    assert run().returncode == 2
