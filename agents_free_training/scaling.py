@@ -35,7 +35,7 @@ from .flops import eval_window_flops, eval_windows, parameter_count, train_sampl
 from .model_config import HOURGLASS_INPUTS, PADDING_MODES, ModelConfig
 from .plots import by_ball_plot, scaling_cell_label, scaling_plot
 from .run_config import PROTOCOLS, TrainConfig, to_dict
-from .run_dir import CONFIG, RESULTS, read_json, read_run_config, run_folder
+from .run_dir import CONFIG, RESULTS, load_checkpoint, read_json, read_run_config, run_folder
 from .scaling_fit import fit_points
 from .study import (Cell, FinishedRun, StudySummary, check_eval, copy_run, finished_runs, flat_fields, make_cell,
                     same_paths, summarise_seeds, verdict_of)
@@ -297,10 +297,9 @@ def _checkpoint_step(run_dir: Path) -> int:
     path = run_dir / "checkpoint.pt"
     if not path.exists():
         return 0
-    import torch  # only here: the rest of the planner stays free of torch's load
     try:
-        return int(torch.load(path, weights_only=True, map_location="cpu")["step"])
-    except Exception:  # a damaged checkpoint: training says so in one line; the plan counts it from the start
+        return int(load_checkpoint(path)["step"])
+    except StudyError:  # a damaged checkpoint: training says so in one line; the plan counts it from the start
         return 0
 
 

@@ -240,6 +240,9 @@ def test_the_plan_says_where_each_run_stands_and_writes_nothing(tmp_path, monkey
     # A run killed after its step-2 checkpoint (a copy of the trained run's, which is at step 2).
     (runs / "simb-visual-circular-p1-bias-batch-steps-3-tiny-s0").mkdir()
     shutil.copy(trained / "checkpoint.pt", runs / "simb-visual-circular-p1-bias-batch-steps-3-tiny-s0")
+    # A damaged checkpoint: training would refuse it in one line; the plan counts that run from the start.
+    (runs / "simb-visual-circular-p1-bias-batch-steps-5-tiny-s0").mkdir()
+    (runs / "simb-visual-circular-p1-bias-batch-steps-5-tiny-s0" / "checkpoint.pt").write_bytes(b"not a checkpoint")
     # A run another process holds (its job's lock, as a study process holds it while it trains the run).
     held = tmp_path / "st" / "jobs" / "simb-visual-circular-p1-bias-batch-steps-4-tiny-s0"
     held.mkdir(parents=True)
