@@ -409,18 +409,25 @@ def scaling_figure(axis: str, rows: list[dict], fits: dict[str, dict], n_words: 
                             color=colour, capsize=3, mfc="white" if r.get("source") == "env" else colour)
         fit = fits.get(cell) or {}
         band = fit.get("band")
+        last = max(r["N"] for r in mine)
+        # a fit the report does not quote (poor, still falling steeply, ...) is drawn over its points only: past
+        # them the picture would show the extrapolation the report refuses
+        quoted = fit.get("quotable", True)
         if band:
-            ax.fill_between(band["N"], band["lo"], band["hi"], color=colour, alpha=0.15, lw=0)
+            keep = [k for k, x in enumerate(band["N"]) if quoted or x <= last]
+            ax.fill_between([band["N"][k] for k in keep], [band["lo"][k] for k in keep],
+                            [band["hi"][k] for k in keep], color=colour, alpha=0.15, lw=0)
         if fit.get("b") is not None:
             n = band["N"] if band else [r["N"] for r in mine]
-            last = max(r["N"] for r in mine)
 
             def law(xs):
                 return [fit["c"] + fit["a"] * x ** -fit["b"] for x in xs]
             inside = [x for x in n if x <= last] + [last]
-            ax.plot(inside, law(inside), color=colour, lw=1.3, label=f"{name}: c={fit['c']:.1f}, b={fit['b']:.2f}")
+            note = "" if quoted else " (not extrapolated: see report)"
+            ax.plot(inside, law(inside), color=colour, lw=1.3,
+                    label=f"{name}: c={fit['c']:.1f}, b={fit['b']:.2f}{note}")
             beyond = [last] + [x for x in n if x > last]
-            if len(beyond) > 1:  # past the last point the line is an extrapolation: dashed
+            if quoted and len(beyond) > 1:  # past the last point the line is an extrapolation: dashed
                 ax.plot(beyond, law(beyond), color=colour, lw=1.1, ls="--")
         else:
             ax.plot([], [], color=colour, marker="o", label=f"{name} (no fit: < 3 points)")

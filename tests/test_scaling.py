@@ -312,3 +312,21 @@ def test_the_scaling_plot_keeps_every_label_inside_the_picture(tmp_path):
     assert [t.get_text() for t in ax.get_legend().get_texts()][:3] == [
         "visual x circular: c=1.0, b=0.70", "fixed_random x circular (no fit: < 3 points)",
         "random x circular (no fit: < 3 points)"]  # cells first, named by input and padding
+
+
+def test_a_fit_the_report_does_not_quote_is_not_extrapolated_in_the_picture():
+    """The report withholds a flagged fit's extrapolation; the plot drew it to 20 M samples all the same."""
+    from agents_free_training.plots import scaling_figure
+    rows = [{"cell": "simb-visual-circular-p1-bias", "preset": "simb", "protocol": "cpu-sweep", "N": n,
+             "P1_by_seed": [p], "P1_constant": 150.7} for n, p in ((12800, 65.0), (32000, 34.0), (128000, 8.0))]
+    band = {"N": [12800, 128000, 2e6, 2e7], "lo": [60.0, 7.0, 1.0, 0.1], "hi": [70.0, 9.0, 8.0, 8.0]}
+    fit = {"c": 0.0, "a": 4e5, "b": 0.9, "band": band}
+    for quotable in (True, False):
+        ax = scaling_figure("samples", rows, {"simb-visual-circular-p1-bias": {**fit, "quotable": quotable}},
+                            "samples", target=2e7).axes[0]
+        right = max(x for line in ax.get_lines() if line.get_label() != "target: 20 M samples (published)"
+                    for x in line.get_xdata())
+        shaded = max(p[0] for c in ax.collections for path in c.get_paths() for p in path.vertices)
+        assert (right, shaded) == ((2e7, 2e7) if quotable else (128000, 128000)), (quotable, right, shaded)
+        label = ax.get_legend().get_texts()[0].get_text()
+        assert label.endswith("(not extrapolated: see report)") != quotable, label
