@@ -106,6 +106,60 @@ def scaling(root: Path, folder: str) -> str:
     return "\n".join(lines)
 
 
+CONSTANT_INPUTS = ("zeros", "ones")
+SYMMETRY_CONDITIONS = [  # (condition, evaluation, experiment, {padding scope: folder})
+    ("exact numerics, shift 0 (published)", "precise", "E1", {"hourglass": "exact-precise-bn"}),
+    ("exact numerics, shift 0.01", "precise", "E1", {"hourglass": "exact-shift-1e-2-precise-bn",
+                                                     "backbone": "backbone-exact-shift-1e-2-precise-bn"}),
+    ("exact numerics, shift 0.1", "precise", "E1", {"hourglass": "exact-shift-1e-1-precise-bn"}),
+    ("native numerics, shift 0", "precise", "E1", {"hourglass": "precise-bn"}),
+    ("native numerics, shift 0", "running", "E1", {"hourglass": "default", "backbone": "backbone"}),
+    ("native numerics, shift 0.01", "running", "E1", {"hourglass": "native-shift-1e-2"}),
+    ("exact numerics, shift 0 (published)", "precise", "E2", {"hourglass": "exact-precise-bn"}),
+    ("exact numerics, shift 0.01", "precise", "E2", {"hourglass": "exact-shift-1e-2-precise-bn"}),
+    ("native numerics, shift 0", "precise", "E2", {"hourglass": "precise-bn"}),
+]
+
+
+def constant_readings(root: Path, experiment: str, folder: str, zero_padding: bool) -> list[tuple[float, str]]:
+    """(P1, verdict) of every seed of the folder's constant-input cells (zeros, ones) whose padding is zeros
+    (zero_padding) or one of the others."""
+    path = root / experiment / folder / "summary.json"
+    if not path.exists():  # a variant not started yet
+        return []
+    return [(p1, v) for r in summary(root, f"{experiment}/{folder}")
+            if r["row"] in CONSTANT_INPUTS and (r["col"] == "zeros") == zero_padding
+            for p1, v in zip(r["P1_by_seed"], r["verdicts"])]
+
+
+def readings_text(readings: list[tuple[float, str]]) -> str:
+    """'3/4 learn, 64.3-65.7' (and how many overflowed in evaluation); '–' for none."""
+    if not readings:
+        return "–"
+    learn = sum(v == "learns" for _, v in readings)
+    finite = [p for p, v in readings if v != "eval overflow" and p is not None]
+    text = f"{learn}/{len(readings)} learn"
+    if finite:
+        lo, hi = min(finite), max(finite)
+        text += f", {lo:.1f}" + (f"-{hi:.1f}" if f"{hi:.1f}" != f"{lo:.1f}" else "")
+    overflow = len(readings) - len(finite)
+    return text + (f", {overflow} overflow" if overflow else "")
+
+
+def symmetry_summary(root: Path, conditions=SYMMETRY_CONDITIONS) -> str:
+    """The constant-input cells (zeros and ones, every seed run) by how the symmetry is broken (numerics and the
+    norms' initial shift) x zero padding or another x padding scope: how many learn, and their P1 range."""
+    cols = [(scope, zero) for scope in ("hourglass", "backbone") for zero in (True, False)]
+    head = [f"{scope} scope, {'zero padding' if zero else 'reflect / replicate / circular'}" for scope, zero in cols]
+    lines = ["| experiment | symmetry broken by | BatchNorm statistics | " + " | ".join(head) + " |",
+             "|---" * (len(cols) + 3) + "|"]
+    for label, stats, experiment, folders in conditions:
+        parts = [readings_text(constant_readings(root, experiment, folders[scope], zero)) if scope in folders else "–"
+                 for scope, zero in cols]
+        lines.append(f"| {experiment} | {label} | {stats} | " + " | ".join(parts) + " |")
+    return "\n".join(lines)
+
+
 TABLES = {
     "E1": lambda root: grid(root, "E1/default"),
     "E2": lambda root: grid(root, "E2/default"),
@@ -121,6 +175,7 @@ TABLES = {
                                                       "precise-bn"], ("zeros", "ones")),
     "symmetry-E2": lambda root: variants(root, "E2", ["exact-precise-bn", "exact-shift-1e-2", "exact-shift-1e-2-precise-bn",
                                                       "precise-bn"], ("zeros", "ones")),
+    "symmetry-summary": symmetry_summary,
     "symmetry-controls": lambda root: variants(root, "E1", ["default", "native-shift-1e-2"], ("visual", "fixed_random"),
                                                only=(("visual", "zeros"), ("fixed_random", "circular"))),
     "random-E1": lambda root: variants(root, "E1", ["default", "random-share-sample", "random-share-batch",

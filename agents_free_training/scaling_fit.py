@@ -27,7 +27,7 @@ POOR_FIT_RMS = 0.10
 STEEP_FALL = 0.10
 """P1 still falling by more than this fraction per doubling of N between the last two points: the floor is unreliable."""
 BAND_POINTS = 60
-"""N values along the plotted band."""
+"""N values along the plotted band, log-spaced (each point's own N is added to them)."""
 
 
 @dataclass(frozen=True)
@@ -144,7 +144,9 @@ def fit_points(points: list[tuple[float, list[float]]], verdict_line: float | No
     ys = np.concatenate([v for _, v in points])  # [R]
     fit = fit_power_law(xs, ys)
     n_max, n_min = points[-1][0], points[0][0]
-    grid = np.geomspace(n_min, max(n_max, target or n_max), BAND_POINTS)  # [G]
+    # every point's own N is on the grid: a band cut at the last point (a fit not extrapolated) ends at it, not a
+    # grid step short of it
+    grid = np.union1d(np.geomspace(n_min, max(n_max, target or n_max), BAND_POINTS), [n for n, _ in points])  # [G]
     rng = np.random.default_rng(seed)
     cs, bs, at_target, curves, skipped = [], [], [], [], 0
     for _ in range(resamples):

@@ -21,7 +21,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
-from envs.dir_lock import DirLock
+from envs.dir_lock import DirLock, is_locked
 from envs.progress import progress_bar
 from kernels.simb_errors import SimbError
 
@@ -81,17 +81,6 @@ def has_results(run_dir: Path) -> bool:
     return (run_dir / RESULTS).exists() and evaluated(read_json(run_dir / RESULTS, "results file"))
 
 
-def held_elsewhere(directory: Path) -> bool:
-    """Whether another simb process (or this one) holds the lock of an existing directory."""
-    if not Path(directory).is_dir():
-        return False
-    try:
-        DirLock(directory, "checking the lock").acquire().release()
-    except SimbError:
-        return True
-    return False
-
-
 def _holder(message: str) -> str:
     m = re.search(r"in use by another simb process \((.*)\); wait", message)
     return m.group(1) if m else message
@@ -117,12 +106,12 @@ def run_job(job: Job) -> Outcome:
         try:
             if has_results(job.run_dir):
                 return Outcome(job.name, "done before", "", time.perf_counter() - t0)
-            if held_elsewhere(job.run_dir):  # a `simb train` outside any study
+            if is_locked(job.run_dir):  # a `simb train` outside any study
                 return Outcome(job.name, "running elsewhere", "its run directory is locked by another simb process")
             Trainer(job.cfg, job.run_dir, progress=False).run()
             results = evaluate_run(job.run_dir, progress=False)
         except SimbError as e:
-            if "in use by another simb process" in str(e) and held_elsewhere(job.run_dir):
+            if "in use by another simb process" in str(e) and is_locked(job.run_dir):
                 return Outcome(job.name, "running elsewhere", _holder(str(e)))
             outcome = Outcome(job.name, "failed", str(e), time.perf_counter() - t0, getattr(e, "exit_status", 2))
         except Exception as e:  # a bug or a system error: its traceback goes to the job's log, the study goes on
@@ -155,7 +144,7 @@ def ensure_datasets(cfgs: list[TrainConfig], progress: bool) -> None:
                     break
                 except SimbError as e:
                     root = dataset_dir(cfg, split)
-                    if not ("in use by another simb process" in str(e) and held_elsewhere(root)):
+                    if not ("in use by another simb process" in str(e) and is_locked(root)):
                         raise
                     if progress:
                         print(f"waiting for {root}: {_holder(str(e))}", file=sys.stderr)

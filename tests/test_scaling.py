@@ -48,6 +48,16 @@ def test_the_fit_recovers_a_known_law_and_its_interval_covers_it():
     assert again.c == report.c and again.p1_target == report.p1_target
 
 
+def test_the_band_passes_through_every_point_so_a_band_cut_at_the_last_point_ends_there():
+    """The band's N grid was log-spaced from the first point to the target alone: a band cut at the last point (a
+    fit the report does not quote) ended a grid step short of it, a gap in the picture."""
+    ns = [12800, 25600, 51200, 102400, 204800]
+    report = fit_points(synthetic(20.0, 3000.0, 0.5, ns, 2, 0.3), target=20e6, resamples=200)
+    grid = report.band["N"]
+    assert set(ns) <= set(grid) and grid == sorted(set(grid)) and grid[-1] == 20e6, grid
+    assert len(report.band["lo"]) == len(report.band["hi"]) == len(grid)
+
+
 def test_the_floor_is_never_negative_and_the_flags_say_what_the_data_cannot_carry():
     # A straight fall in log-log (no floor) whose free least-squares floor would be negative: clamped to 0.
     ns = [1e3, 2e3, 4e3, 8e3]

@@ -72,6 +72,26 @@ def test_a_run_another_process_is_on_is_skipped_reported_and_not_counted_done(tm
     assert [r["seeds"] for r in json.loads((out / "summary.json").read_text())] == [[0], [0]]
 
 
+def test_a_job_takes_its_run_directorys_lock_only_to_train(tmp_path, data_root, monkeypatch):
+    """A job probed its run directory for another holder by taking that lock and dropping it: a `simb train` starting
+    on the folder in that moment was refused as "in use". The probe now asks without taking it (is_locked), so the
+    run directory's lock is taken only by the job's own work: training, then evaluating."""
+    from envs.dir_lock import DirLock
+    taken, real = [], DirLock.acquire
+
+    def record(lock):
+        taken.append((lock.path.parent.name, lock.path.parent.parent.name, lock.purpose))
+        return real(lock)
+    monkeypatch.setattr(DirLock, "acquire", record)
+    out = tmp_path / "E3"
+    (job,) = study_jobs("E3", out, [0], base(data_root), CELLS[:1])[1]
+    job.run_dir.mkdir(parents=True)  # the probe ran where the folder exists: a run resumed, or one begun by hand
+    summary = run_study_jobs("E3", out, [0], base(data_root), progress=False, cells=CELLS[:1])
+    assert [o.status for o in summary.outcomes] == ["trained"]
+    on_run = [purpose for name, parent, purpose in taken if name == job.run_dir.name and parent == "runs"]
+    assert on_run == ["training", "evaluating the run"], taken
+
+
 def test_two_study_processes_on_one_directory_train_each_run_once(tmp_path, data_root):
     out = tmp_path / "E3"
     args = ["study", "--experiment", "E3", "--protocol", "tiny", "--steps", "2", "--threads", "1",

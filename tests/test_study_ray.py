@@ -17,7 +17,8 @@ import pytest
 import torch
 
 from agents_free_training.study import run_study_jobs, study_jobs
-from agents_free_training.study_executors import held_elsewhere, make_executor
+from agents_free_training.study_executors import make_executor
+from envs.dir_lock import is_locked
 
 if importlib.util.find_spec("ray") is None:
     if os.environ.get("CI"):  # CI installs the cluster extra (scripts/test.sh): a missing ray there is a broken setup
@@ -51,7 +52,7 @@ def base(data_root: Path, **kw) -> dict:
 def lock_holder_pid(directory: Path) -> int | None:
     """The pid holding a job's lock, while it is held."""
     lock = directory / ".simb.lock"
-    if not lock.exists() or not held_elsewhere(directory):
+    if not lock.exists() or not is_locked(directory):
         return None
     try:
         return json.loads(lock.read_text())["pid"]
@@ -149,7 +150,7 @@ def test_a_worker_killed_more_often_than_retried_is_reported_with_a_nonzero_exit
     (outcome,) = summary.outcomes
     assert outcome.status == "failed" and outcome.message.startswith("WorkerCrashedError after 0 retries: ")
     assert summary.exit_status == 1 and "0 trained, 0 done before, 0 running elsewhere, 1 failed" in summary.line()
-    assert len(summary.details()) == 1 and not held_elsewhere(job.job_dir)
+    assert len(summary.details()) == 1 and not is_locked(job.job_dir)
 
 
 def test_the_command_joins_a_cluster_given_by_address(tmp_path, data_root, ray_cluster):
@@ -200,5 +201,5 @@ def test_ctrl_c_cancels_the_tasks_and_stops_the_local_ray_instance(tmp_path, dat
     assert code == 130 and err.rstrip().endswith("simb study: interrupted; rerun the same command to resume"), err
     time.sleep(1)
     assert not alive(worker) and not alive(raylet)  # the task cancelled, the instance this command started stopped
-    assert not held_elsewhere(job.job_dir) and not held_elsewhere(job.run_dir)
+    assert not is_locked(job.job_dir) and not is_locked(job.run_dir)
     assert ray.is_initialized() and ray.cluster_resources()["CPU"] == 2  # another driver's cluster is untouched

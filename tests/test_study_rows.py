@@ -318,6 +318,29 @@ def test_the_by_ball_picture_draws_each_class_as_its_ratio_to_the_constant_and_m
     assert by_ball_plot([], tmp_path / "q.png", "E1") is None and not (tmp_path / "q.png").exists()
 
 
+def test_a_ratio_near_one_is_written_on_an_opaque_patch_above_the_constants_line(tmp_path, monkeypatch):
+    """A class at 0.99 of the constant had its label drawn across the dashed line at 1.0, unreadable: each label
+    sits on a white patch drawn over the line."""
+    from matplotlib.colors import to_rgba
+    from matplotlib.figure import Figure
+    from agents_free_training.plots import by_ball_plot
+    near = json.loads(json.dumps(GOOD_SPLIT))
+    near["contact"]["P1"] = 0.99 * near["contact"]["P1_constant"]
+    drawn, real = {}, Figure.savefig
+
+    def keep(fig, *args, **kwargs):
+        drawn["ax"] = fig.axes[0]
+        return real(fig, *args, **kwargs)
+    monkeypatch.setattr(Figure, "savefig", keep)
+    by_ball_plot([("a", near)], tmp_path / "p.png", "E4")
+    ax = drawn["ax"]
+    line = next(x for x in ax.get_lines() if x.get_label() == "constant predictor on the same balls")
+    label = next(t for t in ax.texts if t.get_text().startswith("0.99"))
+    patch = label.get_bbox_patch()
+    assert patch is not None and to_rgba(patch.get_facecolor()) == (1.0, 1.0, 1.0, 1.0)
+    assert label.get_zorder() > line.get_zorder()
+
+
 def test_the_plot_shows_each_seeds_p1_where_a_cells_seeds_disagree():
     """Where a cell's seeds disagree, each seed's P1 is a dot on its bar (one above the axis a triangle at the axis
     top; an overflowed seed has none): a bar at the mean, cut by the axis, would not show that one seed learns."""
