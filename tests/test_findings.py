@@ -56,6 +56,28 @@ def test_a_new_variant_folder_is_indexed_with_its_status(tmp_path):
     assert "1 run evaluated" in index and "`simb study --experiment E1 --seeds 0 --out results/E1/exact-shift-1e-2`" in index
 
 
+def test_the_symmetry_summary_counts_each_seed_of_the_constant_cells_by_padding(tmp_path):
+    """Zeros and ones cells only, each seed counted once, zero padding apart from the other three; an overflowed seed
+    has no P1 to range over, and a folder not started reads '–'."""
+    import json
+
+    def row(inp, mode, p1s, verdicts):
+        return {"row": inp, "col": mode, "seeds": list(range(len(p1s))), "P1_by_seed": p1s, "verdicts": verdicts}
+    folder = tmp_path / "E1" / "exact-shift-1e-2-precise-bn"
+    folder.mkdir(parents=True)
+    folder.joinpath("summary.json").write_text(json.dumps([
+        row("zeros", "zeros", [64.9, 65.5], ["learns", "learns"]),
+        row("ones", "zeros", [140.0], ["fails"]),
+        row("ones", "reflect", [113.1, 1e9], ["learns", "eval overflow"]),
+        row("visual", "zeros", [10.0], ["learns"]),  # not a constant input: left out
+    ]))
+    table = findings.symmetry_summary(tmp_path, [
+        ("exact numerics, shift 0.01", "precise", "E1", {"hourglass": "exact-shift-1e-2-precise-bn",
+                                                         "backbone": "not-run-yet"})])
+    assert table.splitlines()[-1] == ("| E1 | exact numerics, shift 0.01 | precise | 2/3 learn, 64.9-140.0 | "
+                                      "1/2 learn, 113.1, 1 overflow | – | – |"), table
+
+
 def test_the_overview_figure_draws_from_the_committed_summaries(tmp_path):
     path = findings.draw_overview(RESULTS, tmp_path / "overview.png")
     assert path.stat().st_size > 10_000
