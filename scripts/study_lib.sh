@@ -40,7 +40,8 @@ commit() {  # commit PATH MESSAGE: PATH's finished work (unfinished runs left ou
   for _ in 1 2 3 4 5 6 7 8 9 10; do
     mapfile -t spec < <(unfinished "$1")
     spec=("$1" "${spec[@]}")
-    if git add -- "${spec[@]}" 2>/dev/null && git commit -q -m "$2" -- "${spec[@]}" 2>/dev/null; then return 0; fi
+    # a commit with nothing to commit prints the whole `git status` on stdout: silenced, as the check below decides
+    if git add -- "${spec[@]}" 2>/dev/null && git commit -q -m "$2" -- "${spec[@]}" >/dev/null 2>&1; then return 0; fi
     git diff --cached --quiet -- "${spec[@]}" && git diff --quiet -- "${spec[@]}" &&
       [ -z "$(git ls-files -o --exclude-standard -- "${spec[@]}")" ] && return 0
     sleep 5

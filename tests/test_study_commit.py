@@ -50,3 +50,8 @@ def test_commit_leaves_out_runs_without_results(tmp_path):
     assert {"results/E1/default/runs/cell-b-s0/metrics.jsonl", "results/E1/default/jobs/cell-b-s0/task.log"} \
         <= set(tracked)
     assert sh(tmp_path, "git status --porcelain") == ""
+    # A pass with nothing new (every cell skipped) commits nothing and says nothing: a commit with nothing to commit
+    # printed the whole `git status` into the queue's output.
+    head = sh(tmp_path, "git rev-parse HEAD")
+    assert sh(tmp_path, f". {lib} && commit results/E1/default 'pass over seed 0 done'") == ""
+    assert sh(tmp_path, "git rev-parse HEAD") == head
