@@ -41,10 +41,37 @@ commit() {  # commit PATH MESSAGE: PATH's finished work (unfinished runs left ou
     mapfile -t spec < <(unfinished "$1")
     spec=("$1" "${spec[@]}")
     # a commit with nothing to commit prints the whole `git status` on stdout: silenced, as the check below decides
-    if git add -- "${spec[@]}" 2>/dev/null && git commit -q -m "$2" -- "${spec[@]}" >/dev/null 2>&1; then return 0; fi
+    if git add -- "${spec[@]}" 2>/dev/null && git commit -q -m "$2" -- "${spec[@]}" >/dev/null 2>&1; then
+      refresh_findings "$2"
+      return 0
+    fi
     git diff --cached --quiet -- "${spec[@]}" && git diff --quiet -- "${spec[@]}" &&
       [ -z "$(git ls-files -o --exclude-standard -- "${spec[@]}")" ] && return 0
     sleep 5
   done
   echo "study: could not commit $1 (left uncommitted)" >&2
+}
+
+refresh_findings() {  # refresh_findings WHAT: after a results commit, rebuild results/README.md's generated tables and
+  # index and its overview figure from the committed results alone (a checkout of HEAD, so exactly what a fresh
+  # clone's tests check), and commit them if they changed. A results commit without it leaves a head whose
+  # test_findings fails. Left alone while README.md or the figure has uncommitted changes: someone is writing its prose,
+  # and they regenerate it when they commit. Serialised across streams (flock), so the last refresh sees the last commit.
+  local readme=results/README.md fig=results/study_overview.png tree fd
+  [ -f "$readme" ] || return 0
+  exec {fd}>"$(git rev-parse --git-common-dir)/simb-findings.lock" && flock "$fd" || return 0
+  if ! git diff --quiet HEAD -- "$readme" "$fig" 2>/dev/null; then
+    echo "study: $readme has uncommitted changes: its tables were not regenerated (run python -m agents_free_training.findings)" >&2
+  elif tree=$(mktemp -d) && git worktree add -q --detach "$tree/head" HEAD >/dev/null 2>&1 &&
+      "$PY" -m agents_free_training.findings --root "$tree/head/results" >/dev/null 2>"$tree/err"; then
+    cp "$tree/head/$readme" "$readme" && cp "$tree/head/$fig" "$fig"
+    if ! git diff --quiet -- "$readme" "$fig"; then
+      git commit -q -m "results/README.md regenerated after: $1" -- "$readme" "$fig" >/dev/null 2>&1 ||
+        echo "study: could not commit the regenerated $readme (left uncommitted)" >&2
+    fi
+  else
+    echo "study: could not regenerate $readme: $(tail -n 1 "$tree/err" 2>/dev/null)" >&2
+  fi
+  [ -n "${tree:-}" ] && { git worktree remove --force "$tree/head" >/dev/null 2>&1; rm -rf "$tree"; }
+  exec {fd}>&-
 }

@@ -55,3 +55,42 @@ def test_commit_leaves_out_runs_without_results(tmp_path):
     head = sh(tmp_path, "git rev-parse HEAD")
     assert sh(tmp_path, f". {lib} && commit results/E1/default 'pass over seed 0 done'") == ""
     assert sh(tmp_path, "git rev-parse HEAD") == head
+
+
+def test_a_results_commit_regenerates_the_readme_tables_from_the_committed_files_alone(tmp_path):
+    """A queue committed results without regenerating results/README.md, so any head it left (a session that ended
+    between a queue commit and a hand-run `findings`) failed test_findings on a fresh clone. Now each results commit
+    rebuilds the tables from a checkout of HEAD (never from runs still training in the working tree) and commits them;
+    a README with uncommitted edits is left to whoever is editing it."""
+    sh(tmp_path, "git init -q && git config user.email t@t && git config user.name t")
+    (tmp_path / "results").mkdir()
+    (tmp_path / "results" / "README.md").write_text("# results\n")
+    (tmp_path / "results" / "study_overview.png").write_bytes(b"old")
+    sh(tmp_path, "git add -A && git commit -q -m root")
+    # The stand-in for `python -m agents_free_training.findings --root DIR`: lists the files it was given.
+    stub = tmp_path / "findings_stub.sh"
+    stub.write_text('#!/bin/bash\nroot=$4\n'
+                    '(cd "$root" && find . -type f ! -name README.md ! -name study_overview.png | sort) > "$root/README.md"\n'
+                    'echo png > "$root/study_overview.png"\n')
+    stub.chmod(0o755)
+    study = tmp_path / "results" / "E1" / "default"
+    (study / "runs" / "a-s0").mkdir(parents=True)
+    (study / "runs" / "a-s0" / "config.json").write_text("{}")
+    (study / "runs" / "a-s0" / "results.json").write_text("{}")
+    (study / "runs" / "b-s0").mkdir()
+    (study / "runs" / "b-s0" / "config.json").write_text("{}")  # still training: never committed, never listed
+    lib = ROOT / "scripts" / "study_lib.sh"
+    sh(tmp_path, f"PY={stub} && . {lib} && commit results/E1/default 'cell a'")
+    assert (tmp_path / "results" / "README.md").read_text() == \
+        "./E1/default/runs/a-s0/config.json\n./E1/default/runs/a-s0/results.json\n"
+    assert sh(tmp_path, "git log -1 --format=%s") == "results/README.md regenerated after: cell a\n"
+    assert sh(tmp_path, "git status --porcelain -- results/README.md results/study_overview.png") == ""
+    assert sh(tmp_path, "git worktree list").count("\n") == 1  # the checkout of HEAD is gone again
+
+    (tmp_path / "results" / "README.md").write_text("prose being written\n")  # someone is editing it
+    (study / "runs" / "b-s0" / "results.json").write_text("{}")
+    r = subprocess.run(["bash", "-c", f"PY={stub} && . {lib} && commit results/E1/default 'cell b'"], cwd=tmp_path,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "has uncommitted changes" in r.stderr, r.stderr
+    assert (tmp_path / "results" / "README.md").read_text() == "prose being written\n"
+    assert sh(tmp_path, "git log -1 --format=%s") == "cell b\n"
