@@ -33,6 +33,11 @@ def summary(root: Path, folder: str) -> list[dict]:
     return json.loads((root / folder / "summary.json").read_text())
 
 
+def summary_if_any(root: Path, folder: str) -> list[dict]:
+    """summary(), or no rows for a variant still running its first cell (no summary.json yet)."""
+    return summary(root, folder) if (root / folder / "summary.json").exists() else []
+
+
 def grid(root: Path, folder: str, key: str = "P1") -> str:
     """The folder's own grid, as its report prints it (mean ± std over seeds, ✗ for a failing cell)."""
     return table_markdown(summary(root, folder), key)
@@ -44,8 +49,7 @@ def variants(root: Path, experiment: str, names: list[str], inputs: tuple[str, .
     variant folder of the experiment: each seed's P1 (sN: seed N; ✗ that seed fails; – not run). Seeds, not means:
     variants ran different seeds."""
     # A variant still running has no summary.json yet: its column reads – until its first cell is reported.
-    by_variant = {v: {(r["row"], r["col"]): r for r in summary(root, f"{experiment}/{v}")}
-                  if (root / experiment / v / "summary.json").exists() else {} for v in names}
+    by_variant = {v: {(r["row"], r["col"]): r for r in summary_if_any(root, f"{experiment}/{v}")} for v in names}
     lines = [f"| {label or experiment} cell | " + " | ".join(f"`{v}`" for v in names) + " |",
              "|---" * (len(names) + 1) + "|"]
     for i in inputs:
@@ -124,10 +128,7 @@ SYMMETRY_CONDITIONS = [  # (condition, evaluation, experiment, {padding scope: f
 def constant_readings(root: Path, experiment: str, folder: str, zero_padding: bool) -> list[tuple[float, str]]:
     """(P1, verdict) of every seed of the folder's constant-input cells (zeros, ones) whose padding is zeros
     (zero_padding) or one of the others."""
-    path = root / experiment / folder / "summary.json"
-    if not path.exists():  # a variant not started yet
-        return []
-    return [(p1, v) for r in summary(root, f"{experiment}/{folder}")
+    return [(p1, v) for r in summary_if_any(root, f"{experiment}/{folder}")
             if r["row"] in CONSTANT_INPUTS and (r["col"] == "zeros") == zero_padding
             for p1, v in zip(r["P1_by_seed"], r["verdicts"])]
 

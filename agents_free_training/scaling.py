@@ -18,7 +18,6 @@ import math
 import os
 import statistics
 import time
-from collections.abc import Callable
 from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -304,13 +303,16 @@ def _checkpoint_step(run_dir: Path) -> int:
         return 0
 
 
-def _train_flops_reader(out: Path) -> Callable[[TrainConfig], float]:
-    """cfg -> counted training FLOPs per sample of cfg's model, with the study's FLOP cache read once, if it has one
-    (read, never written: the plan leaves the study directory as it found it)."""
-    cache = out / FLOP_COUNTS
-    if cache.exists():
-        _model_counts.update(read_json(cache, "FLOP counts"))
-    return lambda cfg: model_counts(cfg, None)[1]
+def _read_flop_cache(out: Path) -> None:
+    """Load the study's FLOP cache, if it has one, into the counts _train_flops reads (read, never written: the plan
+    leaves the study directory as it found it)."""
+    if (out / FLOP_COUNTS).exists():
+        _model_counts.update(read_json(out / FLOP_COUNTS, "FLOP counts"))
+
+
+def _train_flops(cfg: TrainConfig) -> float:
+    """Counted training FLOPs per sample of cfg's model (from the cache _read_flop_cache loaded, else counted)."""
+    return model_counts(cfg, None)[1]
 
 
 def plan_status(plan: ScalingPlan, out: str | Path, runs: list[str | Path] = (), reuse: bool = True) -> list[dict]:
@@ -319,7 +321,7 @@ def plan_status(plan: ScalingPlan, out: str | Path, runs: list[str | Path] = (),
     counted FLOPs each has left."""
     out = Path(out)
     given = given_runs(runs) if reuse else []
-    train_flops = _train_flops_reader(out)
+    _read_flop_cache(out)
     rows = []
     for point, cell, job in plan.jobs:
         steps, kind, status, done = job.cfg.steps, "to train", "to train", 0
@@ -337,19 +339,19 @@ def plan_status(plan: ScalingPlan, out: str | Path, runs: list[str | Path] = (),
         left = (steps - done) * job.cfg.batch_size
         rows.append({"point": point.label, "cell": cell.name, "seed": job.cfg.seed, "run": job.name, "kind": kind,
                      "status": status, "steps_left": steps - done,
-                     "flops_left": left * train_flops(job.cfg) if left else 0.0})
+                     "flops_left": left * _train_flops(job.cfg) if left else 0.0})
     return rows
 
 
 def own_training_rate(out: Path) -> tuple[float | None, int]:
     """(counted training FLOP/s, runs) over the runs this study trained itself (copied-in runs ran elsewhere)."""
     work, wall, n = 0.0, 0.0, 0
-    train_flops = _train_flops_reader(out)
+    _read_flop_cache(out)
     for run in finished_runs(out) if (out / "runs").is_dir() else []:
         t = run.results.get("train_wall_time_s")
         if run.adopted_from or not t:
             continue
-        work += run.config.steps * run.config.batch_size * train_flops(run.config)
+        work += run.config.steps * run.config.batch_size * _train_flops(run.config)
         wall, n = wall + t, n + 1
     return (work / wall if wall else None), n
 
