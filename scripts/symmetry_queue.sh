@@ -1,12 +1,13 @@
 #!/usr/bin/env bash
 # The controlled symmetry-breaking runs: constant-input cells trained with the backbone norms' initial shift set
 # (--norm-shift-init), one cell at a time through study_queue.sh (so each finished cell is committed as it finishes),
-# and for the exact-numerics variants the precise-BatchNorm evaluation beside the running one: under exact numerics a
-# constant map's running variance is ~0, so eval-mode BatchNorm with running statistics can blow a trained model up.
+# and for every variant the precise-BatchNorm evaluation beside the running one: a constant map's running variance is
+# ~0, so eval-mode BatchNorm with running statistics can blow a trained model up, under exact numerics and native alike
+# (E1/precise-bn is the same reading of the native runs without the shift).
 #
 #   SIMB_CODE=.study-code bash scripts/symmetry_queue.sh VARIANT:EXPERIMENT:SEED:CELL ...
 #
-# VARIANT is one of the names below; results go to results/<EXPERIMENT>/<VARIANT>/ and, for exact numerics,
+# VARIANT is one of the names below; results go to results/<EXPERIMENT>/<VARIANT>/ and
 # results/<EXPERIMENT>/<VARIANT>-precise-bn/ (50 training batches, scripts/precise_bn_followup.sh).
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -29,9 +30,7 @@ for item in "$@"; do
   fi
   out=results/$exp/$variant
   STUDY_FLAGS=$flags STUDY_OUT=$out STUDY_CELLS=$cell bash scripts/study_queue.sh "$exp:$seed"
-  if [[ $flags == *"--norm-numerics exact"* ]]; then
-    for run in "$out"/runs/"$cell"-*-s"$seed"; do
-      [ -f "$run/results.json" ] && bash scripts/precise_bn_followup.sh "$exp" "$out" "$out-precise-bn" 50 "$(basename "$run")"
-    done
-  fi
+  for run in "$out"/runs/"$cell"-*-s"$seed"; do
+    [ -f "$run/results.json" ] && bash scripts/precise_bn_followup.sh "$exp" "$out" "$out-precise-bn" 50 "$(basename "$run")"
+  done
 done

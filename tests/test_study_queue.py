@@ -147,3 +147,31 @@ def test_the_symmetry_items_are_every_cell_of_the_issue_once_per_seed():
     bad = run("x")
     assert bad.returncode == 2 and "seed 'x': must be a whole number >= 0" in bad.stderr
     assert run().returncode == 2
+
+
+def test_every_symmetry_variant_gets_its_precise_bn_copy_native_numerics_included(tmp_path):
+    """A constant map's running variance is ~0 under native numerics too (E1/precise-bn), so the queue evaluates a
+    finished native-shift run again with precise statistics, as it does the exact-numerics ones (the defect: only
+    variants with --norm-numerics exact got a -precise-bn copy). The scripts run from a copy of scripts/ in a scratch
+    tree (the queue works in its checkout's results/), with a simb that writes nothing."""
+    import shutil
+    shutil.copytree(ROOT / "scripts", tmp_path / "scripts")
+    fake = tmp_path / "fake_python"
+    fake.write_text("#!/bin/sh\nexit 0\n")
+    fake.chmod(0o755)
+    cell, run = "simb-ones-zeros-p1-bias", "simb-ones-zeros-p1-bias-batch-shift0.01-cpu-sweep-s1"
+    for variant in ("native-shift-1e-2", "exact-shift-1e-1"):
+        src = tmp_path / "results" / "E1" / variant / "runs" / run
+        src.mkdir(parents=True)
+        for name in ("config.json", "metrics.jsonl", "checkpoint.pt", "results.json"):
+            (src / name).write_text("{}")
+    env = {**os.environ, "PY": str(fake), "SIMB_STUDY_NO_COMMIT": "1"}
+    env.pop("SIMB_CODE", None)
+    r = subprocess.run(["bash", str(tmp_path / "scripts" / "symmetry_queue.sh"), f"native-shift-1e-2:E1:1:{cell}",
+                        f"exact-shift-1e-1:E1:1:{cell}"], cwd=tmp_path, env=env, capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 0, r.stderr
+    for variant in ("native-shift-1e-2", "exact-shift-1e-1"):
+        copy = tmp_path / "results" / "E1" / f"{variant}-precise-bn"
+        assert (copy / "runs" / run / "checkpoint.pt").exists(), (variant, r.stdout, r.stderr)
+        assert f"{run}: precise BN (50 batches) exit 0" in (copy / "logs" / "followup.log").read_text()
