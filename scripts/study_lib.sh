@@ -59,7 +59,8 @@ refresh_findings() {  # refresh_findings WHAT: after a results commit, rebuild r
   # and they regenerate it when they commit. Serialised across streams (flock), so the last refresh sees the last commit.
   local readme=results/README.md fig=results/study_overview.png tree fd
   [ -f "$readme" ] || return 0
-  exec {fd}>"$(git rev-parse --git-common-dir)/simb-findings.lock" && flock "$fd" || return 0
+  exec {fd}>"$(git rev-parse --git-common-dir)/simb-findings.lock" || return 0
+  flock "$fd" || { exec {fd}>&-; return 0; }
   if ! git diff --quiet HEAD -- "$readme" "$fig" 2>/dev/null; then
     echo "study: $readme has uncommitted changes: its tables were not regenerated (run python -m agents_free_training.findings)" >&2
   elif tree=$(mktemp -d) && git worktree add -q --detach "$tree/head" HEAD >/dev/null 2>&1 &&

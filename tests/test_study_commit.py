@@ -94,3 +94,16 @@ def test_a_results_commit_regenerates_the_readme_tables_from_the_committed_files
     assert r.returncode == 0 and "has uncommitted changes" in r.stderr, r.stderr
     assert (tmp_path / "results" / "README.md").read_text() == "prose being written\n"
     assert sh(tmp_path, "git log -1 --format=%s") == "cell b\n"
+
+
+def test_a_refresh_whose_lock_cannot_be_taken_closes_the_lock_file(tmp_path):
+    """refresh_findings opens the findings lock and flocks it; where flock fails it returns without refreshing, and
+    must not leave the lock's descriptor open in the queue's shell (the defect: `exec {fd}>... && flock || return`
+    returned with it still open, one more per commit)."""
+    sh(tmp_path, "git init -q && git config user.email t@t && git config user.name t && "
+                 "mkdir results && echo x > results/README.md && git add . && git commit -q -m root")
+    lib = ROOT / "scripts" / "study_lib.sh"
+    out = sh(tmp_path, f". {lib} && flock() {{ return 1; }} && before=$(ls /proc/$$/fd | wc -l) && "
+                       "refresh_findings t && refresh_findings t && echo $before $(ls /proc/$$/fd | wc -l)")
+    before, after = out.split()
+    assert before == after, out
