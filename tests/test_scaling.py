@@ -136,11 +136,13 @@ def test_a_tiny_study_killed_in_its_last_point_resumes_without_retraining_the_ot
     assert json.loads((copied / "adopted.json").read_text())["from"] == os.path.relpath(src, tmp_path / "other")
     assert (copied / "results.json").read_text() == (src / "results.json").read_text()
     # Without reuse the point is trained here and the report compares the two (one thread each: the same floats).
+    # The 8-step point trained here runs uninterrupted, so it also checks that the killed and resumed point reads
+    # what an uninterrupted run reads.
     capsys.readouterr()
-    assert main(["scaling", "--axis", "samples", "--cells", "visual-circular", "--budgets", "2", "--out",
+    assert main(["scaling", "--axis", "samples", "--cells", "visual-circular", "--budgets", "2,8", "--out",
                  str(tmp_path / "other"), "--runs", str(runs), "--no-reuse-runs", *TINY]) == 0
     checks = json.loads((tmp_path / "other" / "summary.json").read_text())["reproducibility"]
-    assert [(c["steps"], c["difference"]) for c in checks] == [(2, 0.0)], checks
+    assert [(c["steps"], c["difference"]) for c in checks] == [(2, 0.0), (8, 0.0)], checks
     assert "## Reproducibility" in (tmp_path / "other" / "report.md").read_text()
     # --report-only copies the given runs of the cells named in (training nothing), then reports.
     assert main(["scaling", "--axis", "samples", "--cells", "visual-circular", "--budgets", "2,3,999", "--out",
