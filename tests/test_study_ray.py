@@ -199,7 +199,11 @@ def test_ctrl_c_cancels_the_tasks_and_stops_the_local_ray_instance(tmp_path, dat
         p.kill()
     _, err = p.communicate()
     assert code == 130 and err.rstrip().endswith("simb study: interrupted; rerun the same command to resume"), err
-    time.sleep(1)
-    assert not alive(worker) and not alive(raylet)  # the task cancelled, the instance this command started stopped
+    # The task cancelled, the instance this command started stopped. Their exits lag the driver's: a bound, not a
+    # timing (a fixed 1 s wait here is a suspect for one unexplained failure under load 4-5).
+    end = time.monotonic() + 120
+    while (alive(worker) or alive(raylet)) and time.monotonic() < end:
+        time.sleep(0.2)
+    assert not alive(worker) and not alive(raylet), (alive(worker), alive(raylet))
     assert not is_locked(job.job_dir) and not is_locked(job.run_dir)
     assert ray.is_initialized() and ray.cluster_resources()["CPU"] == 2  # another driver's cluster is untouched
