@@ -14,7 +14,7 @@ from torch import Tensor
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from envs.datasets.window_sources import DatasetWindows, EnvWindows
-from envs.datasets.format import dataset_mismatch, read_meta
+from envs.datasets.format import dataset_mismatch, generator_fingerprint, read_meta
 from envs.datasets.read import check_dataset_files
 from envs.datasets.write import generate_dataset
 from kernels.scene_config import PRESETS
@@ -29,17 +29,21 @@ from .windows import flip_windows
 # --------------------------------------------------------------------------------------------------
 # The dataset cache
 def dataset_dir(cfg: TrainConfig, split: str) -> Path:
-    """The dataset a run trains or tests on: the one given, or a cached one generated on first use."""
+    """The dataset a run trains or tests on: the one given, or a cached one generated on first use. A cached one is
+    named by its generator code's fingerprint too, so two checkouts of other kernel code sharing a data root (a
+    pinned one beside the working tree) each keep their own instead of remaking one directory under each other's
+    running trainings."""
     given = cfg.train_data if split == "train" else cfg.test_data
     if given is not None:
         return Path(given)
     videos = cfg.train_videos if split == "train" else cfg.test_videos
-    return Path(cfg.data_root) / f"{cfg.preset}-{split}-v{videos}-f{cfg.frames}-s{cfg.data_seed}"
+    name = f"{cfg.preset}-{split}-v{videos}-f{cfg.frames}-s{cfg.data_seed}-g{generator_fingerprint()[:12]}"
+    return Path(cfg.data_root) / name
 
 
 def ensure_dataset(cfg: TrainConfig, split: str, progress: bool = True, workers: int = 2) -> Path:
-    """The split's dataset, checked against the run's config; a cached one is (re)generated when it is missing,
-    unfinished (generation resumes) or made by other generator code (its fingerprint differs)."""
+    """The split's dataset, checked against the run's config; a cached one is generated when it is missing, resumed
+    when unfinished, and remade when it does not fit (other generator code has a directory of its own)."""
     root = dataset_dir(cfg, split)
     given = cfg.train_data if split == "train" else cfg.test_data
     meta = read_meta(root) if root.exists() else None

@@ -375,3 +375,28 @@ def test_metrics_lines_after_the_log_file_is_replaced_land_in_the_new_file(tmp_p
     monkeypatch.setattr(train_mod, "train_step", replaces_the_log)
     Trainer(cfg, run, progress=False).run()
     assert metric_steps(run) == [1, 2, 3, 4]
+
+
+def test_checkouts_of_other_generator_code_keep_their_own_cached_datasets(tmp_path, monkeypatch):
+    """Two checkouts whose kernel code differs (a pinned one beside the working tree) share a data root. Each gets a
+    cached dataset of its own: the defect was one directory per (preset, split, videos, frames, seed), which each
+    checkout found stale and remade (force) under the other's running trainings, and back again."""
+    import agents_free_training.batches as batches
+    import envs.datasets.format as dataset_format
+    import envs.datasets.write as dataset_write
+    from envs.datasets.format import read_meta
+
+    cfg = tiny(str(tmp_path / "data"))
+    ours = batches.ensure_dataset(cfg, "test", progress=False)
+    files = lambda root: {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in root.iterdir() if p.is_file()
+                          and p.name != ".simb.lock"}
+    before = files(ours)
+    other = "e" * 64  # the other checkout's kernels
+    for module in (batches, dataset_format, dataset_write):
+        monkeypatch.setattr(module, "generator_fingerprint", lambda: other, raising=False)
+    theirs = batches.ensure_dataset(cfg, "test", progress=False)
+    assert theirs != ours and theirs.parent == ours.parent, (theirs, ours)
+    assert read_meta(theirs)["generator_fingerprint"] == other
+    assert files(ours) == before  # not remade, not touched
+    monkeypatch.undo()
+    assert batches.ensure_dataset(cfg, "test", progress=False) == ours and files(ours) == before
