@@ -386,17 +386,17 @@ def test_checkouts_of_other_generator_code_keep_their_own_cached_datasets(tmp_pa
     import envs.datasets.write as dataset_write
     from envs.datasets.format import read_meta
 
+    from test_generate_safety import snapshot  # every file's bytes and mtime, chunk records included
+
     cfg = tiny(str(tmp_path / "data"))
     ours = batches.ensure_dataset(cfg, "test", progress=False)
-    files = lambda root: {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in root.iterdir() if p.is_file()
-                          and p.name != ".simb.lock"}
-    before = files(ours)
+    before = snapshot(ours)
     other = "e" * 64  # the other checkout's kernels
     for module in (batches, dataset_format, dataset_write):
         monkeypatch.setattr(module, "generator_fingerprint", lambda: other, raising=False)
     theirs = batches.ensure_dataset(cfg, "test", progress=False)
     assert theirs != ours and theirs.parent == ours.parent, (theirs, ours)
     assert read_meta(theirs)["generator_fingerprint"] == other
-    assert files(ours) == before  # not remade, not touched
+    assert snapshot(ours) == before  # not remade, not touched
     monkeypatch.undo()
-    assert batches.ensure_dataset(cfg, "test", progress=False) == ours and files(ours) == before
+    assert batches.ensure_dataset(cfg, "test", progress=False) == ours and snapshot(ours) == before
