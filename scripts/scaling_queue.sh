@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Runs scaling-study points one at a time in the background and commits each finished point's files, so an
 # interruption loses at most the run in progress (`simb scaling` resumes a killed run from its last checkpoint and
-# skips finished ones).
+# skips finished ones). While a run trains, its checkpoint is copied every PARK_EVERY seconds to a name git does not
+# ignore (study_lib.sh's start_parking), so a sitting that stops mid-run hands its checkpoint to the next one, whose
+# queue resumes from it: points longer than one sitting still finish.
 #
 #   bash scripts/scaling_queue.sh AXIS:CELLS:SEEDS[:POINTS] ...
 #   bash scripts/scaling_queue.sh samples:visual-circular,random-circular:0,1:1000,2000,4000,8000,16000
@@ -57,11 +59,14 @@ for item in "$@"; do
       for seed in ${seeds//,/ }; do
         log="$out/logs/$cell-$axis-$point-s$seed.log"  # appended to: a later pass keeps the training pass's log
         start=$(date +%s)
+        unpark_checkpoints "$out" 2>>"$log"
+        start_parking "$out"
         # shellcheck disable=SC2086
         "${SIMB[@]}" scaling --axis "$axis" --cells "$cell" --seeds "$seed" "$point_flag" "$point" "${budget[@]}" \
             --preset "$PRESET" --out "$out" --protocol cpu-sweep --threads "$THREADS" --data-root data --quiet \
             "${runs[@]}" ${SCALING_FLAGS:-} >>"$log" 2>&1
         rc=$?
+        stop_parking "$out"
         # One point's call reports only what it ran: rebuild the whole study's report from every finished run.
         "${REPORT_SCALING[@]}" --axis "$axis" --out "$out" --report-only "${runs[@]}" >/dev/null 2>>"$log"
         line="exit $rc, $(( $(date +%s) - start )) s, $(tail -n 1 "$log")"

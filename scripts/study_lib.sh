@@ -24,12 +24,65 @@ portable_logs() {  # portable_logs DIR: cut this checkout's absolute prefix from
 unfinished() {  # unfinished DIR: exclude-pathspecs for the runs/ and jobs/ folders of DIR's runs with no results.json
   # yet: another stream may be training them right now, and a commit must not hold half a run
   local run
-  for run in "$1"/runs/*/; do
-    # a run folder has its config.json from its first step; a folder of runs (runs/bf16/<run>) is not one
-    [ -f "$run/config.json" ] && [ ! -f "$run/results.json" ] || continue
+  while IFS= read -r run; do
     run=$(basename "$run")
     printf '%s\n' ":(exclude)$1/runs/$run" ":(exclude)$1/jobs/$run"
+  done < <(unfinished_runs "$1")
+}
+
+# An unfinished run's checkpoint.pt is ignored by git, so a sitting that stops mid-run hands the next one (a fresh work
+# tree, carrying over only files git does not ignore) a run with no checkpoint, to train again from step 0: a point
+# longer than a sitting would never finish. The queues keep a copy of it under a name git does not ignore
+# (checkpoint.parked.pt), refreshed every PARK_EVERY seconds (default 300) while a run trains; the next sitting's queue
+# puts it back before training. commit() never takes one, and a finished run's copy is removed.
+PARKED=checkpoint.parked.pt
+
+unfinished_runs() {  # unfinished_runs DIR: DIR's run folders that have started (config.json) and not finished
+  local run
+  for run in "$1"/runs/*/; do
+    # a run folder has its config.json from its first step; a folder of runs (runs/bf16/<run>) is not one
+    [ -f "$run/config.json" ] && [ ! -f "$run/results.json" ] && printf '%s\n' "${run%/}"
   done
+  return 0
+}
+
+park_checkpoints() {  # park_checkpoints DIR: copy each unfinished run's checkpoint.pt to $PARKED where it is newer.
+  # The trainer replaces checkpoint.pt by a rename, so the copy reads one whole checkpoint; the copy is itself written
+  # to an ignored temporary name and renamed, so a stop mid-copy leaves the last whole parked copy.
+  local run
+  while IFS= read -r run; do
+    [ -f "$run/checkpoint.pt" ] && [ "$run/checkpoint.pt" -nt "$run/$PARKED" ] || continue
+    cp -p "$run/checkpoint.pt" "$run/.$PARKED.tmp" && mv -f "$run/.$PARKED.tmp" "$run/$PARKED"
+  done < <(unfinished_runs "$1")
+}
+
+unpark_checkpoints() {  # unpark_checkpoints DIR: give each unfinished run without a checkpoint.pt its parked copy back,
+  # and drop the parked copies of runs that have finished
+  local run
+  while IFS= read -r run; do
+    [ -f "$run/$PARKED" ] && [ ! -f "$run/checkpoint.pt" ] || continue
+    cp -p "$run/$PARKED" "$run/.checkpoint.pt.unparked.tmp" && mv -f "$run/.checkpoint.pt.unparked.tmp" "$run/checkpoint.pt" &&
+      echo "study: $run: resumes from its parked checkpoint" >&2
+  done < <(unfinished_runs "$1")
+  for run in "$1"/runs/*/; do
+    [ -f "$run/results.json" ] && rm -f "$run/$PARKED"
+  done
+  return 0
+}
+
+start_parking() {  # start_parking DIR: park DIR's checkpoints every PARK_EVERY seconds in the background; the loop's
+  # pid goes to PARKING_PID (stop_parking ends it)
+  # $$ is the queue's shell: a queue killed outright does not leave the loop behind
+  ( while sleep "${PARK_EVERY:-300}" && kill -0 $$ 2>/dev/null; do park_checkpoints "$1"; done ) &
+  PARKING_PID=$!
+}
+
+stop_parking() {  # stop_parking DIR: end the parking loop, park once more (a run stopped on error keeps its last
+  # checkpoint), and drop finished runs' copies
+  [ -n "${PARKING_PID:-}" ] && { kill "$PARKING_PID" 2>/dev/null; wait "$PARKING_PID" 2>/dev/null; }
+  PARKING_PID=
+  park_checkpoints "$1"
+  unpark_checkpoints "$1"
 }
 
 commit() {  # commit PATH MESSAGE: PATH's finished work (unfinished runs left out); retried while another git process
@@ -39,7 +92,7 @@ commit() {  # commit PATH MESSAGE: PATH's finished work (unfinished runs left ou
   local spec
   for _ in 1 2 3 4 5 6 7 8 9 10; do
     mapfile -t spec < <(unfinished "$1")
-    spec=("$1" "${spec[@]}")
+    spec=("$1" "${spec[@]}" ":(exclude,glob)$1/**/$PARKED")
     # a commit with nothing to commit prints the whole `git status` on stdout: silenced, as the check below decides
     if git add -- "${spec[@]}" 2>/dev/null && git commit -q -m "$2" -- "${spec[@]}" >/dev/null 2>&1; then
       refresh_findings "$2"

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Runs study cells one by one in the background and commits each finished cell's files, so an interruption loses at
-# most the cell in progress (`simb study` resumes a killed cell from its last checkpoint and skips finished ones).
+# most the cell in progress (`simb study` resumes a killed cell from its last checkpoint and skips finished ones; its
+# checkpoint is parked under a name git does not ignore, so the next sitting resumes it too: study_lib.sh).
 #
 #   bash scripts/study_queue.sh E1:0 E2:0 E1:1 ...        # EXPERIMENT:SEED items, run in this order
 #   STUDY_FLAGS="--norm-numerics exact" STUDY_OUT=results/E1/exact bash scripts/study_queue.sh E1:0
@@ -40,10 +41,13 @@ for item in "$@"; do
       continue
     fi
     start=$(date +%s)
+    unpark_checkpoints "$out" 2>>"$log"
+    start_parking "$out"
     # shellcheck disable=SC2086
     "${SIMB[@]}" study --experiment "$exp" --cells "$cell" --seeds "$seed" --out "$out" --protocol cpu-sweep \
         --threads "$THREADS" --data-root data --quiet ${STUDY_FLAGS:-} >>"$log" 2>&1
     rc=$?
+    stop_parking "$out"
     # A --cells run reports only its own cell: rebuild the experiment's whole report from every finished run.
     "${REPORT[@]}" --experiment "$exp" --out "$out" --report-only >/dev/null 2>>"$log"
     # Exit 0 is not proof the cell trained: `simb study` also exits 0 when another process holds the cell's run

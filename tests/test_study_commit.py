@@ -107,3 +107,65 @@ def test_a_refresh_whose_lock_cannot_be_taken_closes_the_lock_file(tmp_path):
                        "refresh_findings t && refresh_findings t && echo $before $(ls /proc/$$/fd | wc -l)")
     before, after = out.split()
     assert before == after, out
+
+
+FAKE_SIMB = """#!/bin/bash
+# A simb for the queue: sitting 1 trains to a checkpoint and is stopped; sitting 2 notes the checkpoint it finds and
+# finishes. Reports and the queue's other Python calls do nothing.
+case " $* " in *" --report-only "*|*" -c "*) exit 0 ;; esac
+run=results/scaling/simb-samples/runs/simb-visual-circular-p1-bias-batch-steps-2-cpu-sweep-s0
+mkdir -p "$run"
+if [ "$FAKE_SITTING" = 1 ]; then
+  echo '{}' > "$run/config.json"; echo '{"step": 1}' > "$run/metrics.jsonl"
+  echo 'weights at step 1' > "$run/checkpoint.tmp" && mv "$run/checkpoint.tmp" "$run/checkpoint.pt"
+  # the queue is stopped with the sitting, before it can tidy up: only the parking loop can have copied it by then
+  for _ in $(seq 100); do [ -f "$run/checkpoint.parked.pt" ] && { echo yes > parked_while_training; break; }; sleep 0.1; done
+  exit 137
+fi
+cat "$run/checkpoint.pt" > found 2>/dev/null || echo 'no checkpoint' > found
+echo '{}' > "$run/results.json"
+"""
+
+
+def test_a_sitting_stopped_mid_run_hands_its_checkpoint_to_the_next(tmp_path):
+    """A run's checkpoint.pt is ignored by git, and a sitting that stops mid-run hands the next one only what git does
+    not ignore, so every point longer than a sitting started again from step 0 and never finished (the defect). The
+    queue now parks the checkpoint under a name git does not ignore and puts it back; a commit never takes it. Two
+    sittings in a scratch checkout (the repo's .gitignore and scripts/), with `git clean -X` between them as the
+    fresh work tree."""
+    import shutil
+    shutil.copytree(ROOT / "scripts", tmp_path / "scripts")
+    shutil.copy(ROOT / ".gitignore", tmp_path / ".gitignore")
+    sh(tmp_path, "git init -q && git config user.email t@t && git config user.name t && git add -A && "
+                 "git commit -q -m root")
+    fake = tmp_path / "fake_python"
+    fake.write_text(FAKE_SIMB)
+    fake.chmod(0o755)
+    queue = f"PY={fake} PARK_EVERY=0.2 bash scripts/scaling_queue.sh samples:visual-circular:0:2"
+    run = "results/scaling/simb-samples/runs/simb-visual-circular-p1-bias-batch-steps-2-cpu-sweep-s0"
+
+    sh(tmp_path, f"FAKE_SITTING=1 {queue}")
+    assert (tmp_path / "parked_while_training").exists()
+    assert (tmp_path / run / "checkpoint.parked.pt").read_text() == "weights at step 1\n"
+    assert not [p for p in sh(tmp_path, "git ls-files").split() if "/runs/" in p]  # unfinished: nothing committed
+    sh(tmp_path, "git clean -fdXq")  # the next sitting's work tree: every ignored file gone
+    assert not (tmp_path / run / "checkpoint.pt").exists() and (tmp_path / run / "checkpoint.parked.pt").exists()
+
+    sh(tmp_path, f"FAKE_SITTING=2 {queue}")
+    assert (tmp_path / "found").read_text() == "weights at step 1\n"  # resumed, not trained from step 0
+    tracked = sh(tmp_path, "git ls-files").split()
+    assert f"{run}/results.json" in tracked and not [p for p in tracked if "checkpoint" in p], tracked
+    assert not (tmp_path / run / "checkpoint.parked.pt").exists()  # a finished run's copy is dropped
+
+
+def test_a_commit_never_takes_a_parked_checkpoint(tmp_path):
+    """Even a finished run whose parked copy was not dropped yet (a stop between the two) commits without it."""
+    sh(tmp_path, "git init -q && git config user.email t@t && git config user.name t && "
+                 "git commit -q --allow-empty -m root")
+    run = tmp_path / "results" / "E1" / "default" / "runs" / "cell-a-s0"
+    run.mkdir(parents=True)
+    for name in ("config.json", "results.json", "checkpoint.parked.pt"):
+        (run / name).write_text("{}")
+    sh(tmp_path, f". {ROOT / 'scripts' / 'study_lib.sh'} && commit results/E1/default 'cell a'")
+    tracked = sh(tmp_path, "git ls-files").split()
+    assert "results/E1/default/runs/cell-a-s0/results.json" in tracked and not [p for p in tracked if "parked" in p]
