@@ -52,7 +52,8 @@ park_checkpoints() {  # park_checkpoints DIR: copy each unfinished run's checkpo
   local run
   while IFS= read -r run; do
     [ -f "$run/checkpoint.pt" ] && [ "$run/checkpoint.pt" -nt "$run/$PARKED" ] || continue
-    cp -p "$run/checkpoint.pt" "$run/.$PARKED.tmp" && mv -f "$run/.$PARKED.tmp" "$run/$PARKED"
+    # the temporary name is this shell's own: two queues on one study folder park the same runs
+    cp -p "$run/checkpoint.pt" "$run/.$PARKED.$BASHPID.tmp" && mv -f "$run/.$PARKED.$BASHPID.tmp" "$run/$PARKED"
   done < <(unfinished_runs "$1")
 }
 
@@ -61,7 +62,7 @@ unpark_checkpoints() {  # unpark_checkpoints DIR: give each unfinished run witho
   local run
   while IFS= read -r run; do
     [ -f "$run/$PARKED" ] && [ ! -f "$run/checkpoint.pt" ] || continue
-    cp -p "$run/$PARKED" "$run/.checkpoint.pt.unparked.tmp" && mv -f "$run/.checkpoint.pt.unparked.tmp" "$run/checkpoint.pt" &&
+    cp -p "$run/$PARKED" "$run/.checkpoint.pt.$BASHPID.tmp" && mv -f "$run/.checkpoint.pt.$BASHPID.tmp" "$run/checkpoint.pt" &&
       echo "study: $run: resumes from its parked checkpoint" >&2
   done < <(unfinished_runs "$1")
   for run in "$1"/runs/*/; do

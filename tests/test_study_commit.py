@@ -169,3 +169,19 @@ def test_a_commit_never_takes_a_parked_checkpoint(tmp_path):
     sh(tmp_path, f". {ROOT / 'scripts' / 'study_lib.sh'} && commit results/E1/default 'cell a'")
     tracked = sh(tmp_path, "git ls-files").split()
     assert "results/E1/default/runs/cell-a-s0/results.json" in tracked and not [p for p in tracked if "parked" in p]
+
+
+def test_two_queues_parking_one_study_folder_leave_one_whole_copy(tmp_path):
+    """Two streams share a study folder (each parks every unfinished run in it); with one temporary name for both,
+    one stream's rename took the file the other was still writing ("mv: cannot stat")."""
+    run = tmp_path / "results" / "E1" / "default" / "runs" / "cell-a-s0"
+    run.mkdir(parents=True)
+    (run / "config.json").write_text("{}")
+    weights = bytes(range(256)) * (64 * 1024)  # 16 MiB: a copy long enough for the two to overlap
+    lib = ROOT / "scripts" / "study_lib.sh"
+    for attempt in range(3):
+        (run / "checkpoint.pt").write_bytes(weights[attempt:])
+        err = sh(tmp_path, f". {lib} && for i in 1 2 3 4; do (park_checkpoints results/E1/default; touch -d '-1 min' "
+                           f"{run / 'checkpoint.parked.pt'}; park_checkpoints results/E1/default) 2>&1 & done; wait")
+        assert err == "" and (run / "checkpoint.parked.pt").read_bytes() == weights[attempt:], err
+    assert sorted(p.name for p in run.iterdir()) == ["checkpoint.parked.pt", "checkpoint.pt", "config.json"]
