@@ -53,7 +53,9 @@ park_checkpoints() {  # park_checkpoints DIR: copy each unfinished run's checkpo
   while IFS= read -r run; do
     [ -f "$run/checkpoint.pt" ] && [ "$run/checkpoint.pt" -nt "$run/$PARKED" ] || continue
     # the temporary name is this shell's own: two queues on one study folder park the same runs
-    cp -p "$run/checkpoint.pt" "$run/.$PARKED.$BASHPID.tmp" && mv -f "$run/.$PARKED.$BASHPID.tmp" "$run/$PARKED"
+    # a copy that fails (a full disk) leaves no partial file behind
+    cp -p "$run/checkpoint.pt" "$run/.$PARKED.$BASHPID.tmp" && mv -f "$run/.$PARKED.$BASHPID.tmp" "$run/$PARKED" ||
+      rm -f "$run/.$PARKED.$BASHPID.tmp"
   done < <(unfinished_runs "$1")
 }
 
@@ -62,8 +64,11 @@ unpark_checkpoints() {  # unpark_checkpoints DIR: give each unfinished run witho
   local run
   while IFS= read -r run; do
     [ -f "$run/$PARKED" ] && [ ! -f "$run/checkpoint.pt" ] || continue
-    cp -p "$run/$PARKED" "$run/.checkpoint.pt.$BASHPID.tmp" && mv -f "$run/.checkpoint.pt.$BASHPID.tmp" "$run/checkpoint.pt" &&
+    if cp -p "$run/$PARKED" "$run/.checkpoint.pt.$BASHPID.tmp" && mv -f "$run/.checkpoint.pt.$BASHPID.tmp" "$run/checkpoint.pt"; then
       echo "study: $run: resumes from its parked checkpoint" >&2
+    else
+      rm -f "$run/.checkpoint.pt.$BASHPID.tmp"
+    fi
   done < <(unfinished_runs "$1")
   for run in "$1"/runs/*/; do
     [ -f "$run/results.json" ] && rm -f "$run/$PARKED"

@@ -3,6 +3,7 @@ is still training (its config and metrics would be committed half-way, by whiche
 
 from __future__ import annotations
 
+import os
 import subprocess
 from pathlib import Path
 
@@ -185,3 +186,21 @@ def test_two_queues_parking_one_study_folder_leave_one_whole_copy(tmp_path):
                            f"{run / 'checkpoint.parked.pt'}; park_checkpoints results/E1/default) 2>&1 & done; wait")
         assert err == "" and (run / "checkpoint.parked.pt").read_bytes() == weights[attempt:], err
     assert sorted(p.name for p in run.iterdir()) == ["checkpoint.parked.pt", "checkpoint.pt", "config.json"]
+
+
+def test_a_copy_that_fails_while_parking_leaves_no_partial_file(tmp_path):
+    """A full disk stops cp half-way: the half copy must not stay behind (it is ignored by git, so nobody would see
+    it), and the last whole parked copy stays."""
+    run = tmp_path / "results" / "E1" / "default" / "runs" / "cell-a-s0"
+    run.mkdir(parents=True)
+    for name, text in (("config.json", "{}"), ("checkpoint.parked.pt", "step 100"), ("checkpoint.pt", "step 200")):
+        (run / name).write_text(text)
+    os.utime(run / "checkpoint.parked.pt", (0, 0))
+    bin_dir = tmp_path / "bin"  # a cp that writes half the file and fails, as on a full disk
+    bin_dir.mkdir()
+    (bin_dir / "cp").write_text('#!/bin/sh\nfor a; do dest=$a; done\necho half > "$dest"\nexit 1\n')
+    (bin_dir / "cp").chmod(0o755)
+    sh(tmp_path, f"PATH={bin_dir}:$PATH; . {ROOT / 'scripts' / 'study_lib.sh'} && park_checkpoints results/E1/default; "
+                 "rm results/E1/default/runs/cell-a-s0/checkpoint.pt; unpark_checkpoints results/E1/default; true")
+    assert sorted(p.name for p in run.iterdir()) == ["checkpoint.parked.pt", "config.json"]
+    assert (run / "checkpoint.parked.pt").read_text() == "step 100"
