@@ -78,14 +78,16 @@ unpark_checkpoints() {  # unpark_checkpoints DIR: give each unfinished run witho
 
 start_parking() {  # start_parking DIR: park DIR's checkpoints every PARK_EVERY seconds in the background; the loop's
   # pid goes to PARKING_PID (stop_parking ends it)
-  # $$ is the queue's shell: a queue killed outright does not leave the loop behind
-  ( while sleep "${PARK_EVERY:-300}" && kill -0 $$ 2>/dev/null; do park_checkpoints "$1"; done ) &
+  # $$ is the queue's shell: a queue killed outright does not leave the loop behind. Its output goes nowhere: a
+  # sleep left running would otherwise hold the queue's stdout open after the queue ended (a caller reading it waits)
+  ( while sleep "${PARK_EVERY:-300}" && kill -0 $$ 2>/dev/null; do park_checkpoints "$1"; done ) </dev/null >/dev/null 2>&1 &
   PARKING_PID=$!
 }
 
 stop_parking() {  # stop_parking DIR: end the parking loop, park once more (a run stopped on error keeps its last
   # checkpoint), and drop finished runs' copies
-  [ -n "${PARKING_PID:-}" ] && { kill "$PARKING_PID" 2>/dev/null; wait "$PARKING_PID" 2>/dev/null; }
+  # its sleep first (a killed sleep ends the loop), then the loop
+  [ -n "${PARKING_PID:-}" ] && { pkill -P "$PARKING_PID" 2>/dev/null; kill "$PARKING_PID" 2>/dev/null; wait "$PARKING_PID" 2>/dev/null; }
   PARKING_PID=
   park_checkpoints "$1"
   unpark_checkpoints "$1"
