@@ -17,9 +17,12 @@ from bit_reference import tensor_digest
 
 STEPS = 20
 
-BEFORE = "72e59f0c3b11df65db769b7c1b316b46919e6aa1d25169e68dd2c82f58ba0eb5"
+BEFORE = {"AVX512": "72e59f0c3b11df65db769b7c1b316b46919e6aa1d25169e68dd2c82f58ba0eb5",
+          "AVX2": "5f2ed1fc7733431db34c51bdf2b8fae357b379cb29c9662d9eac335c9bce6b73"}
 """digest(train_tiny()) of main at d3a7e28 (per-tensor Adam, out-of-place ReLUs in the rollout), torch 2.14.1, CPU:
-`python tests/test_train_exact.py` run there, twice: the same."""
+`python tests/test_train_exact.py` (as 89b37fe wrote it) run there, twice: the same. Per torch CPU capability
+(torch.backends.cpu.get_cpu_capability()): torch picks its kernels by instruction set, and the same code's floats
+differ in their last bits between an AMD EPYC with AVX-512 and one with AVX2 only (tests/test_bit_reference.py)."""
 
 
 def tiny_batch(cfg, batch: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -59,7 +62,11 @@ def digest(run) -> str:
 def test_twenty_tiny_steps_are_bit_identical_to_the_code_before():
     losses = trained_now()[0]
     assert losses[-1] != losses[0]  # it trained: the losses moved
-    assert digest(trained_now()) == BEFORE
+    level = torch.backends.cpu.get_cpu_capability()
+    if level not in BEFORE:
+        pytest.skip(f"no digest recorded for torch's CPU capability {level!r} (have {', '.join(BEFORE)}): record one "
+                    "by running this file as a script on the code of d3a7e28")
+    assert digest(trained_now()) == BEFORE[level]
 
 
 def test_multi_tensor_adam_is_bit_identical_to_the_per_tensor_loop():
