@@ -180,6 +180,12 @@ def validate_train_config(cfg: TrainConfig) -> None:
         raise StudyError(f"model={cfg.model!r}: must be a ModelConfig")
     if cfg.model.t_ref != cfg.t_ref:
         raise StudyError(f"t_ref={cfg.t_ref}: the model was configured for t_ref={cfg.model.t_ref}")
+
+
+def check_precision_support(cfg: TrainConfig) -> None:
+    """Refuse, in one line, a bf16 run on a CPU that cannot run it. A check of this machine, so it belongs where a run
+    is made or trained, not in reading a config: a committed bf16 run's config reads on any CPU (its report, its
+    folder's checks)."""
     if cfg.precision == "bf16" and cfg.device == "cpu":
         supported, why = bf16_support()
         if not supported:
@@ -273,7 +279,9 @@ def resolve_config(overrides: dict) -> TrainConfig:
     model_kw = _known(ModelConfig, dict(overrides.get("model", {})), "model overrides")
     model_kw.update(image_height=scene.height, image_width=scene.width, num_balls=scene.num_balls,
                     seed=values.get("seed", TrainConfig.seed), t_ref=values.get("t_ref", TrainConfig.t_ref))
-    return TrainConfig(**values, model=ModelConfig(**model_kw))
+    cfg = TrainConfig(**values, model=ModelConfig(**model_kw))
+    check_precision_support(cfg)
+    return cfg
 
 
 LOCATION_FIELDS = ("data_root", "train_data", "test_data")

@@ -21,7 +21,7 @@ from .distributed import World
 from .errors import StudyError
 from .model import RPCIN, count_parameters
 from .objective import WarmupCosineLR, lr_at, prediction_loss, tau_at, time_weights
-from .run_config import TrainConfig, autocast, config_json, to_dict, with_defaults
+from .run_config import TrainConfig, autocast, check_precision_support, config_json, to_dict, with_defaults
 from .run_dir import (CHECKPOINT, CONFIG, METRICS, RESULTS, atomic_torch_save, build_model, git_commit, load_checkpoint,
                       read_json, run_meta)
 from .run_logger import check_logger, log_record, make_logger
@@ -168,6 +168,7 @@ class Trainer:
     def run(self) -> TrainResult:
         cfg = self.cfg
         check_device(cfg.device)
+        check_precision_support(cfg)
         check_logger(self.logger)
         if not self.main:
             return self._run_locked()  # rank 0 holds the lock and owns the directory

@@ -132,3 +132,18 @@ def test_fused_rollout_in_bf16_is_as_accurate_as_the_plain_convs():
             plain16 = rel_error(model.rollout_reference(states, 20), ref)
     assert fused32 < 1e-5
     assert fused16 < 1e-2 and fused16 < 1.5 * plain16, (fused16, plain16)
+
+
+def test_a_bf16_runs_config_reads_on_a_cpu_without_bf16_and_is_refused_only_for_training(monkeypatch, tmp_path):
+    """Reading a committed bf16 run's config checked this machine's bf16 support, so on a CPU without it every tool
+    that reads results/E1/precision (its folder's checks, a report) failed with "this CPU has no bf16 support"."""
+    from agents_free_training.trainer import Trainer
+    stored = to_dict(resolve_config({"protocol": "tiny", "data_root": str(tmp_path / "data")}))
+    stored["precision"] = "bf16"
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)
+    cfg = from_dict(stored)
+    assert cfg.precision == "bf16"
+    with pytest.raises(StudyError, match=r"^precision='bf16': this CPU has no bf16 support"):
+        Trainer(cfg, tmp_path / "run", progress=False).run()
+    assert not (tmp_path / "run").exists() and not (tmp_path / "data").exists()  # refused before anything is written

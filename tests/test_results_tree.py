@@ -5,6 +5,7 @@ with a bare knob value (results/<experiment>/<variant>/runs/<run_name>)."""
 from __future__ import annotations
 
 import json
+import math
 import re
 from pathlib import Path
 
@@ -48,6 +49,22 @@ def test_a_study_folder_is_what_its_runs_give(folder, captured):
     assert STAMP.sub("", captured[out / "report.md"]) == STAMP.sub("", committed)
 
 
+def assert_same_numbers(a, b, where: str = "") -> None:
+    """a == b, but floats only to 1e-9 relative (and 1e-12 absolute)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        assert a.keys() == b.keys(), (where, sorted(a.keys() ^ b.keys()))
+        for k in a:
+            assert_same_numbers(a[k], b[k], f"{where}.{k}")
+    elif isinstance(a, list) and isinstance(b, list):
+        assert len(a) == len(b), (where, len(a), len(b))
+        for i, (x, y) in enumerate(zip(a, b)):
+            assert_same_numbers(x, y, f"{where}[{i}]")
+    elif isinstance(a, float) and isinstance(b, float):
+        assert math.isclose(a, b, rel_tol=1e-9, abs_tol=1e-12), (where, a, b)
+    else:
+        assert a == b, (where, a, b)
+
+
 @pytest.mark.parametrize("folder", SCALING)
 def test_a_scaling_folder_is_what_its_runs_give(folder, monkeypatch):
     """summary.json (every point, fit and check) and report.md as the scaling code rebuilds them from the runs
@@ -63,7 +80,10 @@ def test_a_scaling_folder_is_what_its_runs_give(folder, monkeypatch):
                                      scaling_mod.select_scaling_cells(preset, committed["cells"]),
                                      [out / r for r in committed["given_runs"]])
     rebuilt = json.loads(written[out / "summary.json"])
-    assert {k: v for k, v in rebuilt.items() if k != "written"} == {k: v for k, v in committed.items() if k != "written"}
+    # The points are read from the runs, exactly; the fits are least squares and a bootstrap, whose floats differ in
+    # their last bits between CPUs (numpy's kernels follow the instruction set): equal to 1e-9 relative.
+    assert_same_numbers({k: v for k, v in rebuilt.items() if k != "written"},
+                        {k: v for k, v in committed.items() if k != "written"})
     assert STAMP.sub("", written[out / "report.md"]) == STAMP.sub("", (out / "report.md").read_text())
 
 
