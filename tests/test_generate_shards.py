@@ -150,14 +150,16 @@ def test_a_shard_reports_what_it_saw_not_what_another_shard_did_after(tmp_path, 
 
 # --- a killed shard resumes ------------------------------------------------------------------------------------
 def test_a_killed_shard_resumes(tmp_path):
-    args = ["generate", "--preset", "simb", "--videos", "24", "--frames", "40", "--seed", "5", "--chunk-size", "2",
+    # A share of 12 chunks of ~50 ms: at 6 chunks of ~20 ms, a poller woken late on a loaded machine found the
+    # whole share written before it could kill it.
+    args = ["generate", "--preset", "simb", "--videos", "48", "--frames", "100", "--seed", "5", "--chunk-size", "2",
             "--quiet"]
-    full = write.generate_dataset(tmp_path / "full", preset("simb"), "simb", "train", 24, 40, 5, chunk_size=2,
+    full = write.generate_dataset(tmp_path / "full", preset("simb"), "simb", "train", 48, 100, 5, chunk_size=2,
                                 progress=False)
     part = tmp_path / "part"
     done = kill_generate_mid_run([*args, "--shard", "1/2"], part)
-    assert 2 <= len(done) < 6 and max(done) < 6, done  # really killed mid-way, inside its share (chunks 0-5)
-    kw = dict(videos=24, frames=40, seed=5, chunk_size=2)
+    assert 2 <= len(done) < 12 and max(done) < 12, done  # really killed mid-way, inside its share (chunks 0-11)
+    kw = dict(videos=48, frames=100, seed=5, chunk_size=2)
     write.generate_dataset(part, **{**SIMB, **kw}, shard=(2, 2))
     assert not dataset_format.read_meta(part)["complete"]
     write.generate_dataset(part, **{**SIMB, **kw}, shard=(1, 2))  # the killed shard's command again
