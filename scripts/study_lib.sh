@@ -126,8 +126,11 @@ refresh_findings() {  # refresh_findings WHAT: after a results commit, rebuild r
     echo "study: $readme has uncommitted changes: its tables were not regenerated (run python -m agents_free_training.findings)" >&2
   elif tree=$(mktemp -d) && git worktree add -q --detach "$tree/head" HEAD >/dev/null 2>&1 &&
       "$PY" -m agents_free_training.findings --root "$tree/head/results" >/dev/null 2>"$tree/err"; then
-    cp "$tree/head/$readme" "$readme" && cp "$tree/head/$fig" "$fig"
-    if ! git diff --quiet -- "$readme" "$fig"; then
+    # Checked again just before the copy: a hand edit saved while the tables were being rebuilt (a few seconds) was
+    # overwritten by the copy of HEAD's text.
+    if ! git diff --quiet HEAD -- "$readme" "$fig" 2>/dev/null; then
+      echo "study: $readme was edited while its tables were rebuilt: left as it is (run python -m agents_free_training.findings)" >&2
+    elif cp "$tree/head/$readme" "$readme" && cp "$tree/head/$fig" "$fig" && ! git diff --quiet -- "$readme" "$fig"; then
       git commit -q -m "results/README.md regenerated after: $1" -- "$readme" "$fig" >/dev/null 2>&1 ||
         echo "study: could not commit the regenerated $readme (left uncommitted)" >&2
     fi

@@ -204,3 +204,27 @@ def test_a_copy_that_fails_while_parking_leaves_no_partial_file(tmp_path):
                  "rm results/E1/default/runs/cell-a-s0/checkpoint.pt; unpark_checkpoints results/E1/default; true")
     assert sorted(p.name for p in run.iterdir()) == ["checkpoint.parked.pt", "config.json"]
     assert (run / "checkpoint.parked.pt").read_text() == "step 100"
+
+
+def test_a_readme_edited_while_its_tables_are_rebuilt_keeps_the_edit(tmp_path):
+    """refresh_findings checked for hand edits, rebuilt the tables in a checkout of HEAD (seconds), then copied that
+    over the working README: prose saved in between was lost. The stand-in findings saves an edit while it runs."""
+    sh(tmp_path, "git init -q && git config user.email t@t && git config user.name t")
+    (tmp_path / "results").mkdir()
+    (tmp_path / "results" / "README.md").write_text("# results\n")
+    (tmp_path / "results" / "study_overview.png").write_bytes(b"old")
+    sh(tmp_path, "git add -A && git commit -q -m root")
+    stub = tmp_path / "findings_stub.sh"
+    stub.write_text('#!/bin/bash\n[ "$2" = agents_free_training.findings ] || exit 0\n'
+                    f'echo "prose saved meanwhile" > {tmp_path / "results" / "README.md"}\n'
+                    'echo tables > "$4/README.md"\n')
+    stub.chmod(0o755)
+    run = tmp_path / "results" / "E1" / "default" / "runs" / "a-s0"
+    run.mkdir(parents=True)
+    (run / "config.json").write_text("{}")
+    (run / "results.json").write_text("{}")
+    r = subprocess.run(["bash", "-c", f"PY={stub} && . {ROOT / 'scripts' / 'study_lib.sh'} && "
+                        "commit results/E1/default 'cell a'"], cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "was edited while its tables were rebuilt" in r.stderr, r.stderr
+    assert (tmp_path / "results" / "README.md").read_text() == "prose saved meanwhile\n"
+    assert sh(tmp_path, "git log -1 --format=%s") == "cell a\n"  # the half-written prose is not committed
