@@ -43,6 +43,18 @@ def tensor_digest(tree) -> str:
     return h.hexdigest()
 
 
+def recorded_for_this_cpu(table: dict, how_to_record: str):
+    """table's entry for torch's CPU capability (torch picks its kernels by instruction set, so a digest is of one
+    level); skips the calling test, saying how to record one, where this level has none."""
+    import pytest
+
+    level = torch.backends.cpu.get_cpu_capability()
+    if level not in table:
+        pytest.skip(f"no digest recorded for torch's CPU capability {level!r} (have {', '.join(table)}): record one "
+                    f"by {how_to_record}")
+    return table[level]
+
+
 def tiny_run_digests(tmp: str) -> dict[str, str]:
     """A 4-step tiny run (warm-up 2: steps 0-1 warm up, 2-3 decay) killed in step 2 and resumed from its step-2
     checkpoint, then evaluated with 2 precise-BatchNorm batches: digests of the checkpoint and the evaluation."""

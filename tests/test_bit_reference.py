@@ -10,7 +10,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from bit_reference import tiny_run_digests
+from bit_reference import recorded_for_this_cpu, tiny_run_digests
 
 REFERENCE = {
     "AVX512": {  # an AMD EPYC with AVX-512
@@ -33,9 +33,5 @@ from a worktree of 6354978 with that script, on a CPU whose torch capability is 
 
 @pytest.mark.skipif(torch.__version__.split("+")[0] != "2.14.1", reason="the reference digests are of torch 2.14.1")
 def test_tiny_run_is_bit_identical_to_the_reference(tmp_path):
-    level = torch.backends.cpu.get_cpu_capability()
-    if level not in REFERENCE:
-        pytest.skip(f"no reference recorded for torch's CPU capability {level!r} (have {', '.join(REFERENCE)}): "
-                    "record one by running tests/bit_reference.py on the code of 6354978")
-    assert tiny_run_digests(str(tmp_path)) == REFERENCE[level]
-
+    expected = recorded_for_this_cpu(REFERENCE, "running tests/bit_reference.py on the code of 6354978")
+    assert tiny_run_digests(str(tmp_path)) == expected

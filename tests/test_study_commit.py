@@ -16,6 +16,15 @@ def sh(cwd: Path, script: str) -> str:
     return r.stdout
 
 
+def repo_with_readme(root: Path) -> None:
+    """A git repository whose root commit holds results/README.md and the overview figure, as the findings expect."""
+    sh(root, "git init -q && git config user.email t@t && git config user.name t")
+    (root / "results").mkdir()
+    (root / "results" / "README.md").write_text("# results\n")
+    (root / "results" / "study_overview.png").write_bytes(b"old")
+    sh(root, "git add -A && git commit -q -m root")
+
+
 def test_commit_leaves_out_runs_without_results(tmp_path):
     sh(tmp_path, "git init -q && git config user.email t@t && git config user.name t && "
                  "git commit -q --allow-empty -m root")
@@ -63,11 +72,7 @@ def test_a_results_commit_regenerates_the_readme_tables_from_the_committed_files
     between a queue commit and a hand-run `findings`) failed test_findings on a fresh clone. Now each results commit
     rebuilds the tables from a checkout of HEAD (never from runs still training in the working tree) and commits them;
     a README with uncommitted edits is left to whoever is editing it."""
-    sh(tmp_path, "git init -q && git config user.email t@t && git config user.name t")
-    (tmp_path / "results").mkdir()
-    (tmp_path / "results" / "README.md").write_text("# results\n")
-    (tmp_path / "results" / "study_overview.png").write_bytes(b"old")
-    sh(tmp_path, "git add -A && git commit -q -m root")
+    repo_with_readme(tmp_path)
     # The stand-in for `python -m agents_free_training.findings --root DIR`: lists the files it was given.
     stub = tmp_path / "findings_stub.sh"
     stub.write_text('#!/bin/bash\nroot=$4\n'
@@ -209,11 +214,7 @@ def test_a_copy_that_fails_while_parking_leaves_no_partial_file(tmp_path):
 def test_a_readme_edited_while_its_tables_are_rebuilt_keeps_the_edit(tmp_path):
     """refresh_findings checked for hand edits, rebuilt the tables in a checkout of HEAD (seconds), then copied that
     over the working README: prose saved in between was lost. The stand-in findings saves an edit while it runs."""
-    sh(tmp_path, "git init -q && git config user.email t@t && git config user.name t")
-    (tmp_path / "results").mkdir()
-    (tmp_path / "results" / "README.md").write_text("# results\n")
-    (tmp_path / "results" / "study_overview.png").write_bytes(b"old")
-    sh(tmp_path, "git add -A && git commit -q -m root")
+    repo_with_readme(tmp_path)
     stub = tmp_path / "findings_stub.sh"
     stub.write_text('#!/bin/bash\n[ "$2" = agents_free_training.findings ] || exit 0\n'
                     f'echo "prose saved meanwhile" > {tmp_path / "results" / "README.md"}\n'

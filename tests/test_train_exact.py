@@ -13,7 +13,7 @@ from agents_free_training.objective import WarmupCosineLR
 from agents_free_training.run_config import resolve_config
 from agents_free_training.run_dir import build_model
 from agents_free_training.trainer import make_optimizer, restore_training_state, train_step
-from bit_reference import tensor_digest
+from bit_reference import recorded_for_this_cpu, tensor_digest
 
 STEPS = 20
 
@@ -62,11 +62,8 @@ def digest(run) -> str:
 def test_twenty_tiny_steps_are_bit_identical_to_the_code_before():
     losses = trained_now()[0]
     assert losses[-1] != losses[0]  # it trained: the losses moved
-    level = torch.backends.cpu.get_cpu_capability()
-    if level not in BEFORE:
-        pytest.skip(f"no digest recorded for torch's CPU capability {level!r} (have {', '.join(BEFORE)}): record one "
-                    "by running this file as a script on the code of d3a7e28")
-    assert digest(trained_now()) == BEFORE[level]
+    expected = recorded_for_this_cpu(BEFORE, "running this file as a script on the code of d3a7e28")
+    assert digest(trained_now()) == expected
 
 
 def test_multi_tensor_adam_is_bit_identical_to_the_per_tensor_loop():
