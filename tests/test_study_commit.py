@@ -109,10 +109,13 @@ def test_a_refresh_whose_lock_cannot_be_taken_closes_the_lock_file(tmp_path):
     sh(tmp_path, "git init -q && git config user.email t@t && git config user.name t && "
                  "mkdir results && echo x > results/README.md && git add . && git commit -q -m root")
     lib = ROOT / "scripts" / "study_lib.sh"
-    out = sh(tmp_path, f". {lib} && flock() {{ return 1; }} && before=$(ls /proc/$$/fd | wc -l) && "
-                       "refresh_findings t && refresh_findings t && echo $before $(ls /proc/$$/fd | wc -l)")
-    before, after = out.split()
-    assert before == after, out
+    # Each list is written by a redirection in `ls`'s own process: a command substitution would count the parent's
+    # end of its own pipe, which the parent holds both ends of for a moment after the fork (the count read 5 against
+    # 4 now and then under load).
+    sh(tmp_path, f". {lib} && flock() {{ return 1; }} && ls /proc/$$/fd > fds-before && "
+                 "refresh_findings t && refresh_findings t && ls /proc/$$/fd > fds-after")
+    before, after = ((tmp_path / name).read_text().split() for name in ("fds-before", "fds-after"))
+    assert before == after, (before, after)
 
 
 FAKE_SIMB = """#!/bin/bash
