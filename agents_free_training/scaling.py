@@ -128,6 +128,13 @@ def axis_points(axis: str, protocol: str, budgets: list[int] | None = None, budg
     checked. model_base: the study's model overrides (the widths the factors multiply)."""
     if axis not in AXES:
         raise StudyError(f"axis={axis!r}: not one of {', '.join(AXES)}")
+    # another axis's values would otherwise be dropped without a word, and the default points trained instead
+    if scenes and axis != "scenes":
+        raise StudyError(f"scenes={scenes!r}: only for the scenes axis; the {axis} axis takes "
+                         f"{'--budgets' if axis == 'samples' else '--widths'}")
+    if widths and axis != "width":
+        raise StudyError(f"widths={widths!r}: only for the width axis; the {axis} axis takes "
+                         f"{'--budgets' if axis == 'samples' else '--scenes'}")
     if axis == "samples":
         if budget is not None:
             raise StudyError(f"budget={budget!r}: the samples axis takes --budgets (a list), not --budget")

@@ -171,6 +171,11 @@ BAD = [
     (["--axis", "samples", "--steps", "100"], "--steps 100: set by the scaling study's samples axis"),
     (["--axis", "scenes", "--scenes", "100,lots"], "--scenes 'lots': must be a whole number of training videos"),
     (["--axis", "samples", "--seeds", "0,a"], "--seeds 'a': must be a whole number >= 0"),
+    # an axis's values given to another axis were dropped without a word: the study ran the default points
+    (["--axis", "samples", "--scenes", "100"], "--scenes ['100']: only for the scenes axis"),
+    (["--axis", "width", "--scenes", "env"], "--scenes ['env']: only for the scenes axis"),
+    (["--axis", "samples", "--widths", "2"], "--widths [2.0]: only for the width axis"),
+    (["--axis", "scenes", "--widths", "0.5"], "--widths [0.5]: only for the width axis"),
 ]
 
 
