@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import re
 import shlex
 import sys
@@ -86,28 +87,85 @@ def cross_machine(root: Path, experiment: str, check: str) -> str:
 
 
 def scaling(root: Path, folder: str) -> str:
-    """A scaling study's points (each seed's P1 at each budget, from its summary.json) and each cell's fit: the floor
-    and the P1 at the published budget with their 90 % intervals where the fit may be quoted, else why not."""
+    """A scaling study's points: each seed's P1 at each budget (or point of another axis), from its summary.json.
+    The fits are in the reading below the table (scaling_reading)."""
     study = json.loads((root / folder / "summary.json").read_text())
     points = sorted({p["steps"] for p in study["points"]}) if study["axis"] == "samples" else \
         list(dict.fromkeys(p["point"] for p in study["points"]))
     key = "steps" if study["axis"] == "samples" else "point"
     by = {(p["cell"], p[key]): p for p in study["points"]}
     head = [f"{v:,} steps" if key == "steps" else str(v) for v in points]
-    lines = ["| cell | " + " | ".join(head) + " | fit |", "|---" * (len(points) + 2) + "|"]
+    lines = ["| cell | " + " | ".join(head) + " |", "|---" * (len(points) + 1) + "|"]
     for cell in study["cells"]:
-        fit = study["fits"].get(cell, {})
-        if fit.get("fit", True) is None:
-            fit_text = "no fit yet (fewer than three points)"
-        else:
-            c, t = fit["c_interval"], fit.get("P1_target")
-            fit_text = f"floor {c['median']:.1f} [{c['lo']:.1f}, {c['hi']:.1f}]"
-            fit_text += (f"; at 20 M samples {t['median']:.1f} [{t['lo']:.1f}, {t['hi']:.1f}]" if fit.get("quotable")
-                         else "; P1 at 20 M samples not quoted: " + "; ".join(fit["flags"]))
         parts = [seeds_text(by[(cell, v)]) if (cell, v) in by else "–" for v in points]
-        name = cell.removeprefix("simb-border-").removeprefix("simb-").removesuffix("-p1-bias").replace("-", " x ", 1)
-        lines.append(f"| {name} | " + " | ".join(parts) + f" | {fit_text} |")
+        lines.append(f"| {short_cell(cell)} | " + " | ".join(parts) + " |")
     return "\n".join(lines)
+
+
+def short_cell(cell: str) -> str:
+    """simb-border-visual-zeros-p1-bias -> visual x zeros."""
+    return cell.removeprefix("simb-border-").removeprefix("simb-").removesuffix("-p1-bias").replace("-", " x ", 1)
+
+
+def _steps_range(steps: list[int]) -> str:
+    return f"{steps[0]:,} steps" if len(steps) == 1 else f"{steps[0]:,} to {steps[-1]:,} steps"
+
+
+def _steps_list(steps: list[int]) -> str:
+    words = [f"{s:,}" for s in steps]
+    return (", ".join(words[:-1]) + " and " if len(words) > 1 else "") + words[-1] + " steps"
+
+
+def scaling_reading(root: Path, folder: str) -> str:
+    """A samples-axis study's reading, one line per cell with two budgets or more, from its summary.json: how the
+    verdict moves, the point means, what the last doubling of samples took off, the split by ball class where it was
+    evaluated (the contact balls' P1 over their constant's), and the fit's floor and P1 at the published budget with
+    their 90 % intervals, or why the fit is not quoted. Generated, so the prose around it never goes stale as points
+    land."""
+    study = json.loads((root / folder / "summary.json").read_text())
+    lines = []
+    for cell in study["cells"]:
+        pts = sorted((p for p in study["points"] if p["cell"] == cell and p.get("P1") is not None),
+                     key=lambda p: p["steps"])
+        if len(pts) < 2:
+            continue
+        name = short_cell(cell)
+        steps = [p["steps"] for p in pts]
+        fails = [p["steps"] for p in pts if all(v == "fails" for v in p["verdicts"])]
+        learns = [p["steps"] for p in pts if all(v == "learns" for v in p["verdicts"])]
+        if learns == steps:
+            verdict = "learns at every budget"
+        elif fails == steps:
+            verdict = "fails at every budget"
+        elif fails and learns and max(fails) < min(learns) and len(fails) + len(learns) == len(steps):
+            verdict = f"fails at {_steps_range(fails)}, learns from {min(learns):,} steps on"
+        else:
+            verdict = "verdicts by budget: " + ", ".join(f"{p['steps']:,} {'/'.join(p['verdicts'])}" for p in pts)
+        text = (f"- **{name}** {verdict}; point means " + ", ".join(f"{p['P1']:.1f}" for p in pts) +
+                f" at {_steps_range(steps)} (constant predictor {pts[-1]['P1_constant']:.1f})")
+        if steps[-1] >= 2 * steps[-2]:
+            per_doubling = 1 - (pts[-1]["P1"] / pts[-2]["P1"]) ** (1 / math.log2(steps[-1] / steps[-2]))
+            text += f"; falling {100 * per_doubling:.0f} % per doubling of samples at the last point"
+        split = [p for p in pts if (p.get("P1_by_ball") or {}).get("contact", {}).get("P1") is not None]
+        if split:
+            text += "; contact balls at " + ", ".join(
+                f"{p['P1_by_ball']['contact']['P1'] / p['P1_by_ball']['contact']['P1_constant']:.2f}"
+                for p in split) + f" of the constant's error on them at {_steps_list([p['steps'] for p in split])}"
+        fit = study["fits"].get(cell, {})
+        if fit.get("fit", True) is None or not fit.get("c_interval"):
+            text += ". No fit yet (fewer than three points)"
+        elif fit.get("quotable"):
+            c, t, d = fit["c_interval"], fit["P1_target"], fit["fitted_decades"]
+            text += (f". Fitted floor {c['median']:.1f} [{c['lo']:.1f}, {c['hi']:.1f}] "
+                     f"({c['median'] / pts[-1]['P1_constant']:.2f} of the constant predictor) over {d:.1f} "
+                     f"decade{'' if round(d, 1) == 1 else 's'} of samples; P1 at the published 20 M samples "
+                     f"{t['median']:.1f} [{t['lo']:.1f}, {t['hi']:.1f}], "
+                     f"{'below' if t['hi'] <= fit['verdict_line'] else 'above'} the verdict line "
+                     f"({fit['verdict_line']:.1f})")
+        else:  # the floor of a fit that cannot carry it is not quoted either
+            text += ". Fit not quoted: " + "; ".join(fit["flags"])
+        lines.append(text + ".")
+    return "\n".join(lines) or "(no cell has two budgets yet)"
 
 
 CONSTANT_INPUTS = ("zeros", "ones")
@@ -192,6 +250,9 @@ TABLES = {
     "scope-E2": lambda root: variants(root, "E2", ["default", "backbone"], ("random", "zeros", "ones")),
     "budget": lambda root: curve(root, ["curve/default", "curve/s1"]),
     "scaling-samples": lambda root: scaling(root, "scaling/simb-samples"),
+    "scaling-samples-reading": lambda root: scaling_reading(root, "scaling/simb-samples"),
+    "scaling-border-samples": lambda root: scaling(root, "scaling/simb-border-samples"),
+    "scaling-border-samples-reading": lambda root: scaling_reading(root, "scaling/simb-border-samples"),
     "machine": lambda root: cross_machine(root, "E1", "cross-machine") + "\n\n" + cross_machine(root, "E2", "cross-machine"),
 }
 """Region name -> the table it holds, written from the committed files under root."""

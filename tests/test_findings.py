@@ -108,3 +108,41 @@ def test_every_relative_link_resolves(readme):
         elif anchor and dest.suffix == ".md" and anchor not in anchors(dest.read_text()):
             broken.append(target)
     assert not broken, f"{readme}: {broken}"
+
+
+def test_the_scaling_reading_says_how_each_verdict_moves_and_quotes_only_fits_that_carry(tmp_path):
+    """One line per cell with two budgets or more: the verdicts by budget, the point means, the fall per doubling at
+    the last point, the contact balls' ratio where split, and the fit's floor and P1 at 20 M samples only when the fit
+    is quotable (else its flags and no floor)."""
+    import json
+
+    def point(cell, steps, p1, verdict, contact=None):
+        p = {"cell": cell, "steps": steps, "P1": p1, "P1_constant": 150.0, "verdicts": [verdict, verdict]}
+        if contact is not None:
+            p["P1_by_ball"] = {"contact": {"P1": contact * 160.0, "P1_constant": 160.0, "share": 0.4}}
+        return p
+    quoted = {"quotable": True, "flags": [], "fitted_decades": 1.0, "verdict_line": 135.0,
+              "c_interval": {"median": 96.0, "lo": 90.0, "hi": 99.0},
+              "P1_target": {"median": 96.5, "lo": 90.5, "hi": 99.5}}
+    poor = dict(quoted, quotable=False, flags=["poor fit: the point means sit 11 % (rms) from it"])
+    folder = tmp_path / "scaling" / "s"
+    folder.mkdir(parents=True)
+    folder.joinpath("summary.json").write_text(json.dumps({
+        "axis": "samples", "cells": ["simb-random-circular-p1-bias", "simb-visual-circular-p1-bias", "simb-one-p1-bias"],
+        "points": [point("simb-random-circular-p1-bias", 400, 138.0, "fails"),
+                   point("simb-random-circular-p1-bias", 1000, 110.0, "learns", contact=0.9),
+                   point("simb-random-circular-p1-bias", 4000, 99.0, "learns", contact=0.8),
+                   point("simb-visual-circular-p1-bias", 1000, 40.0, "learns"),
+                   point("simb-visual-circular-p1-bias", 2000, 20.0, "learns"),
+                   point("simb-one-p1-bias", 400, 60.0, "learns")],
+        "fits": {"simb-random-circular-p1-bias": quoted, "simb-visual-circular-p1-bias": poor}}))
+    lines = findings.scaling_reading(tmp_path, "scaling/s").splitlines()
+    assert len(lines) == 2, lines  # the one-point cell has no line
+    rc, vc = lines
+    assert rc.startswith("- **random x circular** fails at 400 steps, learns from 1,000 steps on; point means 138.0, "
+                         "110.0, 99.0 at 400 to 4,000 steps (constant predictor 150.0); falling 5 % per doubling"), rc
+    assert "contact balls at 0.90, 0.80 of the constant's error on them at 1,000 and 4,000 steps" in rc, rc
+    assert rc.endswith("Fitted floor 96.0 [90.0, 99.0] (0.64 of the constant predictor) over 1.0 decade of samples; "
+                       "P1 at the published 20 M samples 96.5 [90.5, 99.5], below the verdict line (135.0)."), rc
+    assert vc.startswith("- **visual x circular** learns at every budget") and "falling 50 % per doubling" in vc, vc
+    assert vc.endswith("Fit not quoted: poor fit: the point means sit 11 % (rms) from it.") and "floor" not in vc, vc
