@@ -14,7 +14,7 @@ import torch
 from matplotlib.figure import Figure  # the object API: no pyplot state, no display backend to choose
 from matplotlib.lines import Line2D
 from matplotlib.patches import Rectangle
-from matplotlib.ticker import FuncFormatter, LogFormatter
+from matplotlib.ticker import FuncFormatter, LogFormatter, NullLocator
 
 from envs.atomic_files import atomic_write
 
@@ -364,6 +364,63 @@ def by_ball_plot(entries: list[tuple[str, dict]], path: Path, experiment: str) -
     # Beside the axes, not in them: no bar (a cut one reaches the top) is hidden under it.
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     fig.tight_layout()
+    save_figure(fig, path, dpi=120)
+    return path
+
+
+def by_ball_curve_figure(rows: list[dict], n_words: str, title: str) -> Figure | None:
+    """One panel per ball class: each cell's P1 on that class over the constant predictor's on the same balls,
+    against N (log), the seeds' mean as a line and each seed as a dot; None unless some cell has the split at two
+    points or more. It shows at a glance whether one input pulls ahead on the contact balls as the budget grows,
+    which the by-ball bars (one group a run) leave to the reader to piece together.
+
+    rows: scaling.scaling_rows (P1_by_ball: class -> {share, P1, P1_constant, ratio_by_seed})."""
+    split = [r for r in rows if r.get("P1_by_ball")]
+    cells = [c for c in dict.fromkeys(r["cell"] for r in split) if sum(r["cell"] == c for r in split) >= 2]
+    if not cells:
+        return None
+    fig = Figure(figsize=(11, 3.9))
+    axes = fig.subplots(1, len(BALL_CLASSES), sharey=True)
+    top = 1.0
+    for ax, name in zip(axes, BALL_CLASSES):
+        for k, cell in enumerate(cells):
+            colour = LINE_COLOURS[k % len(LINE_COLOURS)]
+            mine = sorted((r for r in split if r["cell"] == cell and r["P1_by_ball"][name]["P1"] is not None),
+                          key=lambda r: r["N"])
+            ns = [r["N"] for r in mine]
+            means = [r["P1_by_ball"][name]["P1"] / r["P1_by_ball"][name]["P1_constant"] for r in mine]
+            ax.plot(ns, means, "o-", color=colour, ms=4, lw=1.3, label=scaling_cell_label(mine[0]) if mine else None)
+            for r in mine:
+                seeds = r["P1_by_ball"][name]["ratio_by_seed"]
+                ax.scatter([r["N"]] * len(seeds), seeds, s=10, color=colour, alpha=0.45, lw=0)
+                top = max([top, *seeds])
+        share = sum(r["P1_by_ball"][name]["share"] for r in split) / len(split)
+        ax.axhline(1.0, color="k", ls="--", lw=1)
+        ax.set_xscale("log")
+        ax.margins(x=0.08)  # the first and last points' dots whole, not halved by the frame
+        # a tick at each point's N, written 32k (not 3 x 10^4 on a minor tick that misses the point)
+        ax.set_xticks(sorted({r["N"] for r in split}))
+        ax.xaxis.set_minor_locator(NullLocator())
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1e3:g}k" if x >= 1e3 else f"{x:g}"))
+        ax.tick_params(axis="x", labelsize=7)
+        ax.set_title(f"{name} balls ({100 * share:.0f} % of (window, ball) pairs)", fontsize=9)
+        ax.set_xlabel(n_words, fontsize=8)
+        ax.grid(True, which="both", alpha=0.25)
+    axes[0].set_ylim(0, min(BY_BALL_TOP, 1.1 * top))
+    axes[0].set_ylabel("P1 / constant predictor's P1\non the same balls (lower is better)", fontsize=8)
+    axes[-1].plot([], [], "k--", lw=1, label="constant predictor")
+    axes[-1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
+    fig.suptitle(f"{title}: P1 by ball class against {n_words}, steps 1-20 (line: mean over seeds; dots: seeds)",
+                 fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def by_ball_curve(rows: list[dict], path: Path, n_words: str, title: str) -> Path | None:
+    """by_ball_curve_figure saved to path (None, and nothing written, where it draws nothing)."""
+    fig = by_ball_curve_figure(rows, n_words, title)
+    if fig is None:
+        return None
     save_figure(fig, path, dpi=120)
     return path
 

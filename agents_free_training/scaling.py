@@ -33,7 +33,7 @@ from .errors import StudyError
 from .evaluate import VERDICTS
 from .flops import eval_window_flops, eval_windows, parameter_count, train_sample_flops
 from .model_config import HOURGLASS_INPUTS, PADDING_MODES, ModelConfig
-from .plots import by_ball_plot, scaling_cell_label, scaling_plot
+from .plots import by_ball_curve, by_ball_plot, scaling_cell_label, scaling_plot
 from .run_config import PROTOCOLS, TrainConfig, to_dict
 from .run_dir import CONFIG, RESULTS, load_checkpoint, read_json, read_run_config, run_folder
 from .scaling_fit import fit_points
@@ -814,6 +814,11 @@ def write_scaling_report(axis: str, out: str | Path, cells: list[Cell] | None = 
                             out / f"scaling_{axis}_P1_by_ball.png", f"scaling {axis}")
     if ball_png:
         lines += [f"![P1 by ball class]({ball_png.name})", ""]
+    if axis == "samples":  # the other axes' N (videos, parameters) has live scenes or widths a line would mislead on
+        curve_png = by_ball_curve(rows, out / f"scaling_{axis}_P1_by_ball_curve.png", N_WORDS[axis],
+                                  f"{out.parent.name}/{out.name}")
+        if curve_png:
+            lines += [f"![P1 by ball class against {N_WORDS[axis]}]({curve_png.name})", ""]
     report = out / "report.md"
     atomic_write_text(report, "\n".join(lines))
     return report

@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 
 import agents_free_training.learning_curve as curve_mod
+import agents_free_training.plots as plots
 import agents_free_training.scaling as scaling_mod
 import agents_free_training.study as study_mod
 from agents_free_training.learning_curve import CURVE_CELLS
@@ -74,6 +75,8 @@ def test_a_scaling_folder_is_what_its_runs_give(folder, monkeypatch):
     monkeypatch.setattr(scaling_mod, "atomic_write_text", lambda p, text: written.__setitem__(Path(p), text))
     monkeypatch.setattr(scaling_mod, "scaling_plot", lambda axis, rows, fits, path, *args: path)
     monkeypatch.setattr(scaling_mod, "by_ball_plot", lambda items, path, title: path if items else None)
+    monkeypatch.setattr(scaling_mod, "by_ball_curve", lambda rows, path, *args:
+                        path if plots.by_ball_curve_figure(rows, *args) is not None else None)
     committed = json.loads((out / "summary.json").read_text())
     preset = committed["points"][0]["preset"]
     scaling_mod.write_scaling_report(committed["axis"], out,

@@ -347,3 +347,29 @@ def test_a_fit_the_report_does_not_quote_is_not_extrapolated_in_the_picture():
         assert (right, shaded) == ((2e7, 2e7) if quotable else (128000, 128000)), (quotable, right, shaded)
         label = ax.get_legend().get_texts()[0].get_text()
         assert label.endswith("(not extrapolated: see report)") != quotable, label
+
+
+def test_the_ball_class_curve_draws_each_cell_with_two_split_points_and_nothing_else(tmp_path):
+    """A panel per ball class with a line per cell through the seeds' mean ratio at each N, ticks at the points' N;
+    no picture (and no file) until some cell has the split at two points."""
+    from agents_free_training.plots import by_ball_curve, by_ball_curve_figure
+
+    def row(cell, n, ratios):
+        split = {name: {"share": share, "P1": 100.0 * sum(ratios) / len(ratios), "P1_constant": 100.0,
+                        "ratio_by_seed": ratios} for name, share in (("contact", 0.3), ("free", 0.2), ("rest", 0.5))}
+        return {"cell": f"simb-border-{cell}-p1-bias", "preset": "simb-border", "N": n, "P1_by_ball": split}
+    one = [row("visual-zeros", 32000, [0.5, 0.6]), {"cell": "simb-border-visual-zeros-p1-bias", "N": 12800}]
+    assert by_ball_curve_figure(one, "samples", "t") is None
+    assert by_ball_curve(one, tmp_path / "c.png", "samples", "t") is None and not (tmp_path / "c.png").exists()
+    rows = one + [row("visual-zeros", 64000, [0.3, 0.4]), row("fixed_random-zeros", 32000, [0.55])]
+    fig = by_ball_curve_figure(rows, "samples", "t")
+    contact = fig.axes[0]
+    assert [a.get_title() for a in fig.axes] == ["contact balls (30 % of (window, ball) pairs)",
+                                                 "free balls (20 % of (window, ball) pairs)",
+                                                 "rest balls (50 % of (window, ball) pairs)"]
+    (line,) = [ln for ln in contact.get_lines() if ln.get_label() == "visual x zeros"]
+    assert list(line.get_xdata()) == [32000, 64000] and list(line.get_ydata()) == pytest.approx([0.55, 0.35])
+    assert not [ln for ln in contact.get_lines() if ln.get_label() == "fixed_random x zeros"]  # one point: no line
+    assert [t.get_text() for t in contact.get_xticklabels()] == ["32k", "64k"]
+    assert by_ball_curve(rows, tmp_path / "c.png", "samples", "t") == tmp_path / "c.png"
+    assert (tmp_path / "c.png").stat().st_size > 0
