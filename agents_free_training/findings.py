@@ -145,7 +145,8 @@ def scaling_reading(root: Path, folder: str) -> str:
                 f" at {_steps_range(steps)} (constant predictor {pts[-1]['P1_constant']:.1f})")
         if steps[-1] >= 2 * steps[-2]:
             per_doubling = 1 - (pts[-1]["P1"] / pts[-2]["P1"]) ** (1 / math.log2(steps[-1] / steps[-2]))
-            text += f"; falling {100 * per_doubling:.0f} % per doubling of samples at the last point"
+            text += (f"; {'falling' if per_doubling >= 0 else 'rising'} {100 * abs(per_doubling):.0f} % per doubling "
+                     f"of samples at the last point")
         split = [p for p in pts if (p.get("P1_by_ball") or {}).get("contact", {}).get("P1") is not None]
         if split:
             text += "; contact balls at " + ", ".join(

@@ -128,17 +128,20 @@ def test_the_scaling_reading_says_how_each_verdict_moves_and_quotes_only_fits_th
     folder = tmp_path / "scaling" / "s"
     folder.mkdir(parents=True)
     folder.joinpath("summary.json").write_text(json.dumps({
-        "axis": "samples", "cells": ["simb-random-circular-p1-bias", "simb-visual-circular-p1-bias", "simb-one-p1-bias"],
+        "axis": "samples", "cells": ["simb-random-circular-p1-bias", "simb-visual-circular-p1-bias", "simb-visual-zeros-p1-bias",
+                  "simb-one-p1-bias"],
         "points": [point("simb-random-circular-p1-bias", 400, 138.0, "fails"),
                    point("simb-random-circular-p1-bias", 1000, 110.0, "learns", contact=0.9),
                    point("simb-random-circular-p1-bias", 4000, 99.0, "learns", contact=0.8),
                    point("simb-visual-circular-p1-bias", 1000, 40.0, "learns"),
                    point("simb-visual-circular-p1-bias", 2000, 20.0, "learns"),
+                   point("simb-visual-zeros-p1-bias", 1000, 40.0, "learns"),
+                   point("simb-visual-zeros-p1-bias", 2000, 44.0, "fails"),
                    point("simb-one-p1-bias", 400, 60.0, "learns")],
         "fits": {"simb-random-circular-p1-bias": quoted, "simb-visual-circular-p1-bias": poor}}))
     lines = findings.scaling_reading(tmp_path, "scaling/s").splitlines()
-    assert len(lines) == 2, lines  # the one-point cell has no line
-    rc, vc = lines
+    assert len(lines) == 3, lines  # the one-point cell has no line
+    rc, vc, vz = lines
     assert rc.startswith("- **random x circular** fails at 400 steps, learns from 1,000 steps on; point means 138.0, "
                          "110.0, 99.0 at 400 to 4,000 steps (constant predictor 150.0); falling 5 % per doubling"), rc
     assert "contact balls at 0.90, 0.80 of the constant's error on them at 1,000 and 4,000 steps" in rc, rc
@@ -146,3 +149,7 @@ def test_the_scaling_reading_says_how_each_verdict_moves_and_quotes_only_fits_th
                        "P1 at the published 20 M samples 96.5 [90.5, 99.5], below the verdict line (135.0)."), rc
     assert vc.startswith("- **visual x circular** learns at every budget") and "falling 50 % per doubling" in vc, vc
     assert vc.endswith("Fit not quoted: poor fit: the point means sit 11 % (rms) from it.") and "floor" not in vc, vc
+    # a point worse than the one before reads as rising, not as falling by a negative share; a cell learning at one
+    # budget and failing at a later one lists its verdicts by budget
+    assert vz.startswith("- **visual x zeros** verdicts by budget: 1,000 learns/learns, 2,000 fails/fails; ") and \
+        "rising 10 % per doubling" in vz and vz.endswith("No fit yet (fewer than three points)."), vz
