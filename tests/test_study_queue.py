@@ -175,3 +175,66 @@ def test_every_symmetry_variant_gets_its_precise_bn_copy_native_numerics_include
         copy = tmp_path / "results" / "E1" / f"{variant}-precise-bn"
         assert (copy / "runs" / run / "checkpoint.pt").exists(), (variant, r.stdout, r.stderr)
         assert f"{run}: precise BN (50 batches) exit 0" in (copy / "logs" / "followup.log").read_text()
+
+
+FAKE_SCALING_QUEUE = """#!/bin/bash
+# stands in for scaling_queue.sh: notes how it was called, then waits for the test's word
+cd "$(dirname "$0")/.."
+echo "$SCALING_PRESET|$SCALING_RUNS|$SIMB_CODE|$*" >> calls.txt
+while [ ! -e release ]; do sleep 0.1; done
+"""
+
+
+def test_the_scaling_streams_run_the_issues_queues_in_order_once_each(tmp_path):
+    """scripts/scaling_streams.sh: two streams, each its queue calls in order (stream 2: SimB-Border, then SimB's
+    scenes and width axes), the pinned code checked out when missing; a second start while they run starts nothing;
+    a queue started by hand in the checkout refuses the start."""
+    import time
+
+    def sh(cmd, **kw):
+        return subprocess.run(["bash", "-c", cmd], cwd=tmp_path, capture_output=True, text=True, timeout=60, **kw)
+    (tmp_path / "scripts").mkdir()
+    (tmp_path / "scripts" / "scaling_streams.sh").write_text((ROOT / "scripts" / "scaling_streams.sh").read_text())
+    (tmp_path / "scripts" / "scaling_queue.sh").write_text(FAKE_SCALING_QUEUE)
+    assert sh("git init -q && git config user.email t@t && git config user.name t && git add . && "
+              "git commit -q -m root").returncode == 0
+    env = {**os.environ, "SCALING_CODE_COMMIT": "HEAD"}
+
+    hand = subprocess.Popen(["bash", "scripts/scaling_queue.sh", "by-hand"], cwd=tmp_path)
+    try:
+        while not (tmp_path / "calls.txt").exists():
+            time.sleep(0.05)
+        r = sh("bash scripts/scaling_streams.sh", env=env)
+        assert r.returncode == 1 and f"started otherwise (pids {hand.pid} )" in r.stderr, r.stderr
+    finally:
+        hand.kill()
+        hand.wait()
+    (tmp_path / "calls.txt").unlink()
+
+    r = sh("bash scripts/scaling_streams.sh", env=env)
+    assert r.returncode == 0 and r.stdout.count("started (output: ") == 2, (r.stdout, r.stderr)
+    assert (tmp_path / ".scaling-code" / "scripts" / "scaling_streams.sh").exists()  # the pinned worktree
+    deadline = time.time() + 30
+    while len((tmp_path / "calls.txt").read_text().splitlines() if (tmp_path / "calls.txt").exists() else []) < 2:
+        assert time.time() < deadline
+        time.sleep(0.05)
+    again = sh("bash scripts/scaling_streams.sh", env=env)
+    assert again.returncode == 0 and again.stdout.count("is already running: left alone") == 2, again.stdout
+    (tmp_path / "release").touch()
+    while len((tmp_path / "calls.txt").read_text().splitlines()) < 3:
+        assert time.time() < deadline
+        time.sleep(0.05)
+    time.sleep(0.5)
+    calls = (tmp_path / "calls.txt").read_text().splitlines()
+    assert len(calls) == 3, calls  # the second start added none
+    simb_runs = "results/curve/default/runs results/curve/s1/runs results/E1/default/runs"
+    assert sorted(calls) == sorted([
+        f"simb|{simb_runs}|.scaling-code|samples:visual-circular,random-circular:0,1:2000,4000,8000,16000 "
+        "samples:visual-zeros,random-zeros,fixed_random-circular:0,1:1000,2000,4000,8000",
+        "simb-border|results/E4/default/runs|.scaling-code|samples:visual-zeros,fixed_random-zeros:0,1:1000,2000,4000,8000",
+        f"simb|{simb_runs} results/scaling/simb-samples/runs|.scaling-code|scenes:visual-zeros,random-circular:0 "
+        "width:visual-zeros:0"]), calls
+    # stream 2's SimB call comes after its SimB-Border one
+    assert calls.index(next(c for c in calls if c.startswith("simb-border|"))) < \
+        calls.index(next(c for c in calls if "scenes:" in c)), calls
+    assert sh("bash scripts/scaling_streams.sh --what").returncode == 2
