@@ -28,7 +28,9 @@ SIMB_RUNS="results/curve/default/runs results/curve/s1/runs results/E1/default/r
 # a stream's queue calls, one per line: PRESET|SCALING_RUNS|ITEM ...
 STREAM1=("simb|$SIMB_RUNS|samples:visual-circular,random-circular:0,1:2000,4000,8000,16000 samples:visual-zeros,random-zeros,fixed_random-circular:0,1:1000,2000,4000,8000")
 STREAM2=("simb-border|results/E4/default/runs|samples:visual-zeros,fixed_random-zeros:0,1:1000,2000,4000,8000"
-         "simb|$SIMB_RUNS results/scaling/simb-samples/runs|scenes:visual-zeros,random-circular:0 width:visual-zeros:0")
+         "simb|$SIMB_RUNS results/scaling/simb-samples/runs|scenes:visual-zeros,random-circular:0"
+         # width's 1x point is the scenes axis's 1,000-video visual x zeros run: copied in, not trained twice
+         "simb|$SIMB_RUNS results/scaling/simb-samples/runs results/scaling/simb-scenes/runs|width:visual-zeros:0")
 
 queue_lines() {  # queue_lines CALL...: the shell commands a stream runs, one a line
   local call preset runs items
