@@ -480,9 +480,10 @@ def scaling_figure(axis: str, rows: list[dict], fits: dict[str, dict], n_words: 
             def law(xs):
                 return [fit["c"] + fit["a"] * x ** -fit["b"] for x in xs]
             inside = [x for x in n if x <= last] + [last]
-            note = "" if quoted else " (not extrapolated: see report)"
-            ax.plot(inside, law(inside), color=colour, lw=1.3,
-                    label=f"{name}: c={fit['c']:.1f}, b={fit['b']:.2f}{note}")
+            # the floor c of a fit the report does not quote is not written here either
+            label = (f"{name}: c={fit['c']:.1f}, b={fit['b']:.2f}" if quoted else
+                     f"{name}: fit over its points (not extrapolated: see report)")
+            ax.plot(inside, law(inside), color=colour, lw=1.3, label=label)
             beyond = [last] + [x for x in n if x > last]
             if quoted and len(beyond) > 1:  # past the last point the line is an extrapolation: dashed
                 ax.plot(beyond, law(beyond), color=colour, lw=1.1, ls="--")

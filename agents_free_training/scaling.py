@@ -670,7 +670,10 @@ def fit_lines(axis: str, cell: str, fit: dict) -> list[str]:
     """The report's lines on one cell's fit: what it says, and what it cannot."""
     if fit.get("fit", True) is None:
         return [f"- **{cell}**: fewer than three points with readings: no fit yet."]
-    text = (f"- **{cell}**: floor c {_interval(fit['c_interval'])} (fit {fit['c']:.1f}), exponent b "
+    # a fit that cannot carry its floor does not quote it: the flags below say why instead
+    floor = (f"floor c {_interval(fit['c_interval'])} (fit {fit['c']:.1f})" if fit["quotable"] else
+             "floor c not quoted (see below)")
+    text = (f"- **{cell}**: {floor}, exponent b "
             f"{_interval(fit['b_interval'], 2)} (fit {fit['b']:.2f}); {fit['n_points']} points, "
             f"{fit['n_readings']} readings over {fit['fitted_decades']:.2f} decades of N; point means "
             f"{100 * fit['relative_rms']:.1f} % (rms) from the fit; {fit['resamples']} resamples "

@@ -118,10 +118,11 @@ class FitReport:
 
     @property
     def quotable(self) -> bool:
-        """Whether the report may quote the extrapolated P1 (a fit that is good and whose interval sits on one side
-        of the verdict line)."""
-        return not any(f.startswith(("poor fit", "too few", "b at the edge", "interval spans", "P1 rises"))
-                       for f in self.flags)
+        """Whether the report may quote the floor and the extrapolated P1: a fit that is good, not still falling
+        steeply at its last point (its floor would be a guess, and so would a P1 decades further on, which sits
+        near the floor), and whose interval sits on one side of the verdict line."""
+        return not any(f.startswith(("poor fit", "too few", "b at the edge", "interval spans", "P1 rises",
+                                     "still falling")) for f in self.flags)
 
     def as_dict(self) -> dict:
         f = self.fit

@@ -18,7 +18,7 @@ from agents_free_training.cli.entry import main
 from agents_free_training.errors import StudyError
 from agents_free_training.run_config import resolve_config
 from agents_free_training.run_dir import run_name
-from agents_free_training.scaling import axis_points, scaling_plan, select_scaling_cells
+from agents_free_training.scaling import axis_points, fit_lines, scaling_plan, select_scaling_cells
 from agents_free_training.scaling_fit import fit_points, fit_power_law
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -65,6 +65,11 @@ def test_the_floor_is_never_negative_and_the_flags_say_what_the_data_cannot_carr
     assert fit.c == 0.0 and fit.b > 0
     steep = fit_points([(n, [1000 * n ** -0.5]) for n in ns], verdict_line=5.0, target=20e6, resamples=1000)
     assert any(f.startswith("still falling steeply") for f in steep.flags)
+    # its floor, and a P1 two decades on that sits near it, are guesses: neither is quoted (they were)
+    assert not steep.quotable
+    line = fit_lines("samples", "steep", steep.as_dict())[0]
+    assert "floor c not quoted (see below)" in line and "20 M samples (3.40 decades past the last point): not quoted" \
+        in line and "**Cannot carry:** still falling steeply" in line, line
     spans = fit_points(synthetic(50.0, 5000.0, 0.4, ns, 3, 8.0), verdict_line=52.0, target=20e6, resamples=1000)
     assert any(f.startswith("interval spans the verdict line") for f in spans.flags) and not spans.quotable
     three = fit_points([(n, [10 + 100 * n ** -0.5]) for n in ns[:3]])
@@ -347,6 +352,7 @@ def test_a_fit_the_report_does_not_quote_is_not_extrapolated_in_the_picture():
         assert (right, shaded) == ((2e7, 2e7) if quotable else (128000, 128000)), (quotable, right, shaded)
         label = ax.get_legend().get_texts()[0].get_text()
         assert label.endswith("(not extrapolated: see report)") != quotable, label
+        assert ("c=" in label) == quotable, label  # nor is its floor written in the legend
 
 
 def test_the_ball_class_curve_draws_each_cell_with_two_split_points_and_nothing_else(tmp_path):
