@@ -51,6 +51,13 @@ if [ ! -d .scaling-code ]; then
   git worktree add -q --detach .scaling-code "$SCALING_CODE_COMMIT" ||
     { echo "scaling_streams: could not check out $SCALING_CODE_COMMIT into .scaling-code" >&2; exit 1; }
 fi
+# Every point of a curve is trained by one code: a .scaling-code left at another commit would quietly mix two.
+want=$(git rev-parse -q --verify "$SCALING_CODE_COMMIT^{commit}") have=$(git -C .scaling-code rev-parse -q --verify HEAD)
+if [ -z "$want" ] || [ "$want" != "$have" ]; then
+  echo "scaling_streams: .scaling-code is at ${have:-no commit}, not SCALING_CODE_COMMIT=$SCALING_CODE_COMMIT" \
+       "(${want:-not a commit here}): check it out there (git -C .scaling-code checkout --detach $SCALING_CODE_COMMIT)" >&2
+  exit 1
+fi
 logs="$(git rev-parse --git-common-dir)/scaling-streams"
 mkdir -p "$logs"
 

@@ -239,3 +239,9 @@ def test_the_scaling_streams_run_the_issues_queues_in_order_once_each(tmp_path):
     order = [next(k for k, c in enumerate(calls) if key in c) for key in ("simb-border|", "scenes:", "width:")]
     assert order == sorted(order), calls
     assert sh("bash scripts/scaling_streams.sh --what").returncode == 2
+    # the pinned checkout left at another commit would mix two codes on one curve: refused
+    assert sh("git commit -q --allow-empty -m next").returncode == 0
+    moved = sh("bash scripts/scaling_streams.sh", env={**os.environ, "SCALING_CODE_COMMIT": "HEAD"})
+    assert moved.returncode == 1 and "not SCALING_CODE_COMMIT=HEAD" in moved.stderr, moved.stderr
+    bad = sh("bash scripts/scaling_streams.sh", env={**os.environ, "SCALING_CODE_COMMIT": "nope"})
+    assert bad.returncode == 1 and "(not a commit here)" in bad.stderr, bad.stderr
