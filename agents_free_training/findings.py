@@ -123,6 +123,8 @@ def scaling_reading(root: Path, folder: str) -> str:
     their 90 % intervals, or why the fit is not quoted. Generated, so the prose around it never goes stale as points
     land."""
     study = json.loads((root / folder / "summary.json").read_text())
+    if study["axis"] != "samples":  # budgets, falls per doubling and 20 M samples mean nothing on the other axes
+        raise ValueError(f"{folder}: a {study['axis']} axis study; scaling_reading reads the samples axis only")
     lines = []
     for cell in study["cells"]:
         pts = sorted((p for p in study["points"] if p["cell"] == cell and p.get("P1") is not None),

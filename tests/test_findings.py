@@ -153,3 +153,6 @@ def test_the_scaling_reading_says_how_each_verdict_moves_and_quotes_only_fits_th
     # budget and failing at a later one lists its verdicts by budget
     assert vz.startswith("- **visual x zeros** verdicts by budget: 1,000 learns/learns, 2,000 fails/fails; ") and \
         "rising 10 % per doubling" in vz and vz.endswith("No fit yet (fewer than three points)."), vz
+    (folder / "summary.json").write_text(json.dumps({"axis": "scenes", "cells": [], "points": [], "fits": {}}))
+    with pytest.raises(ValueError, match="a scenes axis study; scaling_reading reads the samples axis only"):
+        findings.scaling_reading(tmp_path, "scaling/s")
