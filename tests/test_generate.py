@@ -76,6 +76,18 @@ def test_workers_and_chunking_do_not_change_bytes(tmp_path):
     assert_same_data(one, two)
 
 
+def test_a_smaller_dataset_is_the_first_videos_of_a_larger_one(tmp_path):
+    """Video i is a function of (seed, split, i) alone, so the scaling study's scenes axis nests: its 100- and
+    1,000-video training sets are the first videos of its 10,000-video one (checked on those sets too: the 1,000
+    videos equal the 10,000-video set's first 1,000, pixels and boxes). Small sizes here."""
+    kw = dict(scene_config=preset("simb"), preset_name="simb", split="train", frames=5, seed=0, progress=False)
+    small = TensorDict.load_memmap(write.generate_dataset(tmp_path / "small", videos=4, chunk_size=3, **kw))
+    large = TensorDict.load_memmap(write.generate_dataset(tmp_path / "large", videos=11, chunk_size=5, **kw))
+    for k in KEYS:
+        assert torch.equal(small[k], large[k][:4]), k
+    assert not torch.equal(large["pixels"][4], large["pixels"][0])
+
+
 def test_resume_after_interruption_gives_same_bytes_and_keeps_finished_chunks(tmp_path, monkeypatch):
     cfg = preset("simb")
     kw = dict(scene_config=cfg, preset_name="simb", split="train", videos=10, frames=5, seed=2, chunk_size=2, progress=False)
