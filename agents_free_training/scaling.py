@@ -37,7 +37,7 @@ from .plots import by_ball_curve, by_ball_plot, scaling_cell_label, scaling_plot
 from .run_config import PROTOCOLS, TrainConfig, to_dict
 from .run_dir import CONFIG, RESULTS, load_checkpoint, read_json, read_run_config, run_folder
 from .scaling_fit import fit_points
-from .study import (Cell, FinishedRun, StudySummary, check_eval, copy_run, finished_runs, flat_fields, make_cell,
+from .study import (ADOPTED, Cell, FinishedRun, StudySummary, check_eval, copy_run, finished_runs, flat_fields, make_cell,
                     same_paths, summarise_seeds, verdict_of)
 from .study_executors import JOBS_DIR, Job, LocalExecutor, Outcome, ensure_datasets, evaluated, has_results
 
@@ -272,26 +272,51 @@ def config_differences(mine: TrainConfig, theirs: TrainConfig) -> tuple[list[str
 
 
 def matching_given(cfg: TrainConfig, given: list[GivenRun]) -> tuple[GivenRun, list[str]] | None:
-    """The first given run that is cfg's run (equal but for execution fields), with those differences."""
+    """The given run that is cfg's run (equal but for execution fields), with those differences: the first one
+    evaluated with P1 split by ball class if any is, else the first."""
+    matches = []
     for g in given:
         run, execution = config_differences(cfg, g.config)
         if not run:
-            return g, execution
-    return None
+            matches.append((g, execution))
+    return next((m for m in matches if m[0].results.get("P1_by_ball")), matches[0] if matches else None)
 
 
-def adopt_given(job: Job, given: GivenRun, out: Path) -> bool:
+SAME_EVAL_EXCEPT = frozenset({"P1_by_ball", "eval_time_s", "test_dataset"})
+"""Eval fields two evaluations of one checkpoint may differ in: the split (one may lack it), the time taken, and the
+test set's generator fingerprint, which changes with any edit to the generator's code (the set's name, which holds
+its sizes and seed, is part of the run's config)."""
+
+
+def richer_evaluation(run_dir: Path, given: list[GivenRun], cfg: TrainConfig) -> GivenRun | None:
+    """A given run to adopt again in place of run_dir's: when run_dir is an adopted copy evaluated without P1 split by
+    ball class, and a given run of the same config has the split with every other eval number equal to the bit (one
+    checkpoint, evaluated again), that run; else None. A run the study trained itself is never replaced."""
+    if not (run_dir / ADOPTED).exists():
+        return None
+    mine = read_json(run_dir / RESULTS, "results file").get("eval", {})
+    if mine.get("P1_by_ball"):
+        return None
+    match = matching_given(cfg, given)
+    if match is None or not match[0].results.get("P1_by_ball"):
+        return None
+    theirs = match[0].results
+    same = all(k in theirs and theirs[k] == v for k, v in mine.items() if k not in SAME_EVAL_EXCEPT)
+    return match[0] if same else None
+
+
+def adopt_given(job: Job, given: GivenRun, out: Path, replace: bool = False) -> bool:
     """Copy a given run into the study as job's run (under the job's lock, as adopt_runs does); False when another
-    process holds the lock or made the run meanwhile."""
+    process holds the lock or made the run meanwhile. replace: job's run is an adopted copy to swap for this one."""
     job.job_dir.mkdir(parents=True, exist_ok=True)
     try:
         lock = DirLock(job.job_dir, "adopting a run").acquire()
     except SimbError:
         return False
     try:
-        if job.run_dir.exists():
+        if job.run_dir.exists() != replace:
             return False
-        copy_run(given.folder, given.folder.parent.parent / JOBS_DIR / given.folder.name, job, out)
+        copy_run(given.folder, given.folder.parent.parent / JOBS_DIR / given.folder.name, job, out, replace)
         return True
     finally:
         lock.release()
@@ -426,7 +451,11 @@ def _run_point(plan: ScalingPlan, point: Point, out: Path, given: list[GivenRun]
     outcomes, left = [], []
     for _, _, job in (t for t in plan.jobs if t[0] == point):
         if has_results(job.run_dir):
-            outcomes.append(Outcome(job.name, "done before"))
+            richer = richer_evaluation(job.run_dir, given, job.cfg) if reuse else None
+            if richer and adopt_given(job, richer, out, replace=True):  # the same numbers, plus the split by ball
+                outcomes.append(Outcome(job.name, "adopted", os.path.relpath(richer.folder, out)))
+            else:
+                outcomes.append(Outcome(job.name, "done before"))
             continue
         match = matching_given(job.cfg, given) if reuse else None
         if match and adopt_given(job, match[0], out):

@@ -253,21 +253,27 @@ NOT_COPIED = shutil.ignore_patterns(LOCK_FILE, "*.tmp")
 """What an adopted run's copy leaves out: the source's lock file (the copy has its own) and half-written temporaries."""
 
 
-def copy_run(theirs: Path, their_job: Path, job: Job, out: Path) -> None:
-    """Copy one finished run (and its job log) into job.run_dir; called holding the run's job lock."""
+def copy_run(theirs: Path, their_job: Path, job: Job, out: Path, replace: bool = False) -> None:
+    """Copy one finished run (and its job log) into job.run_dir; called holding the run's job lock. replace: job.run_dir
+    is an adopted copy (simb's own), swapped for the new one."""
     # Copied under a hidden name, then renamed: a kill mid-copy leaves no half run that would read as finished. The
-    # job lock makes the name this process's alone, so a staging folder found here is a killed adopter's: removed.
+    # job lock makes the names this process's alone, so staging folders found here are a killed adopter's: removed.
     staging = job.run_dir.parent / f".adopting-{job.name}"  # finished_runs skips hidden folders
-    shutil.rmtree(staging, ignore_errors=True)
+    replaced = job.run_dir.parent / f".replaced-{job.name}"
+    for leftover in (staging, replaced):
+        shutil.rmtree(leftover, ignore_errors=True)
     try:
         shutil.copytree(theirs, staging, ignore=NOT_COPIED)
         atomic_write_text(staging / ADOPTED, json.dumps({"from": os.path.relpath(theirs, out)}, indent=1))
-        if their_job.is_dir() and not (job.job_dir / TASK_LOG).exists():
+        if their_job.is_dir() and (replace or not (job.job_dir / TASK_LOG).exists()):
             shutil.copytree(their_job, job.job_dir, ignore=NOT_COPIED, dirs_exist_ok=True)
+        if replace:  # a kill between the renames leaves no run: the next call adopts it again
+            os.rename(job.run_dir, replaced)
         os.rename(staging, job.run_dir)
     except BaseException:  # a full disk mid-copy: nothing half-copied stays behind
         shutil.rmtree(staging, ignore_errors=True)
         raise
+    shutil.rmtree(replaced, ignore_errors=True)
 
 
 class FinishedRun(NamedTuple):

@@ -16,7 +16,7 @@ from cli_kill import sigkill_when_exists
 
 from agents_free_training.cli.entry import main
 from agents_free_training.errors import StudyError
-from agents_free_training.run_config import resolve_config
+from agents_free_training.run_config import resolve_config, to_dict
 from agents_free_training.run_dir import run_name
 from agents_free_training.scaling import axis_points, fit_lines, scaling_plan, select_scaling_cells
 from agents_free_training.scaling_fit import fit_points, fit_power_law
@@ -379,3 +379,63 @@ def test_the_ball_class_curve_draws_each_cell_with_two_split_points_and_nothing_
     assert [t.get_text() for t in contact.get_xticklabels()] == ["32k", "64k"]
     assert by_ball_curve(rows, tmp_path / "c.png", "samples", "t") == tmp_path / "c.png"
     assert (tmp_path / "c.png").stat().st_size > 0
+
+
+def given_run(study: Path, cfg, p1: float, split: bool, eval_time_s: float = 40.0, fingerprint: str = "aaa") -> Path:
+    """A finished run as the trainer and evaluator leave it (config and results, no training)."""
+    run = study / "runs" / run_name(cfg)
+    run.mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps({"config": to_dict(cfg), "machine": {"cpu": "CPU A"}}))
+    (run / "metrics.jsonl").write_text('{"step": 1, "loss": 0.5}\n')
+    ev = {"P1": p1, "P2": 110.0, "P1_constant": 150.7, "P2_constant": 160.0, "fails_to_encode_position": False,
+          "verdict": "learns", "eval_time_s": eval_time_s,
+          "test_dataset": {"dir": "simb-test", "generator_fingerprint": fingerprint}}
+    if split:
+        ev["P1_by_ball"] = {k: {"share": 1 / 3, "P1": p1, "P1_constant": 150.7} for k in ("contact", "free", "rest")}
+    (run / "results.json").write_text(json.dumps({"eval": ev}))
+    return run
+
+
+def test_an_adopted_run_is_adopted_again_from_a_run_with_the_same_numbers_and_the_split_by_ball(tmp_path,
+                                                                                                  monkeypatch):
+    """A study that adopted a run evaluated without P1 by ball class kept that copy when the same checkpoint,
+    evaluated again with the split, was given later: its ball-class curve stopped short. Now such a copy is swapped
+    for the richer one, but only when every other eval number is the same to the bit, and never a run it trained."""
+    from agents_free_training import scaling as scaling_mod
+    monkeypatch.setattr(scaling_mod, "write_scaling_report", lambda *a, **k: tmp_path / "report.md")
+    base = {"protocol": "tiny", "data_root": "data", "threads": 1}
+    plan = scaling_plan("samples", tmp_path / "st", [0], base, ["visual-circular"], budgets=[3])
+    cfg = plan.jobs[0][2].cfg
+    there = resolve_config({**to_dict(cfg), "threads": 2})  # ran elsewhere: an execution field differs
+    plain = given_run(tmp_path / "plain", there, 8.180195465683937, split=False)
+    split = given_run(tmp_path / "split", there, 8.180195465683937, split=True, eval_time_s=50.0, fingerprint="bbb")
+    off = given_run(tmp_path / "off", there, 8.180195465683938, split=True)  # another number: another evaluation
+    mine = tmp_path / "st" / "runs" / plain.name
+
+    def adopted_from(study: Path) -> str:
+        return json.loads((study / "runs" / plain.name / "adopted.json").read_text())["from"]
+
+    def outcomes(study: Path, runs: list[Path]) -> list[str]:
+        plan = scaling_plan("samples", study, [0], base, ["visual-circular"], budgets=[3])
+        summary = scaling_mod.run_scaling(plan, study, [r.parent for r in runs], train=False, progress=False)
+        return [o.status for o in summary.outcomes]
+
+    assert outcomes(tmp_path / "st", [plain]) == ["adopted"] and adopted_from(tmp_path / "st") == "../plain/runs/" \
+        + plain.name
+    assert outcomes(tmp_path / "st", [plain, off]) == ["done before"]  # P1 differs in its last digit: kept
+    assert outcomes(tmp_path / "st", [plain, split]) == ["adopted"]
+    assert adopted_from(tmp_path / "st") == f"../split/runs/{plain.name}"
+    assert json.loads((mine / "results.json").read_text())["eval"]["P1_by_ball"]
+    assert sorted(p.name for p in mine.parent.iterdir()) == [plain.name]  # no staging or replaced copy left
+    assert outcomes(tmp_path / "st", [plain, split]) == ["done before"]  # once
+    # A fresh study given both takes the one with the split, wherever it stands in the list.
+    assert outcomes(tmp_path / "fresh", [plain, split]) == ["adopted"]
+    assert adopted_from(tmp_path / "fresh") == f"../split/runs/{plain.name}"
+    # A run the study trained itself (no adopted.json) is never replaced.
+    (tmp_path / "fresh" / "runs" / plain.name / "adopted.json").unlink()
+    (tmp_path / "fresh" / "runs" / plain.name / "results.json").write_text((plain / "results.json").read_text())
+    assert outcomes(tmp_path / "fresh", [split]) == ["done before"]
+    # Killed between the two renames: the run is gone, the replaced copy hidden; the next call adopts it again.
+    os.rename(mine, mine.parent / f".replaced-{plain.name}")
+    assert outcomes(tmp_path / "st", [plain, split]) == ["adopted"]
+    assert sorted(p.name for p in mine.parent.iterdir()) == [plain.name]
