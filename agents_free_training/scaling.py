@@ -769,7 +769,8 @@ def by_ball_table(rows: list[dict]) -> list[str]:
 def write_scaling_report(axis: str, out: str | Path, cells: list[Cell] | None = None,
                          runs: list[str | Path] = (), seeds_for_cost: list[int] | None = None) -> Path:
     """report.md, summary.json (every point, fit, check and the paper-scale estimate) and the axis's PNG, from the
-    finished runs under out/runs (cells None: every cell of the preset that has runs)."""
+    finished runs under out/runs: the cells given and every other cell of the preset that has runs there (a call
+    that trains or adopts one cell rewrites the whole study's report, not that cell's alone)."""
     out = Path(out)
     if axis not in AXES:
         raise StudyError(f"axis={axis!r}: not one of {', '.join(AXES)}")
@@ -777,9 +778,11 @@ def write_scaling_report(axis: str, out: str | Path, cells: list[Cell] | None = 
         raise StudyError(f"out={str(out)!r}: {'is not a directory' if out.exists() else 'no such directory'}: no "
                          f"scaling study there to report on (run it first, or give the --out it wrote)")
     runs_found = finished_runs(out)
-    if cells is None:
-        presets = sorted({r.config.preset for r in runs_found}) or ["simb"]
-        cells = [c for p in presets for c in scaling_cells(p) if any(c.matches(r.config) for r in runs_found)]
+    named = {c.name: c for c in cells or []}
+    presets = sorted({r.config.preset for r in runs_found} | {c.overrides["preset"] for c in named.values()}) or ["simb"]
+    known = [c for p in presets for c in scaling_cells(p)]
+    cells = [c for c in known if c.name in named or any(c.matches(r.config) for r in runs_found)] + \
+        [c for name, c in named.items() if name not in {k.name for k in known}]  # in the preset's order
     rows = scaling_rows(axis, cells, runs_found, out)
     fits = scaling_fits(axis, rows, cells)
     checks = reproducibility(rows, out, runs)

@@ -439,3 +439,21 @@ def test_an_adopted_run_is_adopted_again_from_a_run_with_the_same_numbers_and_th
     os.rename(mine, mine.parent / f".replaced-{plain.name}")
     assert outcomes(tmp_path / "st", [plain, split]) == ["adopted"]
     assert sorted(p.name for p in mine.parent.iterdir()) == [plain.name]
+
+
+def test_a_call_naming_one_cell_reports_every_cell_the_study_has(tmp_path):
+    """The report was drawn from the cells a call named alone: adopting one cell's run, or training one cell, into a
+    study of five rewrote its report.md and summary.json with that cell's rows only."""
+    from agents_free_training.scaling import write_scaling_report
+    base = {"protocol": "tiny", "data_root": "data", "threads": 1}
+    for cell, p1 in (("random-circular", 140.0), ("visual-circular", 60.0)):
+        cfg = scaling_plan("samples", tmp_path, [0], base, [cell], budgets=[3]).jobs[0][2].cfg
+        given_run(tmp_path, cfg, p1, split=False)
+    write_scaling_report("samples", tmp_path, select_scaling_cells("simb", ["random-circular"]))
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    both = ["simb-visual-circular-p1-bias", "simb-random-circular-p1-bias"]  # the preset's order
+    assert summary["cells"] == both and [p["cell"] for p in summary["points"]] == both, summary["cells"]
+    # A cell named that has no run yet is listed too (the report says it has no points).
+    write_scaling_report("samples", tmp_path, select_scaling_cells("simb", ["random-zeros"]))
+    assert json.loads((tmp_path / "summary.json").read_text())["cells"] == [
+        "simb-visual-circular-p1-bias", "simb-random-zeros-p1-bias", "simb-random-circular-p1-bias"]
