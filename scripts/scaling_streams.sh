@@ -24,7 +24,8 @@ case "${1:-}" in
   *) echo "scaling_streams: '$1': the only option is --dry-run" >&2; exit 2 ;;
 esac
 
-SIMB_RUNS="results/curve/default/runs results/curve/s1/runs results/E1/default/runs"
+# curve/by-ball-4000: curve/default's 4,000-step seed-0 runs evaluated again with P1 by ball class (the same numbers)
+SIMB_RUNS="results/curve/default/runs results/curve/s1/runs results/E1/default/runs results/curve/by-ball-4000/runs"
 # a stream's queue calls, one per line: PRESET|SCALING_RUNS|ITEM ...
 STREAM1=("simb|$SIMB_RUNS|samples:visual-circular,random-circular:0,1:2000,4000,8000,16000 samples:visual-zeros,random-zeros,fixed_random-circular:0,1:1000,2000,4000,8000")
 STREAM2=("simb-border|results/E4/default/runs|samples:visual-zeros,fixed_random-zeros:0,1:1000,2000,4000,8000"

@@ -227,7 +227,7 @@ def test_the_scaling_streams_run_the_issues_queues_in_order_once_each(tmp_path):
     time.sleep(0.5)
     calls = (tmp_path / "calls.txt").read_text().splitlines()
     assert len(calls) == 4, calls  # the second start added none
-    simb_runs = "results/curve/default/runs results/curve/s1/runs results/E1/default/runs"
+    simb_runs = "results/curve/default/runs results/curve/s1/runs results/E1/default/runs results/curve/by-ball-4000/runs"
     assert sorted(calls) == sorted([
         f"simb|{simb_runs}|.scaling-code|samples:visual-circular,random-circular:0,1:2000,4000,8000,16000 "
         "samples:visual-zeros,random-zeros,fixed_random-circular:0,1:1000,2000,4000,8000",
