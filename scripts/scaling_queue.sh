@@ -59,6 +59,7 @@ for item in "$@"; do
       for seed in ${seeds//,/ }; do
         log="$out/logs/$cell-$axis-$point-s$seed.log"  # appended to: a later pass keeps the training pass's log
         start=$(date +%s)
+        had_log=$([ -f "$log" ] && stat -c %s "$log" || echo none)
         unpark_checkpoints "$out" 2>>"$log"
         start_parking "$out"
         # shellcheck disable=SC2086
@@ -67,6 +68,14 @@ for item in "$@"; do
             "${runs[@]}" ${SCALING_FLAGS:-} >>"$log" 2>&1
         rc=$?
         stop_parking "$out"
+        if [ "$rc" = 0 ] && [[ $(tail -n 1 "$log") =~ :\ 0\ trained,\ [0-9]+\ done\ before,\ 0\ running\ elsewhere,\ 0\ failed$ ]]; then
+          # Finished in an earlier pass, nothing copied in: nothing changed, so the log is put back as it was and
+          # there is no report to rebuild, no queue.log line and no commit (a later sitting skips its points in
+          # seconds, without a commit per point of float noise from another CPU's report).
+          if [ "$had_log" = none ]; then rm -f "$log"; else truncate -s "$had_log" "$log"; fi
+          echo "$(date '+%F %T') $axis $cell point $point seed $seed: done before"
+          continue
+        fi
         # One point's call reports only what it ran: rebuild the whole study's report from every finished run.
         "${REPORT_SCALING[@]}" --axis "$axis" --out "$out" --report-only "${runs[@]}" >/dev/null 2>>"$log"
         line="exit $rc, $(( $(date +%s) - start )) s, $(tail -n 1 "$log")"

@@ -218,6 +218,12 @@ def test_the_queue_script_runs_a_study_point_by_point(tmp_path):
     assert all("1 trained" in line for line in queue), queue
     summary = json.loads((out / "summary.json").read_text())
     assert [p["steps"] for p in summary["points"]] == [2, 3]
+    # A second pass finds both points finished (simb's own summary line): it says so and rewrites nothing.
+    logs = {p.name: p.read_bytes() for p in (out / "logs").iterdir()}
+    again = subprocess.run(["bash", str(ROOT / "scripts" / "scaling_queue.sh"), "samples:visual-circular:0:2,3"],
+                           cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0 and again.stdout.count(": done before\n") == 2, again.stdout + again.stderr
+    assert {p.name: p.read_bytes() for p in (out / "logs").iterdir()} == logs
 
 
 def test_execution_differences_are_written_as_each_config_spells_its_paths(tmp_path, monkeypatch):

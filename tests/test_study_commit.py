@@ -59,7 +59,7 @@ def test_commit_leaves_out_runs_without_results(tmp_path):
     tracked = sh(tmp_path, "git ls-files").split()
     assert {"results/E1/default/runs/cell-b-s0/metrics.jsonl", "results/E1/default/jobs/cell-b-s0/task.log"} \
         <= set(tracked)
-    assert sh(tmp_path, "git status --porcelain") == ""
+    assert sh(tmp_path, "git status --porcelain -- results") == ""
     # A pass with nothing new (every cell skipped) commits nothing and says nothing: a commit with nothing to commit
     # printed the whole `git status` into the queue's output.
     head = sh(tmp_path, "git rev-parse HEAD")
@@ -232,3 +232,43 @@ def test_a_readme_edited_while_its_tables_are_rebuilt_keeps_the_edit(tmp_path):
     assert r.returncode == 0 and "was edited while its tables were rebuilt" in r.stderr, r.stderr
     assert (tmp_path / "results" / "README.md").read_text() == "prose saved meanwhile\n"
     assert sh(tmp_path, "git log -1 --format=%s") == "cell a\n"  # the half-written prose is not committed
+
+
+FAKE_SIMB_PASSES = """#!/bin/bash
+# A simb for the queue: the first pass trains the point; a later pass finds it finished. Each report call is counted.
+case " $* " in *" --report-only "*) echo x >> reports; exit 0 ;; *" -c "*) exit 0 ;; esac
+run=results/scaling/simb-samples/runs/simb-visual-circular-p1-bias-batch-steps-2-cpu-sweep-s0
+if [ -f "$run/results.json" ]; then
+  echo "scaling samples (local): 1 runs in 0 s: 0 trained, 1 done before, 0 running elsewhere, 0 failed"
+  exit 0
+fi
+mkdir -p "$run"; echo '{}' > "$run/config.json"; echo '{"eval": {}}' > "$run/results.json"
+echo "scaling samples (local): 1 runs in 9 s: 1 trained, 0 done before, 0 running elsewhere, 0 failed"
+"""
+
+
+def test_a_later_pass_over_a_finished_point_commits_and_rewrites_nothing(tmp_path):
+    """Each sitting's queue passes over every finished point: it rebuilt the report, added a queue.log line and a
+    second copy of the summary line to the point's log, and committed, one commit per point (and the report's float
+    noise from another CPU), costing each stream minutes of a core per sitting."""
+    import shutil
+    shutil.copytree(ROOT / "scripts", tmp_path / "scripts")
+    shutil.copy(ROOT / ".gitignore", tmp_path / ".gitignore")
+    sh(tmp_path, "git init -q && git config user.email t@t && git config user.name t && git add -A && "
+                 "git commit -q -m root")
+    fake = tmp_path / "fake_python"
+    fake.write_text(FAKE_SIMB_PASSES)
+    fake.chmod(0o755)
+    queue = f"PY={fake} PARK_EVERY=0.2 bash scripts/scaling_queue.sh samples:visual-circular:0:2"
+    logs = tmp_path / "results" / "scaling" / "simb-samples" / "logs"
+    sh(tmp_path, queue)
+    commits = sh(tmp_path, "git rev-list --count HEAD")
+    before = {p.name: p.read_bytes() for p in logs.iterdir()}
+    assert commits == "2\n" and (tmp_path / "reports").read_text() == "x\n"
+    assert "1 trained" in before["queue.log"].decode()
+    second = sh(tmp_path, queue)
+    assert "samples visual-circular point 2 seed 0: done before" in second, second
+    assert sh(tmp_path, "git rev-list --count HEAD") == commits  # no commit
+    assert (tmp_path / "reports").read_text() == "x\n"  # no report rebuilt
+    assert {p.name: p.read_bytes() for p in logs.iterdir()} == before  # logs as they were
+    assert sh(tmp_path, "git status --porcelain -- results") == ""
