@@ -171,6 +171,44 @@ def scaling_reading(root: Path, folder: str) -> str:
     return "\n".join(lines) or "(no cell has two budgets yet)"
 
 
+def _span(values: list[float], digits: int) -> str:
+    lo, hi = f"{min(values):.{digits}f}", f"{max(values):.{digits}f}"
+    return lo if lo == hi else f"{lo}-{hi}"
+
+
+def _seed_order(a: list[float], b: list[float]) -> int:
+    """-1: every reading of a below every one of b; 1: the other way; 0: the seeds' ranges overlap."""
+    return -1 if max(a) < min(b) else 1 if max(b) < min(a) else 0
+
+
+def scaling_contrast(root: Path, folder: str, first: str, second: str) -> str:
+    """One line comparing two cells of a samples-axis study seed by seed, at each budget where both have two seeds or
+    more: which reads lower at every seed, or that their seeds' ranges overlap, on P1 and on the contact balls' P1
+    over their constant's where both were split. Two seeds apart is a weak claim: the line says how many there are."""
+    study = json.loads((root / folder / "summary.json").read_text())
+    by = {(p["cell"], p["steps"]): p for p in study["points"] if len(p.get("P1_by_seed") or []) >= 2}
+    names = {first: short_cell(first), second: short_cell(second)}
+    parts = []
+    for steps in sorted({s for c, s in by if c == first} & {s for c, s in by if c == second}):
+        a, b = by[first, steps], by[second, steps]
+        order = _seed_order(a["P1_by_seed"], b["P1_by_seed"])
+        lower = {-1: names[first], 1: names[second]}.get(order)
+        n = len(a["P1_by_seed"]), len(b["P1_by_seed"])
+        text = (f"at {steps:,} steps ({f'{n[0]} seeds each' if n[0] == n[1] else f'{n[0]} and {n[1]} seeds'}) "
+                + (f"{lower} reads lower at every seed" if lower else "their seeds' ranges overlap")
+                + f" (P1 {_span(a['P1_by_seed'], 1)} against {_span(b['P1_by_seed'], 1)}")
+        ratios = [((p.get("P1_by_ball") or {}).get("contact") or {}).get("ratio_by_seed") or [] for p in (a, b)]
+        if all(len(r) >= 2 for r in ratios):
+            order = _seed_order(*ratios)
+            text += (f"; contact balls {_span(ratios[0], 2)} against {_span(ratios[1], 2)} of the constant's error, "
+                     + ({-1: f"{names[first]} lower at every seed", 1: f"{names[second]} lower at every seed"}
+                        .get(order, "overlapping")))
+        parts.append(text + ")")
+    if not parts:
+        return f"- **{names[first]} against {names[second]}**: no budget with two seeds of each yet."
+    return f"- **{names[first]} against {names[second]}**, seed by seed: " + "; ".join(parts) + "."
+
+
 CONSTANT_INPUTS = ("zeros", "ones")
 SYMMETRY_CONDITIONS = [  # (condition, evaluation, experiment, {padding scope: folder})
     ("exact numerics, shift 0 (published)", "precise", "E1", {"hourglass": "exact-precise-bn"}),
@@ -255,7 +293,9 @@ TABLES = {
     "scaling-samples": lambda root: scaling(root, "scaling/simb-samples"),
     "scaling-samples-reading": lambda root: scaling_reading(root, "scaling/simb-samples"),
     "scaling-border-samples": lambda root: scaling(root, "scaling/simb-border-samples"),
-    "scaling-border-samples-reading": lambda root: scaling_reading(root, "scaling/simb-border-samples"),
+    "scaling-border-samples-reading": lambda root: scaling_reading(root, "scaling/simb-border-samples") + "\n" +
+    scaling_contrast(root, "scaling/simb-border-samples", "simb-border-visual-zeros-p1-bias",
+                     "simb-border-fixed_random-zeros-p1-bias"),
     "machine": lambda root: cross_machine(root, "E1", "cross-machine") + "\n\n" + cross_machine(root, "E2", "cross-machine"),
 }
 """Region name -> the table it holds, written from the committed files under root."""

@@ -156,3 +156,29 @@ def test_the_scaling_reading_says_how_each_verdict_moves_and_quotes_only_fits_th
     (folder / "summary.json").write_text(json.dumps({"axis": "scenes", "cells": [], "points": [], "fits": {}}))
     with pytest.raises(ValueError, match="a scenes axis study; scaling_reading reads the samples axis only"):
         findings.scaling_reading(tmp_path, "scaling/s")
+
+
+def test_the_scaling_contrast_says_which_cell_reads_lower_at_every_seed_only_when_the_ranges_part(tmp_path):
+    """SimB-Border's question (does visual pull ahead?) read seed by seed at each budget both cells have two seeds:
+    lower at every seed, or overlapping; the contact balls' ratio the same way where both were split."""
+    import json
+
+    def point(cell, steps, p1s, contact=None):
+        p = {"cell": cell, "steps": steps, "P1_by_seed": p1s}
+        if contact is not None:
+            p["P1_by_ball"] = {"contact": {"ratio_by_seed": contact}}
+        return p
+    v, f = "simb-border-visual-zeros-p1-bias", "simb-border-fixed_random-zeros-p1-bias"
+    folder = tmp_path / "scaling" / "b"
+    folder.mkdir(parents=True)
+    folder.joinpath("summary.json").write_text(json.dumps({"axis": "samples", "points": [
+        point(v, 400, [29.3, 29.5]), point(f, 400, [29.4, 28.5, 30.0]),
+        point(v, 1000, [26.8, 26.9], [0.501, 0.508]), point(f, 1000, [24.5, 24.3], [0.46, 0.464]),
+        point(v, 2000, [20.0, 21.0]), point(f, 2000, [22.0])]}))  # one seed of fixed_random: not compared
+    line = findings.scaling_contrast(tmp_path, "scaling/b", v, f)
+    assert line == ("- **visual x zeros against fixed_random x zeros**, seed by seed: at 400 steps (2 and 3 seeds) "
+                    "their seeds' ranges overlap (P1 29.3-29.5 against 28.5-30.0); at 1,000 steps (2 seeds each) "
+                    "fixed_random x zeros reads lower at every seed (P1 26.8-26.9 against 24.3-24.5; contact balls "
+                    "0.50-0.51 against 0.46 of the constant's error, fixed_random x zeros lower at every seed)."), line
+    assert findings.scaling_contrast(tmp_path, "scaling/b", v, "simb-border-visual-circular-p1-bias").endswith(
+        "no budget with two seeds of each yet.")
