@@ -20,7 +20,7 @@ from pathlib import Path
 
 from envs.atomic_files import atomic_write
 
-from .study_tables import cell_text, constant_by_dataset, seeds_text, table_markdown
+from .study_tables import cell_text, cell_words, constant_by_dataset, seeds_text, table_markdown
 
 RESULTS = Path(__file__).resolve().parents[1] / "results"
 README = "README.md"
@@ -98,13 +98,8 @@ def scaling(root: Path, folder: str) -> str:
     lines = ["| cell | " + " | ".join(head) + " |", "|---" * (len(points) + 1) + "|"]
     for cell in study["cells"]:
         parts = [seeds_text(by[(cell, v)]) if (cell, v) in by else "–" for v in points]
-        lines.append(f"| {short_cell(cell)} | " + " | ".join(parts) + " |")
+        lines.append(f"| {cell_words(cell)} | " + " | ".join(parts) + " |")
     return "\n".join(lines)
-
-
-def short_cell(cell: str) -> str:
-    """simb-border-visual-zeros-p1-bias -> visual x zeros."""
-    return cell.removeprefix("simb-border-").removeprefix("simb-").removesuffix("-p1-bias").replace("-", " x ", 1)
 
 
 def _steps_range(steps: list[int]) -> str:
@@ -131,7 +126,7 @@ def scaling_reading(root: Path, folder: str) -> str:
                      key=lambda p: p["steps"])
         if len(pts) < 2:
             continue
-        name = short_cell(cell)
+        name = cell_words(cell)
         steps = [p["steps"] for p in pts]
         fails = [p["steps"] for p in pts if all(v == "fails" for v in p["verdicts"])]
         learns = [p["steps"] for p in pts if all(v == "learns" for v in p["verdicts"])]
@@ -187,7 +182,7 @@ def scaling_contrast(root: Path, folder: str, first: str, second: str) -> str:
     over their constant's where both were split. Two seeds apart is a weak claim: the line says how many there are."""
     study = json.loads((root / folder / "summary.json").read_text())
     by = {(p["cell"], p["steps"]): p for p in study["points"] if len(p.get("P1_by_seed") or []) >= 2}
-    names = {first: short_cell(first), second: short_cell(second)}
+    names = {first: cell_words(first), second: cell_words(second)}
     parts = []
     for steps in sorted({s for c, s in by if c == first} & {s for c, s in by if c == second}):
         a, b = by[first, steps], by[second, steps]

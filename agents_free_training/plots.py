@@ -20,7 +20,7 @@ from envs.atomic_files import atomic_write
 
 from .contacts import BALL_CLASSES
 from .figure_data import FeatureMapGrid, TrajectoryPanels
-from .study_tables import constant_by_dataset, every_seed_overflowed
+from .study_tables import cell_words, constant_by_dataset, every_seed_overflowed
 
 FAIL_COLOUR, PASS_COLOUR = "#c44", "#48c"
 LINE_COLOURS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#9467bd", "#8c564b", "#7f7f7f")  # no red: red marks failing
@@ -389,7 +389,7 @@ def by_ball_curve_figure(rows: list[dict], n_words: str, title: str) -> Figure |
                           key=lambda r: r["N"])
             ns = [r["N"] for r in mine]
             means = [r["P1_by_ball"][name]["P1"] / r["P1_by_ball"][name]["P1_constant"] for r in mine]
-            ax.plot(ns, means, "o-", color=colour, ms=4, lw=1.3, label=scaling_cell_label(mine[0]) if mine else None)
+            ax.plot(ns, means, "o-", color=colour, ms=4, lw=1.3, label=cell_words(mine[0]["cell"]) if mine else None)
             for r in mine:
                 seeds = r["P1_by_ball"][name]["ratio_by_seed"]
                 ax.scatter([r["N"]] * len(seeds), seeds, s=10, color=colour, alpha=0.45, lw=0)
@@ -425,11 +425,6 @@ def by_ball_curve(rows: list[dict], path: Path, n_words: str, title: str) -> Pat
     return path
 
 
-def scaling_cell_label(row: dict, sep: str = " x ") -> str:
-    """A scaling row's cell as a plot names it: input and padding mode (the preset is the study's, the bias on)."""
-    return row["cell"].removeprefix(row["preset"] + "-").removesuffix("-p1-bias").replace("-", sep, 1)
-
-
 def scaling_plot(axis: str, rows: list[dict], fits: dict[str, dict], path: Path, n_words: str,
                  target: float | None = None) -> Path | None:
     """A scaling study's P1 against N on log-log axes (scaling_figure), saved to path; None when no point has a
@@ -456,7 +451,7 @@ def scaling_figure(axis: str, rows: list[dict], fits: dict[str, dict], n_words: 
     for k, cell in enumerate(cells):
         colour = LINE_COLOURS[k % len(LINE_COLOURS)]
         mine = [r for r in rows if r["cell"] == cell]
-        name = scaling_cell_label(mine[0])
+        name = cell_words(mine[0]["cell"])
         for r in mine:
             seeds = [p for p in r["P1_by_seed"] if p is not None and p > 0]
             ax.scatter([r["N"]] * len(seeds), seeds, s=9, color=colour, alpha=0.45, lw=0)

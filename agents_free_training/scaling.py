@@ -33,13 +33,14 @@ from .errors import StudyError
 from .evaluate import VERDICTS
 from .flops import eval_window_flops, eval_windows, parameter_count, train_sample_flops
 from .model_config import HOURGLASS_INPUTS, PADDING_MODES, ModelConfig
-from .plots import by_ball_curve, by_ball_plot, scaling_cell_label, scaling_plot
+from .plots import by_ball_curve, by_ball_plot, scaling_plot
 from .run_config import PROTOCOLS, TrainConfig, to_dict
 from .run_dir import CONFIG, RESULTS, load_checkpoint, read_json, read_run_config, run_folder
 from .scaling_fit import fit_points
 from .study import (ADOPTED, Cell, FinishedRun, StudySummary, check_eval, copy_run, finished_runs, flat_fields, make_cell,
                     same_paths, summarise_seeds, verdict_of)
 from .study_executors import JOBS_DIR, Job, LocalExecutor, Outcome, ensure_datasets, evaluated, has_results
+from .study_tables import cell_words
 
 AXES = SCALING_AXES
 DEFAULT_BUDGETS = {"paper": (6250, 12500, 25000, 50000, 100000)}
@@ -738,11 +739,6 @@ def table_lines(axis: str, rows: list[dict]) -> list[str]:
     return lines
 
 
-def short_cell(row: dict) -> str:
-    """A plot label for a row's cell: its input and padding mode on two lines (the preset is the study's)."""
-    return scaling_cell_label(row, "\n")
-
-
 def by_ball_table(rows: list[dict]) -> list[str]:
     """Per (cell, point) of a split evaluation: each ball class's P1 over its constant's (mean over seeds)."""
     split = [r for r in rows if r.get("P1_by_ball")]
@@ -843,7 +839,7 @@ def write_scaling_report(axis: str, out: str | Path, cells: list[Cell] | None = 
         lines += cost_lines(cost, cpu_rate)
     if plot:
         lines += [f"![scaling {axis}]({plot.name})", ""]
-    split = [(f"{short_cell(r)}\n{r['point']}", r["P1_by_ball"]) for r in rows if r.get("P1_by_ball")]
+    split = [(cell_words(r["cell"], "\n") + f"\n{r['point']}", r["P1_by_ball"]) for r in rows if r.get("P1_by_ball")]
     ball_png = by_ball_plot([(label, {k: {key: v[key] for key in ("share", "P1", "P1_constant")}
                                       for k, v in by.items()}) for label, by in split],
                             out / f"scaling_{axis}_P1_by_ball.png", f"scaling {axis}")

@@ -62,3 +62,13 @@ def table_markdown(rows: list[dict], key: str) -> str:
         cells = [fmt(by[(rl, cl)]) if (rl, cl) in by else "" for cl in col_labels]
         lines.append(f"| {rl} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def cell_words(cell: str, sep: str = " x ") -> str:
+    """A cell as a table or plot names it: its input and padding mode (simb-border-visual-zeros-p1-bias -> visual x
+    zeros); the preset and the bias are the study's."""
+    for preset in ("simb-border-", "simb-split-", "simb-"):
+        if cell.startswith(preset):
+            cell = cell.removeprefix(preset)
+            break
+    return cell.removesuffix("-p1-bias").replace("-", sep, 1)
