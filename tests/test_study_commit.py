@@ -118,6 +118,20 @@ def test_a_refresh_whose_lock_cannot_be_taken_closes_the_lock_file(tmp_path):
     assert before == after, (before, after)
 
 
+def scratch_queue(root: Path, fake_simb: str) -> str:
+    """A scratch checkout at root (the repo's scripts/ and .gitignore, committed) and the command that runs its
+    scaling queue over one tiny point with fake_simb standing in for simb's Python."""
+    import shutil
+    shutil.copytree(ROOT / "scripts", root / "scripts")
+    shutil.copy(ROOT / ".gitignore", root / ".gitignore")
+    sh(root, "git init -q && git config user.email t@t && git config user.name t && git add -A && "
+             "git commit -q -m root")
+    fake = root / "fake_python"
+    fake.write_text(fake_simb)
+    fake.chmod(0o755)
+    return f"PY={fake} PARK_EVERY=0.2 bash scripts/scaling_queue.sh samples:visual-circular:0:2"
+
+
 FAKE_SIMB = """#!/bin/bash
 # A simb for the queue: sitting 1 trains to a checkpoint and is stopped; sitting 2 notes the checkpoint it finds and
 # finishes. Reports and the queue's other Python calls do nothing.
@@ -142,15 +156,7 @@ def test_a_sitting_stopped_mid_run_hands_its_checkpoint_to_the_next(tmp_path):
     queue now parks the checkpoint under a name git does not ignore and puts it back; a commit never takes it. Two
     sittings in a scratch checkout (the repo's .gitignore and scripts/), with `git clean -X` between them as the
     fresh work tree."""
-    import shutil
-    shutil.copytree(ROOT / "scripts", tmp_path / "scripts")
-    shutil.copy(ROOT / ".gitignore", tmp_path / ".gitignore")
-    sh(tmp_path, "git init -q && git config user.email t@t && git config user.name t && git add -A && "
-                 "git commit -q -m root")
-    fake = tmp_path / "fake_python"
-    fake.write_text(FAKE_SIMB)
-    fake.chmod(0o755)
-    queue = f"PY={fake} PARK_EVERY=0.2 bash scripts/scaling_queue.sh samples:visual-circular:0:2"
+    queue = scratch_queue(tmp_path, FAKE_SIMB)
     run = "results/scaling/simb-samples/runs/simb-visual-circular-p1-bias-batch-steps-2-cpu-sweep-s0"
 
     sh(tmp_path, f"FAKE_SITTING=1 {queue}")
@@ -251,15 +257,7 @@ def test_a_later_pass_over_a_finished_point_commits_and_rewrites_nothing(tmp_pat
     """Each sitting's queue passes over every finished point: it rebuilt the report, added a queue.log line and a
     second copy of the summary line to the point's log, and committed, one commit per point (and the report's float
     noise from another CPU), costing each stream minutes of a core per sitting."""
-    import shutil
-    shutil.copytree(ROOT / "scripts", tmp_path / "scripts")
-    shutil.copy(ROOT / ".gitignore", tmp_path / ".gitignore")
-    sh(tmp_path, "git init -q && git config user.email t@t && git config user.name t && git add -A && "
-                 "git commit -q -m root")
-    fake = tmp_path / "fake_python"
-    fake.write_text(FAKE_SIMB_PASSES)
-    fake.chmod(0o755)
-    queue = f"PY={fake} PARK_EVERY=0.2 bash scripts/scaling_queue.sh samples:visual-circular:0:2"
+    queue = scratch_queue(tmp_path, FAKE_SIMB_PASSES)
     logs = tmp_path / "results" / "scaling" / "simb-samples" / "logs"
     sh(tmp_path, queue)
     commits = sh(tmp_path, "git rev-list --count HEAD")
