@@ -182,6 +182,8 @@ def test_the_scaling_contrast_says_which_cell_reads_lower_at_every_seed_only_whe
                     "0.50-0.51 against 0.46 of the constant's error, fixed_random x zeros lower at every seed)."), line
     assert findings.scaling_contrast(tmp_path, "scaling/b", v, "simb-border-visual-circular-p1-bias").endswith(
         "no budget with two seeds of each yet.")
+
+
 def test_a_cell_is_named_by_its_input_and_padding_mode_whatever_its_preset():
     """findings' name for a cell removed "simb-border-" and "simb-" alone: a SimB-Split cell read "split x visual-zeros"."""
     from agents_free_training.study_tables import cell_words
