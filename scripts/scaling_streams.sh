@@ -27,7 +27,10 @@ esac
 # curve/by-ball-4000: curve/default's 4,000-step seed-0 runs evaluated again with P1 by ball class (the same numbers)
 SIMB_RUNS="results/curve/default/runs results/curve/s1/runs results/E1/default/runs results/curve/by-ball-4000/runs"
 # a stream's queue calls, one per line: PRESET|SCALING_RUNS|ITEM ...
-STREAM1=("simb|$SIMB_RUNS|samples:visual-circular,random-circular:0,1:2000,4000,8000,16000 samples:visual-zeros,random-zeros,fixed_random-circular:0,1:1000,2000,4000,8000")
+STREAM1=("simb|$SIMB_RUNS|samples:visual-circular,random-circular:0,1:2000,4000,8000,16000"
+         # visual x zeros at 4,000 steps, seed 0, is also the scenes axis's 1,000-video point (stream 2): whichever
+         # stream gets there first trains it, and the other copies it in
+         "simb|$SIMB_RUNS results/scaling/simb-scenes/runs|samples:visual-zeros,random-zeros,fixed_random-circular:0,1:1000,2000,4000,8000")
 STREAM2=("simb-border|results/E4/default/runs|samples:visual-zeros,fixed_random-zeros:0,1:1000,2000,4000,8000"
          "simb|$SIMB_RUNS results/scaling/simb-samples/runs|scenes:visual-zeros,random-circular:0"
          # width's 1x point is the scenes axis's 1,000-video visual x zeros run: copied in, not trained twice
@@ -61,6 +64,14 @@ if [ -z "$want" ] || [ "$want" != "$have" ]; then
 fi
 logs="$(git rev-parse --git-common-dir)/scaling-streams"
 mkdir -p "$logs"
+# A study's runs/ folder given to a queue before that study has run a point: made empty, as `simb scaling --runs`
+# refuses a folder that does not exist
+for call in "${STREAM1[@]}" "${STREAM2[@]}"; do
+  IFS='|' read -r _ runs _ <<<"$call"
+  for dir in $runs; do
+    case $dir in results/scaling/*) mkdir -p "$dir" ;; esac
+  done
+done
 
 start_stream() {  # start_stream N CALL...: the stream's queue calls one after another, in the background, unless
   # stream N already runs (its lock is held for as long as it does)

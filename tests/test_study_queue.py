@@ -221,23 +221,28 @@ def test_the_scaling_streams_run_the_issues_queues_in_order_once_each(tmp_path):
     again = sh("bash scripts/scaling_streams.sh", env=env)
     assert again.returncode == 0 and again.stdout.count("is already running: left alone") == 2, again.stdout
     (tmp_path / "release").touch()
-    while len((tmp_path / "calls.txt").read_text().splitlines()) < 4:
+    while len((tmp_path / "calls.txt").read_text().splitlines()) < 5:
         assert time.time() < deadline
         time.sleep(0.05)
     time.sleep(0.5)
     calls = (tmp_path / "calls.txt").read_text().splitlines()
-    assert len(calls) == 4, calls  # the second start added none
+    assert len(calls) == 5, calls  # the second start added none
     simb_runs = "results/curve/default/runs results/curve/s1/runs results/E1/default/runs results/curve/by-ball-4000/runs"
     assert sorted(calls) == sorted([
-        f"simb|{simb_runs}|.scaling-code|samples:visual-circular,random-circular:0,1:2000,4000,8000,16000 "
+        f"simb|{simb_runs}|.scaling-code|samples:visual-circular,random-circular:0,1:2000,4000,8000,16000",
+        f"simb|{simb_runs} results/scaling/simb-scenes/runs|.scaling-code|"
         "samples:visual-zeros,random-zeros,fixed_random-circular:0,1:1000,2000,4000,8000",
         "simb-border|results/E4/default/runs|.scaling-code|samples:visual-zeros,fixed_random-zeros:0,1:1000,2000,4000,8000",
         f"simb|{simb_runs} results/scaling/simb-samples/runs|.scaling-code|scenes:visual-zeros,random-circular:0",
         f"simb|{simb_runs} results/scaling/simb-samples/runs results/scaling/simb-scenes/runs|.scaling-code|"
         "width:visual-zeros:0"]), calls
-    # stream 2's calls in order: SimB-Border, then the scenes axis, then width
-    order = [next(k for k, c in enumerate(calls) if key in c) for key in ("simb-border|", "scenes:", "width:")]
-    assert order == sorted(order), calls
+    # each stream's calls in order: stream 1 the circular cells, then the other three; stream 2 SimB-Border, then the
+    # scenes axis, then width
+    for keys in (("samples:visual-circular", "samples:visual-zeros"), ("simb-border|", "scenes:", "width:")):
+        order = [next(k for k, c in enumerate(calls) if key in c) for key in keys]
+        assert order == sorted(order), calls
+    # the given runs/ folders of studies that have not run yet exist (simb scaling --runs refuses a missing one)
+    assert all((tmp_path / "results" / "scaling" / s / "runs").is_dir() for s in ("simb-samples", "simb-scenes"))
     assert sh("bash scripts/scaling_streams.sh --what").returncode == 2
     # the pinned checkout left at another commit would mix two codes on one curve: refused
     assert sh("git commit -q --allow-empty -m next").returncode == 0
