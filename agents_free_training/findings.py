@@ -298,10 +298,14 @@ TABLES = {
 
 def study_folders(root: Path) -> list[Path]:
     """Every results/<experiment>/<variant>/ folder, sorted; a folder straight under results/ with files of its
-    own (not the rule) is listed too, so the index cannot leave one out."""
+    own (not the rule) is listed too, so the index cannot leave one out. A folder without a file anywhere in it is
+    not a result (git keeps no such folder, so a clone has none): left out, as a scaling queue's empty runs/ folder
+    made for a study that has not run yet."""
+    def holds_files(d: Path) -> bool:
+        return any(p.is_file() for p in d.rglob("*"))
     found = []
-    for top in sorted(p for p in root.iterdir() if p.is_dir()):
-        subs = sorted(p for p in top.iterdir() if p.is_dir())
+    for top in sorted(p for p in root.iterdir() if p.is_dir() and holds_files(p)):
+        subs = sorted(p for p in top.iterdir() if p.is_dir() and holds_files(p))
         if any(f.is_file() for f in top.iterdir()) or not subs:
             found.append(top)
         else:

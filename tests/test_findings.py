@@ -31,6 +31,16 @@ def test_the_index_lists_every_folder_under_results():
     assert {f.relative_to(RESULTS).as_posix() for f in findings.study_folders(RESULTS)} == listed
 
 
+def test_a_folder_without_files_is_no_result(tmp_path):
+    """scaling_streams.sh makes a study's empty runs/ folder before the study runs: the index listed it, so this
+    checkout's README differed from a clone's (git keeps no empty folder) and test_findings failed here alone."""
+    (tmp_path / "E1" / "default").mkdir(parents=True)
+    (tmp_path / "E1" / "default" / "report.md").write_text("# E1\n")
+    (tmp_path / "scaling" / "simb-scenes" / "runs").mkdir(parents=True)
+    (tmp_path / "empty").mkdir()
+    assert [f.relative_to(tmp_path).as_posix() for f in findings.study_folders(tmp_path)] == ["E1/default"]
+
+
 def test_a_region_the_readme_lacks_or_names_wrongly_is_an_error_and_a_stale_one_is_rewritten():
     text = "prose\n<!-- begin a -->\nold\n<!-- end a -->\nmore prose\n"
     new, changed = findings.rewrite(text, {"a": "| new |"})
