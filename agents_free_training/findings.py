@@ -86,6 +86,13 @@ def cross_machine(root: Path, experiment: str, check: str) -> str:
     return "\n".join(lines)
 
 
+POINT_WORDS = {"scenes": lambda p: "live scenes" if p["source"] == "env" else f"{p['train_videos']:,} videos",
+               "width": lambda p: f"{p['point']}x width"}
+"""How a table or reading names a point of the scenes and width axes."""
+PUBLISHED_POINT = {"scenes": "1000", "width": "1"}
+"""The point each other point is read against: the published 1,000-video set, the published width."""
+
+
 def scaling(root: Path, folder: str) -> str:
     """A scaling study's points: each seed's P1 at each budget (or point of another axis), from its summary.json.
     The fits are in the reading below the table (scaling_reading)."""
@@ -94,7 +101,8 @@ def scaling(root: Path, folder: str) -> str:
         list(dict.fromkeys(p["point"] for p in study["points"]))
     key = "steps" if study["axis"] == "samples" else "point"
     by = {(p["cell"], p[key]): p for p in study["points"]}
-    head = [f"{v:,} steps" if key == "steps" else str(v) for v in points]
+    first = {p[key]: p for p in study["points"]}  # a point's name on the other axes: its first row's
+    head = [f"{v:,} steps" if key == "steps" else POINT_WORDS[study["axis"]](first[v]) for v in points]
     lines = ["| cell | " + " | ".join(head) + " |", "|---" * (len(points) + 1) + "|"]
     for cell in study["cells"]:
         parts = [seeds_text(by[(cell, v)]) if (cell, v) in by else "–" for v in points]
@@ -164,6 +172,60 @@ def scaling_reading(root: Path, folder: str) -> str:
             text += ". Fit not quoted: " + "; ".join(fit["flags"])
         lines.append(text + ".")
     return "\n".join(lines) or "(no cell has two budgets yet)"
+
+
+def scaling_points_reading(root: Path, folder: str) -> str:
+    """A scenes- or width-axis study's reading, one line per cell, from its summary.json (or "(not run yet)"): P1 at
+    each point with its seeds' range and verdicts, each point's change against the published point (1,000 videos;
+    1x width) with whether the seeds part, and the contact balls' ratio where split. These axes hold three or four
+    points at one budget, so no fit is read out of them."""
+    path = root / folder / "summary.json"
+    if not path.exists():
+        return "(not run yet)"
+    study = json.loads(path.read_text())
+    axis = study["axis"]
+    if axis not in POINT_WORDS:
+        raise ValueError(f"{folder}: a {axis} axis study; scaling_points_reading reads the scenes and width axes")
+    words = POINT_WORDS[axis]
+    lines = []
+    for cell in study["cells"]:
+        pts = [p for p in study["points"] if p["cell"] == cell and p.get("P1") is not None]
+        if not pts:
+            continue
+        seeds = sorted({len(p["P1_by_seed"]) for p in pts})
+        text = (f"- **{cell_words(cell)}** at {_steps_list(sorted({p['steps'] for p in pts}))}, "
+                f"{' or '.join(map(str, seeds))} seed{'' if seeds == [1] else 's'} a point: P1 " + ", ".join(
+                    f"{p['P1']:.1f}" + (f" [{_span(p['P1_by_seed'], 1)}]" if len(p["P1_by_seed"]) > 1 else "")
+                    + f" ({words(p)}{_parameters(p) if axis == 'width' else ''}, {'/'.join(p['verdicts'])})"
+                    for p in pts)
+                + f" (constant predictor {pts[0]['P1_constant']:.1f})")
+        ref = next((p for p in pts if p["point"] == PUBLISHED_POINT[axis]), None)
+        others = [p for p in pts if p is not ref]
+        if ref and others:
+            def against(p: dict) -> str:
+                change = f"{words(p)} {100 * (p['P1'] / ref['P1'] - 1):+.0f} %"
+                if min(len(p["P1_by_seed"]), len(ref["P1_by_seed"])) < 2:
+                    return change
+                order = _seed_order(p["P1_by_seed"], ref["P1_by_seed"])
+                return change + {-1: " (lower at every seed)", 1: " (higher at every seed)"}.get(order,
+                                                                                             " (seeds overlap)")
+            text += f"; against {words(ref)}: " + ", ".join(against(p) for p in others)
+        split = [p for p in pts if ((p.get("P1_by_ball") or {}).get("contact") or {}).get("P1") is not None]
+        if split:
+            text += "; contact balls at " + ", ".join(
+                f"{p['P1_by_ball']['contact']['P1'] / p['P1_by_ball']['contact']['P1_constant']:.2f} ({words(p)})"
+                for p in split) + " of the constant's error on them"
+        lines.append(text + ".")
+    return "\n".join(lines) or "(no point has a reading yet)"
+
+
+def _parameters(p: dict) -> str:
+    return f", {p['parameters'] / 1e6:.2f} M parameters"
+
+
+def if_run(make, root: Path, folder: str) -> str:
+    """make(root, folder), or "(not run yet)" while the study has no summary.json."""
+    return make(root, folder) if (root / folder / "summary.json").exists() else "(not run yet)"
 
 
 def _span(values: list[float], digits: int) -> str:
@@ -291,6 +353,10 @@ TABLES = {
     "scaling-border-samples-reading": lambda root: scaling_reading(root, "scaling/simb-border-samples") + "\n" +
     scaling_contrast(root, "scaling/simb-border-samples", "simb-border-visual-zeros-p1-bias",
                      "simb-border-fixed_random-zeros-p1-bias"),
+    "scaling-scenes": lambda root: if_run(scaling, root, "scaling/simb-scenes"),
+    "scaling-scenes-reading": lambda root: scaling_points_reading(root, "scaling/simb-scenes"),
+    "scaling-width": lambda root: if_run(scaling, root, "scaling/simb-width"),
+    "scaling-width-reading": lambda root: scaling_points_reading(root, "scaling/simb-width"),
     "machine": lambda root: cross_machine(root, "E1", "cross-machine") + "\n\n" + cross_machine(root, "E2", "cross-machine"),
 }
 """Region name -> the table it holds, written from the committed files under root."""

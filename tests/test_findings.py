@@ -201,3 +201,39 @@ def test_a_cell_is_named_by_its_input_and_padding_mode_whatever_its_preset():
         ["fixed_random x circular"] * 3
     assert cell_words("simb-split-visual-zeros-p1-bias", "\n") == "visual\nzeros"
     assert cell_words("simb-visual-zeros-p1-nobias") == "visual x zeros-p1-nobias"  # only the published bias is implied
+
+
+def test_the_scenes_and_width_readings_set_each_point_against_the_published_one(tmp_path):
+    """Item 4's "what live scenes change against 1,000 videos", from summary.json: each point's P1 and verdicts, its
+    change against the published point and whether the seeds part; a study not run yet says so."""
+    import json
+
+    def point(label, p1s, **kw):
+        return {"cell": "simb-visual-zeros-p1-bias", "point": label, "steps": 4000, "P1": sum(p1s) / len(p1s),
+                "P1_by_seed": p1s, "verdicts": ["learns"] * len(p1s), "P1_constant": 150.7, "source": "dataset",
+                "train_videos": 1000, "parameters": 1208996, "seeds": list(range(len(p1s))), **kw}
+    folder = tmp_path / "scaling" / "scenes"
+    folder.mkdir(parents=True)
+    assert findings.scaling_points_reading(tmp_path, "scaling/scenes") == "(not run yet)"
+    assert findings.if_run(findings.scaling, tmp_path, "scaling/scenes") == "(not run yet)"
+    folder.joinpath("summary.json").write_text(json.dumps({"axis": "scenes", "cells": ["simb-visual-zeros-p1-bias"],
+        "points": [point("100", [90.0, 95.0], train_videos=100), point("1000", [60.0, 61.0]),
+                   point("env", [50.0, 52.0], source="env", train_videos=8),
+                   point("10000", [60.5, 70.0], train_videos=10000)]}))
+    line = findings.scaling_points_reading(tmp_path, "scaling/scenes")
+    assert line == ("- **visual x zeros** at 4,000 steps, 2 seeds a point: P1 92.5 [90.0-95.0] (100 videos, "
+                    "learns/learns), 60.5 [60.0-61.0] (1,000 videos, learns/learns), 51.0 [50.0-52.0] (live scenes, "
+                    "learns/learns), 65.2 [60.5-70.0] (10,000 videos, learns/learns) (constant predictor 150.7); "
+                    "against 1,000 videos: 100 videos +53 % (higher at every seed), live scenes -16 % (lower at "
+                    "every seed), 10,000 videos +8 % (seeds overlap)."), line
+    assert findings.scaling(tmp_path, "scaling/scenes").splitlines()[0] == \
+        "| cell | 100 videos | 1,000 videos | live scenes | 10,000 videos |"
+    (folder / "summary.json").write_text(json.dumps({"axis": "width", "cells": ["simb-visual-zeros-p1-bias"],
+        "points": [point("0.5", [70.0], parameters=300000), point("1", [60.0])]}))
+    line = findings.scaling_points_reading(tmp_path, "scaling/scenes")
+    assert line == ("- **visual x zeros** at 4,000 steps, 1 seed a point: P1 70.0 (0.5x width, 0.30 M parameters, "
+                    "learns), 60.0 (1x width, 1.21 M parameters, learns) (constant predictor 150.7); against 1x "
+                    "width: 0.5x width +17 %."), line
+    (folder / "summary.json").write_text(json.dumps({"axis": "samples", "cells": [], "points": []}))
+    with pytest.raises(ValueError, match="scaling_points_reading reads the scenes and width axes"):
+        findings.scaling_points_reading(tmp_path, "scaling/scenes")
