@@ -20,7 +20,8 @@
 # points, e.g. results/curve/default/runs), SCALING_FLAGS (more `simb scaling` flags, e.g. "--protocol paper
 # --device cuda" for the paper-scale study on a GPU). Commits touch only the study directory (git commit -- PATH);
 # SIMB_STUDY_NO_COMMIT=1 skips committing. SIMB_CODE=DIR runs another checkout's code (scripts/study_queue.sh); the
-# reports are rebuilt with this checkout's code all the same.
+# reports are rebuilt with this checkout's code all the same. SCALING_PLAN=1 trains nothing: it prints, per item,
+# `simb scaling --plan`'s count of the runs and steps left and the hours they would take.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 # shellcheck source=scripts/study_lib.sh
@@ -46,7 +47,6 @@ for item in "$@"; do
   fi
   points=${points:-$(default_points "$axis")} || exit 2
   out=${SCALING_OUT:-results/scaling/$PRESET-$axis}
-  mkdir -p "$out/logs"
   case $axis in
     samples) point_flag=--budgets; budget=() ;;
     scenes) point_flag=--scenes; budget=(--budget "${SCALING_BUDGET:-4000}") ;;
@@ -54,6 +54,15 @@ for item in "$@"; do
   esac
   runs=()
   [ -n "${SCALING_RUNS:-}" ] && read -r -a runs <<<"--runs $SCALING_RUNS"
+  if [ "${SCALING_PLAN:-0}" = 1 ]; then
+    # shellcheck disable=SC2086
+    plan=$("${REPORT_SCALING[@]}" --axis "$axis" --cells "$cells" --seeds "$seeds" "$point_flag" "$points" \
+        "${budget[@]}" --preset "$PRESET" --out "$out" --protocol cpu-sweep --threads "$THREADS" --data-root data \
+        "${runs[@]}" ${SCALING_FLAGS:-} --plan 2>&1) || { echo "$item: $plan" >&2; exit 2; }
+    echo "$PRESET $item: $(tail -n 2 <<<"$plan" | tr '\n' ' ' | sed 's/ $//')"
+    continue
+  fi
+  mkdir -p "$out/logs"
   for point in ${points//,/ }; do
     for cell in ${cells//,/ }; do
       for seed in ${seeds//,/ }; do

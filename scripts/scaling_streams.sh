@@ -10,6 +10,7 @@
 #
 #   bash scripts/scaling_streams.sh            # start both (a stream already running is left alone)
 #   bash scripts/scaling_streams.sh --dry-run  # print each stream's queue commands, start nothing
+#   bash scripts/scaling_streams.sh --plan     # each queue item's runs and steps left, and the hours they would take
 #
 # Training runs the code pinned in .scaling-code (SCALING_CODE_COMMIT, made as a git worktree when missing), so every
 # point of a curve is trained by one code. Each stream's output goes to <git dir>/scaling-streams/stream<N>.out, out
@@ -17,11 +18,12 @@
 set -uo pipefail
 cd "$(dirname "$0")/.."
 SCALING_CODE_COMMIT=${SCALING_CODE_COMMIT:-197f5bb}
-DRY=0
+DRY=0 PLAN=0
 case "${1:-}" in
   "") ;;
   --dry-run) DRY=1 ;;
-  *) echo "scaling_streams: '$1': the only option is --dry-run" >&2; exit 2 ;;
+  --plan) PLAN=1 ;;
+  *) echo "scaling_streams: '$1': the options are --dry-run and --plan" >&2; exit 2 ;;
 esac
 
 # curve/by-ball-4000: curve/default's 4,000-step seed-0 runs evaluated again with P1 by ball class (the same numbers)
@@ -49,6 +51,22 @@ if [ "$DRY" = 1 ]; then
   echo "# stream 2"; queue_lines "${STREAM2[@]}"
   exit 0
 fi
+make_given_runs() {  # a study's runs/ folder given to a queue before that study has run a point: made empty, as
+  # `simb scaling --runs` refuses a folder that does not exist
+  local call runs dir
+  for call in "${STREAM1[@]}" "${STREAM2[@]}"; do
+    IFS='|' read -r _ runs _ <<<"$call"
+    for dir in $runs; do
+      case $dir in results/scaling/*) mkdir -p "$dir" ;; esac
+    done
+  done
+}
+if [ "$PLAN" = 1 ]; then  # with this checkout's code: the plan is the same with the pinned one
+  make_given_runs
+  echo "# stream 1"; SCALING_PLAN=1 bash -c "$(queue_lines "${STREAM1[@]}" | sed 's/ SIMB_CODE=[^ ]*//')" || exit
+  echo "# stream 2"; SCALING_PLAN=1 bash -c "$(queue_lines "${STREAM2[@]}" | sed 's/ SIMB_CODE=[^ ]*//')" || exit
+  exit 0
+fi
 
 if [ ! -d .scaling-code ]; then
   git worktree prune
@@ -64,14 +82,7 @@ if [ -z "$want" ] || [ "$want" != "$have" ]; then
 fi
 logs="$(git rev-parse --git-common-dir)/scaling-streams"
 mkdir -p "$logs"
-# A study's runs/ folder given to a queue before that study has run a point: made empty, as `simb scaling --runs`
-# refuses a folder that does not exist
-for call in "${STREAM1[@]}" "${STREAM2[@]}"; do
-  IFS='|' read -r _ runs _ <<<"$call"
-  for dir in $runs; do
-    case $dir in results/scaling/*) mkdir -p "$dir" ;; esac
-  done
-done
+make_given_runs
 
 start_stream() {  # start_stream N CALL...: the stream's queue calls one after another, in the background, unless
   # stream N already runs (its lock is held for as long as it does)

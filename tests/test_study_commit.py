@@ -270,3 +270,17 @@ def test_a_later_pass_over_a_finished_point_commits_and_rewrites_nothing(tmp_pat
     assert (tmp_path / "reports").read_text() == "x\n"  # no report rebuilt
     assert {p.name: p.read_bytes() for p in logs.iterdir()} == before  # logs as they were
     assert sh(tmp_path, "git status --porcelain -- results") == ""
+
+
+FAKE_SIMB_PLAN = """#!/bin/bash
+# A simb whose --plan prints its two summary lines; any other call is a test failure.
+case " $* " in *" --plan "*) echo "a run"; echo "2 runs: 2 to train; 4 steps left in 2"; echo "about 1.0 hours"; exit 0 ;;
+  *) echo "called without --plan: $*" >> not_planned; exit 1 ;; esac
+"""
+
+
+def test_the_queue_in_plan_mode_prints_what_is_left_and_trains_and_writes_nothing(tmp_path):
+    queue = scratch_queue(tmp_path, FAKE_SIMB_PLAN)
+    out = sh(tmp_path, f"SCALING_PLAN=1 {queue}")
+    assert out == "simb samples:visual-circular:0:2: 2 runs: 2 to train; 4 steps left in 2 about 1.0 hours\n", out
+    assert not (tmp_path / "not_planned").exists() and not (tmp_path / "results").exists()

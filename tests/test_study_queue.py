@@ -180,6 +180,7 @@ def test_every_symmetry_variant_gets_its_precise_bn_copy_native_numerics_include
 FAKE_SCALING_QUEUE = """#!/bin/bash
 # stands in for scaling_queue.sh: notes how it was called, then waits for the test's word
 cd "$(dirname "$0")/.."
+if [ "${SCALING_PLAN:-0}" = 1 ]; then echo "$SCALING_PRESET|$SIMB_CODE|$*" >> plans.txt; echo "planned $*"; exit 0; fi
 echo "$SCALING_PRESET|$SCALING_RUNS|$SIMB_CODE|$*" >> calls.txt
 while [ ! -e release ]; do sleep 0.1; done
 """
@@ -244,6 +245,13 @@ def test_the_scaling_streams_run_the_issues_queues_in_order_once_each(tmp_path):
     # the given runs/ folders of studies that have not run yet exist (simb scaling --runs refuses a missing one)
     assert all((tmp_path / "results" / "scaling" / s / "runs").is_dir() for s in ("simb-samples", "simb-scenes"))
     assert sh("bash scripts/scaling_streams.sh --what").returncode == 2
+    # --plan: every queue call in plan mode, in order, with this checkout's code (the pinned one trains nothing here)
+    plan = sh("bash scripts/scaling_streams.sh --plan", env=env)
+    assert plan.returncode == 0 and plan.stdout.splitlines()[0] == "# stream 1" and \
+        plan.stdout.count("planned samples:") == 3, plan.stdout
+    plans = (tmp_path / "plans.txt").read_text().splitlines()
+    assert [c.split("|")[0] for c in plans] == ["simb", "simb", "simb-border", "simb", "simb"], plans
+    assert all(c.split("|")[1] == "" for c in plans), plans
     # the pinned checkout left at another commit would mix two codes on one curve: refused
     assert sh("git commit -q --allow-empty -m next").returncode == 0
     moved = sh("bash scripts/scaling_streams.sh", env={**os.environ, "SCALING_CODE_COMMIT": "HEAD"})
