@@ -389,9 +389,20 @@ def own_training_rate(out: Path) -> tuple[float | None, int]:
     return (work / wall if wall else None), n
 
 
-def plan_lines(plan: ScalingPlan, out: str | Path, rows: list[dict]) -> list[str]:
+def given_training_rate(runs: list[str | Path]) -> tuple[float | None, int]:
+    """(counted training FLOP/s, runs) over the given runs that record their training time."""
+    work, wall, n = 0.0, 0.0, 0
+    for g in given_runs(runs):
+        t = g.results.get("train_wall_time_s")
+        if t:
+            work += g.config.steps * g.config.batch_size * _train_flops(g.config)
+            wall, n = wall + t, n + 1
+    return (work / wall if wall else None), n
+
+
+def plan_lines(plan: ScalingPlan, out: str | Path, rows: list[dict], runs: list[str | Path] = ()) -> list[str]:
     """The plan as printed by `simb scaling --plan`: one line a run in the order they would run, then the totals
-    and, from the rate this study's own runs sustained, the hours left (an estimate)."""
+    and, from the rate this study's own runs sustained (else the given runs'), the hours left (an estimate)."""
     out = Path(out)
     width = max(len(r["run"]) for r in rows)
     lines = [f"scaling {plan.axis} plan for {out} (protocol {plan.protocol}; runs in this order, one at a time):"]
@@ -404,13 +415,18 @@ def plan_lines(plan: ScalingPlan, out: str | Path, rows: list[dict]) -> list[str
     lines.append(f"{len(rows)} runs: " + ", ".join(f"{n} {k}" for k, n in counts.items())
                  + (f"; {sum(r['steps_left'] for r in left):,} steps left in {len(left)}" if left else "; nothing left"))
     rate, n = own_training_rate(out)
+    whose = f"this study's {n} own run{'s' if n != 1 else ''}"
+    if left and not rate:  # a study that has trained nothing yet: the runs it was given ran the same model
+        rate, n = given_training_rate(runs)
+        whose = f"the {n} given run{'s' if n != 1 else ''} with a training time"
     if left and rate:
         hours = sum(r["flops_left"] for r in left) / rate / 3600
         lines.append(f"about {hours:.1f} hours of training left, one run at a time, at the {rate / 1e9:.1f} GFLOP/s "
-                     f"of counted work this study's {n} own run{'s' if n != 1 else ''} sustained (an estimate: "
-                     "evaluation, data and another machine's speed not counted)")
+                     f"of counted work {whose} sustained (an estimate: evaluation, data and another machine's speed "
+                     "not counted)")
     elif left:
-        lines.append("no run trained here yet: no measured rate to estimate the time left from")
+        lines.append("no run trained here yet, and no given run with a training time: no measured rate to estimate "
+                     "the time left from")
     return lines
 
 

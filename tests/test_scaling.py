@@ -302,7 +302,13 @@ def test_the_plan_says_where_each_run_stands_and_writes_nothing(tmp_path, monkey
     out = capsys.readouterr().out
     assert "given: ../st/runs/simb-visual-circular-p1-bias-batch-steps-2-tiny-s0" in out
     assert "2 runs: 1 given, 1 to train; 4 steps left in 1" in out
-    assert "no run trained here yet" in out and not (tmp_path / "fresh").exists()
+    # a study that has trained nothing estimates from the given runs (it said "no measured rate")
+    assert "hours of training left" in out and "the 1 given run with a training time sustained" in out, out
+    assert not (tmp_path / "fresh").exists()
+    capsys.readouterr()
+    assert main(["scaling", "--axis", "samples", "--cells", "visual-circular", "--out", "fresh", "--budgets", "2,4",
+                 "--plan", *TINY]) == 0
+    assert "no run trained here yet, and no given run with a training time" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("extra, message", [

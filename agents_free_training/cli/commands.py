@@ -274,7 +274,7 @@ def cmd_scaling(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
                              "rebuilds the report)")
         if not cells:
             raise StudyError("--plan without --cells: give the cells to plan, e.g. --cells visual-circular,random-circular")
-        print("\n".join(plan_lines(plan, out, plan_status(plan, out, a.runs or [], a.reuse_runs))))
+        print("\n".join(plan_lines(plan, out, plan_status(plan, out, a.runs or [], a.reuse_runs), a.runs or [])))
         return 0
     if a.report_only:
         if cells and a.runs and a.reuse_runs:  # the given runs that are points of the cells named count as them
