@@ -20,6 +20,7 @@ from envs.atomic_files import atomic_write
 
 from .contacts import BALL_CLASSES
 from .figure_data import FeatureMapGrid, TrajectoryPanels
+from .scaling_fit import POOR_FIT_RMS
 from .study_tables import cell_words, constant_by_dataset, every_seed_overflowed
 
 FAIL_COLOUR, PASS_COLOUR = "#c44", "#48c"
@@ -465,11 +466,20 @@ def scaling_figure(axis: str, rows: list[dict], fits: dict[str, dict], n_words: 
         # a fit the report does not quote (poor, still falling steeply, ...) is drawn over its points only: past
         # them the picture would show the extrapolation the report refuses
         quoted = fit.get("quotable", True)
-        if band:
-            keep = [k for k, x in enumerate(band["N"]) if quoted or x <= last]
-            ax.fill_between([band["N"][k] for k in keep], [band["lo"][k] for k in keep],
-                            [band["hi"][k] for k in keep], color=colour, alpha=0.15, lw=0)
-        if fit.get("b") is not None:
+        if fit.get("b") is None:
+            ax.plot([], [], color=colour, marker="o", label=f"{name} (no fit: < 3 points)")
+        elif (fit.get("relative_rms") or 0.0) > POOR_FIT_RMS:
+            # a fit far from its own points (the law cannot bend the way the points do) would draw a line the data
+            # do not follow: the point means are joined instead, thin, with no band
+            means = sorted((r["N"], sum(s) / len(s)) for r in mine
+                           if (s := [p for p in r["P1_by_seed"] if p is not None and p > 0]))
+            ax.plot([n for n, _ in means], [m for _, m in means], color=colour, lw=0.8, alpha=0.7,
+                    label=f"{name}: points joined (poor fit, not drawn: see report)")
+        else:
+            if band:
+                keep = [k for k, x in enumerate(band["N"]) if quoted or x <= last]
+                ax.fill_between([band["N"][k] for k in keep], [band["lo"][k] for k in keep],
+                                [band["hi"][k] for k in keep], color=colour, alpha=0.15, lw=0)
             n = band["N"] if band else [r["N"] for r in mine]
 
             def law(xs):
@@ -482,8 +492,6 @@ def scaling_figure(axis: str, rows: list[dict], fits: dict[str, dict], n_words: 
             beyond = [last] + [x for x in n if x > last]
             if quoted and len(beyond) > 1:  # past the last point the line is an extrapolation: dashed
                 ax.plot(beyond, law(beyond), color=colour, lw=1.1, ls="--")
-        else:
-            ax.plot([], [], color=colour, marker="o", label=f"{name} (no fit: < 3 points)")
         line = round(0.9 * sum(r["P1_constant"] for r in mine) / len(mine), 3)
         if line not in lines:  # one preset's cells share their test set, so their line
             ax.axhline(line, color=FAIL_COLOUR, ls=":", lw=1,

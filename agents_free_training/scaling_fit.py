@@ -188,7 +188,8 @@ def fit_flags(r: FitReport, verdict_line: float | None) -> list[str]:
     """What the data cannot carry, one phrase each (the report prints them beside the fit)."""
     flags = []
     if r.n_points < TESTED_POINTS:
-        flags.append(f"too few points ({r.n_points}) to test the form: three parameters pass through three points")
+        flags.append(f"too few points ({r.n_points}) to test the form: a three-parameter law needs {TESTED_POINTS} "
+                     f"or more")
     if r.rms > POOR_FIT_RMS:
         flags.append(f"poor fit: the point means sit {100 * r.rms:.0f} % (rms) from it")
     if r.fit.b in (float(B_GRID[0]), float(B_GRID[-1])):

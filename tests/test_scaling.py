@@ -19,7 +19,7 @@ from agents_free_training.errors import StudyError
 from agents_free_training.run_config import resolve_config, to_dict
 from agents_free_training.run_dir import run_name
 from agents_free_training.scaling import axis_points, fit_lines, scaling_plan, select_scaling_cells
-from agents_free_training.scaling_fit import fit_points, fit_power_law
+from agents_free_training.scaling_fit import POOR_FIT_RMS, fit_points, fit_power_law
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--protocol", "tiny", "--threads", "1", "--data-root", "data", "--quiet"]
@@ -74,6 +74,10 @@ def test_the_floor_is_never_negative_and_the_flags_say_what_the_data_cannot_carr
     assert any(f.startswith("interval spans the verdict line") for f in spans.flags) and not spans.quotable
     three = fit_points([(n, [10 + 100 * n ** -0.5]) for n in ns[:3]])
     assert any(f.startswith("too few points") for f in three.flags) and not three.quotable
+    # three points that bend the way the law cannot (flat, then a plunge: SimB-Border's visual x zeros at 1,000 and
+    # 2,000 steps) sit far from its best fit: the flag said the law passes through them
+    bent = fit_points([(1.28e4, [29.4]), (3.2e4, [26.9]), (6.4e4, [6.2])])
+    assert bent.rms > POOR_FIT_RMS and not any("pass through" in f for f in bent.flags), bent.flags
     assert fit_points([(n, [1.0]) for n in ns[:2]]) is None
 
 
@@ -365,6 +369,32 @@ def test_a_fit_the_report_does_not_quote_is_not_extrapolated_in_the_picture():
         label = ax.get_legend().get_texts()[0].get_text()
         assert label.endswith("(not extrapolated: see report)") != quotable, label
         assert ("c=" in label) == quotable, label  # nor is its floor written in the legend
+
+
+def test_a_fit_far_from_its_points_is_not_drawn_and_the_means_are_joined_instead():
+    """SimB-Border's visual x zeros at 400, 1,000 and 2,000 steps (29.4, 26.9, 6.2) sits 31 % (rms) from its best
+    law: the picture drew that law, a line missing the last point by a factor of 2.5, with its band."""
+    from matplotlib.collections import PolyCollection
+
+    from agents_free_training.plots import scaling_figure
+    rows = [{"cell": "simb-border-visual-zeros-p1-bias", "preset": "simb-border", "protocol": "cpu-sweep", "N": n,
+             "P1_by_seed": seeds, "P1_constant": 127.1}
+            for n, seeds in ((12800, [29.3, 29.5]), (32000, [26.8, 26.9]), (64000, [6.2]))]
+    fit = {"c": 0.0, "a": 1951.3, "b": 0.437, "quotable": False,
+           "band": {"N": [12800, 64000, 2e7], "lo": [28.0, 14.0, 1.0], "hi": [33.0, 16.0, 2.0]}}
+    for rms, poor in ((0.31, True), (0.05, False)):
+        ax = scaling_figure("samples", rows, {"simb-border-visual-zeros-p1-bias": {**fit, "relative_rms": rms}},
+                            "samples", target=2e7).axes[0]
+        cell_lines = [line for line in ax.get_lines() if line.get_label().startswith("visual x zeros")]
+        assert len(cell_lines) == 1, [line.get_label() for line in ax.get_lines()]
+        label = cell_lines[0].get_label()
+        assert ("poor fit, not drawn" in label) == poor, label
+        ys = list(cell_lines[0].get_ydata())
+        bands = [c for c in ax.collections if isinstance(c, PolyCollection)]
+        if poor:  # through the point means, and no band
+            assert ys == pytest.approx([29.4, 26.85, 6.2]) and not bands, ys
+        else:  # the law over the points
+            assert ys[-1] == pytest.approx(1951.3 * 64000 ** -0.437) and bands
 
 
 def test_the_ball_class_curve_draws_each_cell_with_two_split_points_and_nothing_else(tmp_path):
