@@ -211,6 +211,18 @@ def build_model(cfg: TrainConfig) -> RPCIN:
     return init_model(cfg.model, cfg.seed)
 
 
+def require_checkpoint(run_dir: Path) -> None:
+    """A one-line StudyError unless run_dir holds a checkpoint, saying how to get one for a finished run kept
+    without it: the runs under results/ are committed without their checkpoints (megabytes each)."""
+    if (run_dir / CHECKPOINT).exists():
+        return
+    if (run_dir / RESULTS).exists():
+        raise StudyError(f"{str(run_dir)!r}: a finished run kept without its {CHECKPOINT} (the runs under results/ "
+                         f"keep none); train it again with `simb train --config {run_dir / CONFIG} --run-dir DIR` "
+                         f"and give DIR")
+    raise StudyError(f"{str(run_dir)!r}: no {CHECKPOINT} there (not a training run directory)")
+
+
 def load_trained_model_and_checkpoint(run_dir: str | os.PathLike) -> tuple[RPCIN, TrainConfig, dict]:
     """The model of a run directory at its last checkpoint, in eval mode, with its config and the checkpoint (step,
     training time, optimiser state), read once."""
@@ -218,6 +230,7 @@ def load_trained_model_and_checkpoint(run_dir: str | os.PathLike) -> tuple[RPCIN
     if not run_dir.is_dir():
         raise StudyError(f"run_dir={str(run_dir)!r}: not a directory")
     cfg = read_run_config(run_dir)
+    require_checkpoint(run_dir)
     ckpt = load_checkpoint(run_dir / CHECKPOINT)
     model = RPCIN(cfg.model)
     try:

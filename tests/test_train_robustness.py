@@ -400,3 +400,25 @@ def test_checkouts_of_other_generator_code_keep_their_own_cached_datasets(tmp_pa
     assert snapshot(ours) == before  # not remade, not touched
     monkeypatch.undo()
     assert batches.ensure_dataset(cfg, "test", progress=False) == ours and snapshot(ours) == before
+
+
+def test_a_committed_run_without_its_checkpoint_says_how_to_get_one(tmp_path, capsys):
+    """The runs under results/ keep no checkpoint: predict and eval said only 'no checkpoint there' (or 'not a
+    training run directory') of a finished run, with no way on; the hint's command must take the run's config."""
+    import shutil
+    from pathlib import Path
+    committed = Path(__file__).resolve().parents[1] / "results" / "curve" / "default" / "runs"
+    run = tmp_path / "run"
+    shutil.copytree(next(d for d in sorted(committed.iterdir()) if (d / "results.json").exists()), run)
+    assert not (run / "checkpoint.pt").exists()
+    hint = f"train it again with `simb train --config {run / 'config.json'} --run-dir DIR` and give DIR"
+    for argv in (["predict", str(run), "--data", str(tmp_path), "--out", str(tmp_path / "p.npz")], ["eval", str(run)]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert hint in err and "a finished run kept without its checkpoint.pt" in err and len(err.splitlines()) == 1, err
+    assert main(["train", "--config", str(run / "config.json"), "--run-dir", str(tmp_path / "again"),
+                 "--print-config"]) == 0
+    assert json.loads(capsys.readouterr().out)["seed"] == json.loads((run / "config.json").read_text())["config"]["seed"]
+    (run / "results.json").unlink()  # not finished and no checkpoint: not a run to predict from
+    assert main(["eval", str(run)]) == 2
+    assert "no checkpoint.pt there (not a training run directory)" in capsys.readouterr().err

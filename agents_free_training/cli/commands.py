@@ -35,7 +35,7 @@ from ..learning_curve import CURVE_CELLS, learning_curve_report
 from ..plots import feature_map_picture
 from ..probe import format_probe_table, probe_grid, probe_position, scene_frames
 from ..run_config import config_json, resolve_config
-from ..run_dir import CHECKPOINT, load_trained_model, read_json, run_name
+from ..run_dir import load_trained_model, read_json, require_checkpoint, run_name
 from ..scaling import plan_lines, plan_status, run_scaling, scaling_plan, write_scaling_report
 from ..study import adopt_runs, run_study_jobs, select_cells, write_report
 from ..study_executors import make_executor
@@ -146,8 +146,7 @@ def cmd_train(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
 
 def cmd_eval(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    if not (Path(a.run_dir) / CHECKPOINT).exists():
-        raise StudyError(f"run_dir={a.run_dir!r}: no {CHECKPOINT} there (not a training run directory)")
+    require_checkpoint(Path(a.run_dir))
     given = dict(test_data=a.test_data, eval_window_stride=a.eval_window_stride, precise_bn_batches=a.precise_bn_batches)
     overrides = {k: v for k, v in given.items() if v is not None}
     results = evaluate_run(a.run_dir, progress=not a.quiet, overrides=overrides, logger=a.logger)
