@@ -39,6 +39,24 @@ default_points() {
   esac
 }
 
+snapshot_files() {  # snapshot_files OUT DIR: copy OUT's top-level files (report, summary, pictures) into DIR
+  local f
+  for f in "$1"/*; do [ -f "$f" ] && cp -p "$f" "$2/"; done
+  return 0
+}
+
+restore_files() {  # restore_files OUT DIR: undo what a pass changed among OUT's top-level files since
+  # snapshot_files: each changed one gets its copy back, one made since is removed (only the pass, a few seconds
+  # long, can have written them: no two streams share a study folder)
+  local f
+  for f in "$1"/*; do
+    [ -f "$f" ] || continue
+    if [ -f "$2/${f##*/}" ]; then cmp -s "$f" "$2/${f##*/}" || cp -p "$2/${f##*/}" "$f"; else rm -f "$f"; fi
+  done
+  for f in "$2"/*; do [ -f "$f" ] && [ ! -e "$1/${f##*/}" ] && cp -p "$f" "$1/"; done
+  return 0
+}
+
 for item in "$@"; do
   IFS=: read -r axis cells seeds points <<<"$item"
   if [ -z "${axis:-}" ] || [ -z "${cells:-}" ] || [ -z "${seeds:-}" ]; then
@@ -69,6 +87,7 @@ for item in "$@"; do
         log="$out/logs/$cell-$axis-$point-s$seed.log"  # appended to: a later pass keeps the training pass's log
         start=$(date +%s)
         had_log=$([ -f "$log" ] && stat -c %s "$log" || echo none)
+        before=$(mktemp -d) && snapshot_files "$out" "$before"
         unpark_checkpoints "$out" 2>>"$log"
         start_parking "$out"
         # shellcheck disable=SC2086
@@ -82,9 +101,14 @@ for item in "$@"; do
           # there is no report to rebuild, no queue.log line and no commit (a later sitting skips its points in
           # seconds, without a commit per point of float noise from another CPU's report).
           if [ "$had_log" = none ]; then rm -f "$log"; else truncate -s "$had_log" "$log"; fi
+          # simb (SIMB_CODE's, which may predate reports of the whole study) wrote the report of this one point
+          # over the study's: put the study's back
+          restore_files "$out" "$before"
+          rm -rf "$before"
           echo "$(date '+%F %T') $axis $cell point $point seed $seed: done before"
           continue
         fi
+        rm -rf "$before"
         # One point's call reports only what it ran: rebuild the whole study's report from every finished run.
         "${REPORT_SCALING[@]}" --axis "$axis" --out "$out" --report-only "${runs[@]}" >/dev/null 2>>"$log"
         line="exit $rc, $(( $(date +%s) - start )) s, $(tail -n 1 "$log")"

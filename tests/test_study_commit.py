@@ -241,14 +241,19 @@ def test_a_readme_edited_while_its_tables_are_rebuilt_keeps_the_edit(tmp_path):
 
 
 FAKE_SIMB_PASSES = """#!/bin/bash
-# A simb for the queue: the first pass trains the point; a later pass finds it finished. Each report call is counted.
+# A simb for the queue: the first pass trains the point; a later pass finds it finished and, as an older simb does,
+# writes the report of that one point over the study's. Each report call is counted.
+out=results/scaling/simb-samples
 case " $* " in *" --report-only "*) echo x >> reports; exit 0 ;; *" -c "*) exit 0 ;; esac
-run=results/scaling/simb-samples/runs/simb-visual-circular-p1-bias-batch-steps-2-cpu-sweep-s0
+run=$out/runs/simb-visual-circular-p1-bias-batch-steps-2-cpu-sweep-s0
 if [ -f "$run/results.json" ]; then
+  echo "one point" > $out/report.md; echo "one point" > $out/summary.json; echo "new" > $out/scaling_new.png
+  rm $out/scaling_old.png
   echo "scaling samples (local): 1 runs in 0 s: 0 trained, 1 done before, 0 running elsewhere, 0 failed"
   exit 0
 fi
 mkdir -p "$run"; echo '{}' > "$run/config.json"; echo '{"eval": {}}' > "$run/results.json"
+echo "the whole study" > $out/report.md; echo "the whole study" > $out/summary.json; echo old > $out/scaling_old.png
 echo "scaling samples (local): 1 runs in 9 s: 1 trained, 0 done before, 0 running elsewhere, 0 failed"
 """
 
@@ -256,12 +261,16 @@ echo "scaling samples (local): 1 runs in 9 s: 1 trained, 0 done before, 0 runnin
 def test_a_later_pass_over_a_finished_point_commits_and_rewrites_nothing(tmp_path):
     """Each sitting's queue passes over every finished point: it rebuilt the report, added a queue.log line and a
     second copy of the summary line to the point's log, and committed, one commit per point (and the report's float
-    noise from another CPU), costing each stream minutes of a core per sitting."""
+    noise from another CPU), costing each stream minutes of a core per sitting. Then the pass left the report of
+    its one point (written by the pinned simb) over the study's in the work tree."""
     queue = scratch_queue(tmp_path, FAKE_SIMB_PASSES)
-    logs = tmp_path / "results" / "scaling" / "simb-samples" / "logs"
+    study = tmp_path / "results" / "scaling" / "simb-samples"
+    logs = study / "logs"
     sh(tmp_path, queue)
     commits = sh(tmp_path, "git rev-list --count HEAD")
     before = {p.name: p.read_bytes() for p in logs.iterdir()}
+    top = {p.name: p.read_bytes() for p in study.iterdir() if p.is_file()}
+    assert set(top) == {"report.md", "summary.json", "scaling_old.png"}
     assert commits == "2\n" and (tmp_path / "reports").read_text() == "x\n"
     assert "1 trained" in before["queue.log"].decode()
     second = sh(tmp_path, queue)
@@ -269,6 +278,7 @@ def test_a_later_pass_over_a_finished_point_commits_and_rewrites_nothing(tmp_pat
     assert sh(tmp_path, "git rev-list --count HEAD") == commits  # no commit
     assert (tmp_path / "reports").read_text() == "x\n"  # no report rebuilt
     assert {p.name: p.read_bytes() for p in logs.iterdir()} == before  # logs as they were
+    assert {p.name: p.read_bytes() for p in study.iterdir() if p.is_file()} == top  # the study's report too
     assert sh(tmp_path, "git status --porcelain -- results") == ""
 
 
