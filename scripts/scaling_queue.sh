@@ -14,7 +14,8 @@
 # the axis's values (samples: budgets in steps; scenes: training videos or env; width: factors), in the order run:
 # smallest first, so each point is done, and committed, before the next one's longer runs start. Without POINTS an
 # axis runs its defaults (samples 1000..16000, scenes 100,1000,10000,env, width 0.5,1,2). Within a point every cell
-# and seed runs before the next point. The cpu-sweep protocol, one torch thread (the other core stays free), into
+# and seed runs before the next point, every cell of a seed before the next seed (the cells' comparison lands before
+# a second seed does). The cpu-sweep protocol, one torch thread (the other core stays free), into
 # results/scaling/<preset>-<axis>/ unless SCALING_OUT says otherwise; SCALING_PRESET (default simb),
 # SCALING_BUDGET (the scenes and width axes' run length, default 4000), SCALING_RUNS (runs/ folders whose runs count as
 # points, e.g. results/curve/default/runs), SCALING_FLAGS (more `simb scaling` flags, e.g. "--protocol paper
@@ -82,8 +83,8 @@ for item in "$@"; do
   fi
   mkdir -p "$out/logs"
   for point in ${points//,/ }; do
-    for cell in ${cells//,/ }; do
-      for seed in ${seeds//,/ }; do
+    for seed in ${seeds//,/ }; do
+      for cell in ${cells//,/ }; do
         log="$out/logs/$cell-$axis-$point-s$seed.log"  # appended to: a later pass keeps the training pass's log
         start=$(date +%s)
         had_log=$([ -f "$log" ] && stat -c %s "$log" || echo none)

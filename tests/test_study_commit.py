@@ -282,6 +282,27 @@ def test_a_later_pass_over_a_finished_point_commits_and_rewrites_nothing(tmp_pat
     assert sh(tmp_path, "git status --porcelain -- results") == ""
 
 
+FAKE_SIMB_ORDER = """#!/bin/bash
+# A simb for the queue that notes each training call's cell, seed and budget, and trains nothing.
+case " $* " in *" --report-only "*|*" -c "*) exit 0 ;; esac
+args=" $* "; cell=${args#* --cells }; seed=${args#* --seeds }; budget=${args#* --budgets }
+echo "${budget%% *} ${cell%% *} s${seed%% *}" >> calls
+echo "scaling samples (local): 1 runs in 0 s: 1 trained, 0 done before, 0 running elsewhere, 0 failed"
+"""
+
+
+def test_the_queue_runs_every_cell_of_a_seed_before_the_next_seed(tmp_path):
+    """Within a point the queue ran a cell's every seed before the next cell: SimB-Border's fixed_random x zeros at
+    2,000 steps waited for visual x zeros' second seed (about 1.5 h of a core) before the two cells could be compared
+    at all."""
+    queue = scratch_queue(tmp_path, FAKE_SIMB_ORDER).replace("samples:visual-circular:0:2",
+                                                              "samples:visual-zeros,fixed_random-zeros:0,1:2,3")
+    sh(tmp_path, f"SIMB_STUDY_NO_COMMIT=1 {queue}")
+    assert (tmp_path / "calls").read_text().splitlines() == [
+        "2 visual-zeros s0", "2 fixed_random-zeros s0", "2 visual-zeros s1", "2 fixed_random-zeros s1",
+        "3 visual-zeros s0", "3 fixed_random-zeros s0", "3 visual-zeros s1", "3 fixed_random-zeros s1"]
+
+
 FAKE_SIMB_PLAN = """#!/bin/bash
 # A simb whose --plan prints its two summary lines; any other call is a test failure.
 case " $* " in *" --plan "*) echo "a run"; echo "2 runs: 2 to train; 4 steps left in 2"; echo "about 1.0 hours"; exit 0 ;;
