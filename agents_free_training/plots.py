@@ -453,11 +453,13 @@ def scaling_figure(axis: str, rows: list[dict], fits: dict[str, dict], n_words: 
         colour = LINE_COLOURS[k % len(LINE_COLOURS)]
         mine = [r for r in rows if r["cell"] == cell]
         name = cell_words(mine[0]["cell"])
+        means = []  # (N, the seeds' mean P1) of each point with a reading
         for r in mine:
             seeds = [p for p in r["P1_by_seed"] if p is not None and p > 0]
             ax.scatter([r["N"]] * len(seeds), seeds, s=9, color=colour, alpha=0.45, lw=0)
             if seeds:
                 mean = sum(seeds) / len(seeds)
+                means.append((r["N"], mean))
                 ax.errorbar([r["N"]], [mean], yerr=[[mean - min(seeds)], [max(seeds) - mean]], fmt="o", ms=5,
                             color=colour, capsize=3, mfc="white" if r.get("source") == "env" else colour)
         fit = fits.get(cell) or {}
@@ -471,8 +473,7 @@ def scaling_figure(axis: str, rows: list[dict], fits: dict[str, dict], n_words: 
         elif (fit.get("relative_rms") or 0.0) > POOR_FIT_RMS:
             # a fit far from its own points (the law cannot bend the way the points do) would draw a line the data
             # do not follow: the point means are joined instead, thin, with no band
-            means = sorted((r["N"], sum(s) / len(s)) for r in mine
-                           if (s := [p for p in r["P1_by_seed"] if p is not None and p > 0]))
+            means.sort()
             ax.plot([n for n, _ in means], [m for _, m in means], color=colour, lw=0.8, alpha=0.7,
                     label=f"{name}: points joined (poor fit, not drawn: see report)")
         else:
