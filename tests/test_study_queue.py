@@ -238,9 +238,12 @@ def test_the_scaling_streams_run_the_issues_queues_in_order_once_each(tmp_path):
         f"simb|{simb_runs} results/scaling/simb-samples/runs results/scaling/simb-scenes/runs|.scaling-code|"
         "width:visual-zeros:0"]), calls
     # each stream's calls in order: stream 1 the circular cells, then the other three; stream 2 SimB-Border, then the
-    # scenes axis, then width
-    for keys in (("samples:visual-circular", "samples:visual-zeros"), ("simb-border|", "scenes:", "width:")):
-        order = [next(k for k, c in enumerate(calls) if key in c) for key in keys]
+    # scenes axis, then width. Each key names one call: the two streams write calls.txt in either order, so a key
+    # matching a call of the other stream ("samples:visual-zeros" is in SimB-Border's call too) failed by chance
+    for keys in (("samples:visual-circular", "samples:visual-zeros,random-zeros"), ("simb-border|", "scenes:", "width:")):
+        matches = [[k for k, c in enumerate(calls) if key in c] for key in keys]
+        assert all(len(m) == 1 for m in matches), (keys, calls)
+        order = [m[0] for m in matches]
         assert order == sorted(order), calls
     # the given runs/ folders of studies that have not run yet exist (simb scaling --runs refuses a missing one)
     assert all((tmp_path / "results" / "scaling" / s / "runs").is_dir() for s in ("simb-samples", "simb-scenes"))
