@@ -6,13 +6,14 @@ import json
 import math
 import os
 import shutil
+import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
-from envs.atomic_files import atomic_write_text
+from envs.atomic_files import atomic_write_text, remove_stale_temps
 from envs.dir_lock import LOCK_FILE, DirLock
 from envs.progress import progress_bar
 
@@ -22,8 +23,8 @@ from .errors import StudyError
 from .model import RPCIN, count_parameters
 from .objective import WarmupCosineLR, lr_at, prediction_loss, tau_at, time_weights
 from .run_config import TrainConfig, autocast, check_precision_support, config_json, to_dict, with_defaults
-from .run_dir import (CHECKPOINT, CONFIG, METRICS, RESULTS, atomic_torch_save, build_model, git_commit, load_checkpoint,
-                      read_json, run_meta)
+from .run_dir import (CHECKPOINT, CONFIG, METRICS, RESULTS, RUN_FILES, atomic_torch_save, build_model, git_commit,
+                      load_checkpoint, read_json, run_meta)
 from .run_logger import check_logger, log_record, make_logger
 from .seeds import random_input_seed
 from .windows import split_window
@@ -182,6 +183,9 @@ class Trainer:
             raise StudyError(f"run_dir={str(d)!r}: cannot be created ({e.strerror})") from None
         try:
             with DirLock(d, "training"):
+                # every writer of the run's files (training, evaluation) holds this lock: their temporary files
+                # here are what a killed one left (a checkpoint's is as large as the checkpoint)
+                remove_stale_temps(d, "|".join(re.escape(name) for name in RUN_FILES))
                 return self._run_locked()
         except BaseException as e:
             if self.world is not None:

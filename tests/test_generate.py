@@ -16,7 +16,7 @@ from envs.datasets import executors, verify, write
 from envs.datasets import format as dataset_format
 from kernels import SimbError, preset, videos
 
-from cli_kill import kill_generate_mid_run
+from cli_kill import kill_generate_mid_run, kill_simb_at_rename
 
 KEYS = ["pixels", "boxes", "position", "velocity", "ball_mask", "env_mask", "borders", "bar_center", "seed", "scene_index"]
 
@@ -125,11 +125,44 @@ def test_resume_after_kill_of_the_cli(tmp_path):
     args = ["generate", "--preset", "simb", "--videos", "24", "--frames", "40", "--seed", "5", "--chunk-size", "2", "--quiet"]
     simb(*args, "--out", tmp_path / "full")
     part = tmp_path / "part"
-    done = len(kill_generate_mid_run(args, part))
-    assert 2 <= done < 12  # really killed mid-way
+    assert kill_generate_mid_run(args, part) == [0, 1]  # killed mid-way: 2 of 12 chunks marked
+    left = sorted(p.name for p in (part / "chunks").glob("*.tmp"))
+    assert len(left) == 1 and left[0].startswith("000002.json."), left  # killed while marking chunk 2
     simb(*args, "--out", part)
     assert_same_data(tmp_path / "full", part)
     assert simb("verify", part).returncode == 0
+    assert not list(part.rglob("*.tmp"))  # the temporary marker the kill left went with chunk 2's new one
+
+
+def test_a_dataset_killed_while_marking_a_chunk_is_regenerated_with_force(tmp_path):
+    """The temporary marker a SIGKILL leaves is simb's: --force replaces the dataset instead of refusing it as
+    holding files simb did not write."""
+    args = ["generate", "--preset", "simb", "--videos", "8", "--frames", "10", "--seed", "5", "--chunk-size", "2", "--quiet"]
+    part = tmp_path / "part"
+    assert kill_generate_mid_run(args, part, after_chunks=1) == [0]
+    (part / "notes.txt").write_text("mine")  # a file simb did not write: still refused, and kept
+    r = simb(*args, "--force", "--out", part, check=False)
+    assert r.returncode == 2 and "holds files simb did not write (notes.txt)" in r.stderr, r.stderr
+    (part / "notes.txt").unlink()
+    simb(*args, "--force", "--out", part)
+    simb(*args, "--out", tmp_path / "full")
+    assert_same_data(tmp_path / "full", part)
+    assert not list(part.rglob("*.tmp"))
+
+
+def test_a_dataset_killed_while_writing_its_first_metadata_is_made_again(tmp_path):
+    """Killed as it renames its first meta.json into place: the rerun names it an interrupted creation, and --force
+    replaces it, the temporary meta.json included, instead of refusing a directory of files simb did not write."""
+    args = ["generate", "--preset", "simb", "--videos", "4", "--frames", "10", "--seed", "5", "--chunk-size", "2", "--quiet"]
+    part = tmp_path / "part"
+    kill_simb_at_rename([*args, "--out", part], r"meta\.json", 1)
+    assert [p.name for p in part.glob("meta.json.*.tmp")], sorted(p.name for p in part.iterdir())
+    r = simb(*args, "--out", part, check=False)
+    assert r.returncode == 2 and "its creation was interrupted); pass --force" in r.stderr, r.stderr
+    simb(*args, "--force", "--out", part)
+    simb(*args, "--out", tmp_path / "full")
+    assert_same_data(tmp_path / "full", part)
+    assert not list(part.rglob("*.tmp"))
 
 
 def test_complete_dataset_is_not_overwritten_without_force(tmp_path):

@@ -4,6 +4,7 @@ before the new dataset is complete, read-only verify, disk full, worker death, l
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import threading
@@ -347,6 +348,31 @@ def test_a_second_generator_on_the_same_directory_is_refused(tmp_path):
         assert "in use by another simb process" in msg and f"pid {os.getpid()}" in msg, msg
     small(tmp_path / "d")
     assert verify.verify_dataset(tmp_path / "d").ok
+
+
+def test_a_generator_beaten_to_the_directory_it_made_leaves_the_winners_files(tmp_path, monkeypatch):
+    """Two generators start on one new directory: the first makes it, the second locks it first and writes. The
+    first, refused, must not delete what the second is writing (it removed every simb file in 'its' directory)."""
+    d = tmp_path / "new"
+    real = DirLock.acquire
+
+    def beaten(self):  # the other process got here between our mkdir and our lock
+        if self.path.parent != d:
+            return real(self)
+        winner = real(DirLock(d, "the other generator"))
+        small(tmp_path / "elsewhere")
+        for name in ("meta.json", "pixels.memmap"):
+            shutil.copy(tmp_path / "elsewhere" / name, d / name)  # its files, half written
+        (d / "chunks").mkdir()
+        try:
+            return real(self)  # refused: the other process holds it
+        finally:
+            winner.release()
+
+    monkeypatch.setattr(write.DirLock, "acquire", beaten)
+    with pytest.raises(SimbError, match="in use by another simb process"):
+        small(d)
+    assert {p.name for p in d.iterdir()} == {"meta.json", "pixels.memmap", "chunks", ".simb.lock"}
 
 
 # --- messages name fields, not flags ----------------------------------------------------------------------------------

@@ -8,6 +8,7 @@ import json
 import os
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -150,15 +151,14 @@ def test_a_shard_reports_what_it_saw_not_what_another_shard_did_after(tmp_path, 
 
 # --- a killed shard resumes ------------------------------------------------------------------------------------
 def test_a_killed_shard_resumes(tmp_path):
-    # A share of 12 chunks of ~50 ms: at 6 chunks of ~20 ms, a poller woken late on a loaded machine found the
-    # whole share written before it could kill it.
+    # Killed as it marks its third chunk (kill_generate_mid_run dies at that rename, whatever the machine's load).
     args = ["generate", "--preset", "simb", "--videos", "48", "--frames", "100", "--seed", "5", "--chunk-size", "2",
             "--quiet"]
     full = write.generate_dataset(tmp_path / "full", preset("simb"), "simb", "train", 48, 100, 5, chunk_size=2,
                                 progress=False)
     part = tmp_path / "part"
     done = kill_generate_mid_run([*args, "--shard", "1/2"], part)
-    assert 2 <= len(done) < 12 and max(done) < 12, done  # really killed mid-way, inside its share (chunks 0-11)
+    assert len(done) == 2 and max(done) < 12, done  # killed mid-way, inside its share (chunks 0-11)
     kw = dict(videos=48, frames=100, seed=5, chunk_size=2)
     write.generate_dataset(part, **{**SIMB, **kw}, shard=(2, 2))
     assert not dataset_format.read_meta(part)["complete"]
@@ -284,7 +284,7 @@ LOCKS = {  # the protocol of envs.dir_lock, by plain fcntl (a process that start
 
 def hold_in_another_process(directory: Path, kind: str, then: str = "") -> subprocess.Popen:
     p = subprocess.Popen([sys.executable, "-c", HOLD.format(lock=LOCKS[kind], then=then), str(directory)],
-                         stdout=subprocess.PIPE, text=True)
+                         stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     assert p.stdout.readline().strip() == "held"
     return p
 
@@ -333,7 +333,10 @@ def test_in_process_locks_do_not_drop_each_other(tmp_path):
 def test_the_setup_section_waits_for_another_process(tmp_path):
     d = tmp_path / "d"
     d.mkdir()
-    p = hold_in_another_process(d, "section", then="time.sleep(1.5); fcntl.lockf(fd, fcntl.LOCK_UN, 1, 1); print('out', flush=True)")
+    # the holder leaves the section when told (a line on its stdin), not after a fixed time a loaded machine can
+    # spend on starting the processes below
+    p = hold_in_another_process(d, "section", then="sys.stdin.readline(); fcntl.lockf(fd, fcntl.LOCK_UN, 1, 1); "
+                                                    "print('out', flush=True)")
     try:
         assert can_lock_in_another_process(d, "shared") and not can_lock_in_another_process(d, "exclusive")
         with SharedDirLock(d, "me", wait_s=0.2) as lock:
@@ -341,6 +344,7 @@ def test_the_setup_section_waits_for_another_process(tmp_path):
                 with lock.section():
                     pass
         t0 = time.monotonic()
+        threading.Timer(0.5, lambda: (p.stdin.write("\n"), p.stdin.flush())).start()
         with SharedDirLock(d, "me") as lock:
             with lock.section():
                 waited = time.monotonic() - t0

@@ -5,10 +5,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import signal
 import subprocess
 import sys
-import time
 
 import pytest
 import torch
@@ -22,6 +20,7 @@ from agents_free_training.run_config import from_dict, resolve_config, to_dict
 from agents_free_training.run_dir import build_model, load_trained_model
 from agents_free_training.trainer import Trainer
 from agents_free_training.windows import flip_windows, normalise_boxes, to_model_frames
+from cli_kill import kill_simb_at_rename
 from interrupts import interrupt_at_call
 from kernels import preset
 from kernels.videos import render_videos
@@ -291,17 +290,13 @@ def test_killed_cli_run_resumes(tmp_path, data_root):
     args = ["train", "--protocol", "tiny", "--steps", "30", "--checkpoint-every", "3", "--data-root", data_root,
             "--quiet", "--no-eval", "--threads", "1"]
     assert simb(*args, "--run-dir", tmp_path / "full").returncode == 0
-    p = subprocess.Popen([sys.executable, "-m", "agents_free_training.cli", *args, "--run-dir", str(tmp_path / "part")],
-                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    ckpt = tmp_path / "part" / "checkpoint.pt"
-    deadline = time.time() + 120
-    while time.time() < deadline and not ckpt.exists():
-        time.sleep(0.05)
-    p.send_signal(signal.SIGKILL)
-    p.wait()
-    step = torch.load(ckpt, weights_only=True)["step"]
-    assert 3 <= step < 30
-    assert simb(*args, "--run-dir", tmp_path / "part").returncode == 0
+    part = tmp_path / "part"
+    kill_simb_at_rename([*args, "--run-dir", part], r"checkpoint\.pt", 2)  # as it saves its step-6 checkpoint
+    ckpt = part / "checkpoint.pt"
+    assert torch.load(ckpt, weights_only=True)["step"] == 3
+    assert len(list(part.glob("checkpoint.pt.*.tmp"))) == 1  # the step-6 checkpoint, written, not renamed
+    assert simb(*args, "--run-dir", part).returncode == 0
+    assert not list(part.glob("*.tmp"))  # the killed save's temporary file (a checkpoint's size) is gone
     a = torch.load(tmp_path / "full" / "checkpoint.pt", weights_only=True)["model"]
     b = torch.load(ckpt, weights_only=True)["model"]
     assert all(torch.equal(a[k], b[k]) for k in a)

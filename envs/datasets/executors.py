@@ -16,7 +16,7 @@ from tensordict import TensorDict
 from kernels.simb_errors import SimbError
 from kernels.videos import render_videos
 
-from ..atomic_files import atomic_write_json
+from ..atomic_files import atomic_write_json, remove_stale_temps
 from .format import CHUNK_DIR, KEYS, GenerateRequest, chunk_checksum
 from .options import GENERATE_EXECUTORS
 
@@ -46,6 +46,9 @@ def _generate_chunk(args: tuple[str, GenerateRequest, int]) -> tuple[int, str, i
     for k in KEYS:
         _pwrite_rows(root / f"{k}.memmap", start, out[k].contiguous().numpy())
     checksum = chunk_checksum(TensorDict(out, [stop - start]), KEYS)
+    # This chunk is this process's alone (one share a shard, under its lock): a temporary marker of it is one a
+    # process killed while marking it left
+    remove_stale_temps(root / CHUNK_DIR, rf"{c:06d}\.json")
     atomic_write_json(root / CHUNK_DIR / f"{c:06d}.json", {"chunk": c, "start": start, "stop": stop, "sha256": checksum})
     return c, checksum, stop - start
 

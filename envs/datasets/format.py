@@ -21,6 +21,7 @@ from tensordict import TensorDict
 import kernels
 from kernels.scene_config import SceneConfig, split_stream
 
+from ..atomic_files import is_temp_of
 from ..dir_lock import LOCK_FILE
 
 FORMAT = "simb-dataset/1"
@@ -46,8 +47,20 @@ WRITER_FILES = ("format.py", "executors.py", "write.py")
 """Source files of this package that decide a dataset's bytes (layout, chunking, writing): in the fingerprint."""
 
 
-_SIMB_FILES = frozenset({"meta.json", "meta.json.tmp", LOCK_FILE, *(f"{k}.memmap" for k in KEYS)})
-_MARKER = re.compile(r"\d{6}\.json(\.tmp)?")
+_SIMB_FILES = frozenset({"meta.json", LOCK_FILE, *(f"{k}.memmap" for k in KEYS)})
+META_NAME = r"meta\.json"
+"""meta.json's name as a regular expression (for its temporary files, which a killed writer leaves)."""
+_MARKER = re.compile(r"\d{6}\.json")
+
+
+def is_simb_file(name: str) -> bool:
+    """Whether a file at a dataset's top level, by its name, is one simb writes (a temporary meta.json included)."""
+    return name in _SIMB_FILES or is_temp_of(META_NAME, name)
+
+
+def is_simb_chunk_file(name: str) -> bool:
+    """Whether a file in a dataset's chunks/, by its name, is one simb writes: a marker or a marker's temporary file."""
+    return _MARKER.fullmatch(name) is not None or is_temp_of(_MARKER.pattern, name)
 
 
 def simb_version() -> str:

@@ -35,17 +35,20 @@ from kernels.scene_config import SceneConfig, split_stream
 from kernels.simb_errors import SimbError
 from kernels.videos import placed_scenes
 
-from ..atomic_files import atomic_write_json
+from ..atomic_files import atomic_write_json, remove_stale_temps
 from ..dir_lock import LOCK_FILE, DirLock, SharedDirLock
 from ..progress import progress_bar
 from .executors import EXECUTORS, _import_ray, _run_chunks
-from .format import (CHUNK_DIR, FORMAT, KEYS, META_KEY, STAGING_SUFFIX, _MARKER, _SIMB_FILES, GenerateRequest,
+from .format import (CHUNK_DIR, FORMAT, KEYS, META_KEY, STAGING_SUFFIX, META_NAME, _SIMB_FILES, GenerateRequest,
                      _differences, _done_chunks, _flat, _short, dataset_fields, default_chunk_size,
-                     generator_fingerprint, read_meta, simb_version)
+                     generator_fingerprint, is_simb_chunk_file, is_simb_file, read_meta, simb_version)
 
 
 # --- files ----------------------------------------------------------------------------------------------------------
 def _write_meta(root: Path, simb_meta: dict) -> None:
+    """Put simb_meta into tensordict's meta.json. Every caller holds the dataset's lock (a section of it, for
+    shards), so a temporary meta.json there is one a killed writer left: it goes."""
+    remove_stale_temps(root, META_NAME)
     path = root / "meta.json"
     td_meta = json.loads(path.read_text())
     td_meta[META_KEY] = simb_meta
@@ -72,8 +75,8 @@ def _foreign_entries(d: Path) -> list[str]:
             out.append(p.name)
         elif p.is_dir() and p.name == CHUNK_DIR:
             out += [f"{CHUNK_DIR}/{q.name}" for q in sorted(p.iterdir())
-                    if q.is_symlink() or not q.is_file() or not _MARKER.fullmatch(q.name)]
-        elif p.is_dir() or p.name not in _SIMB_FILES:
+                    if q.is_symlink() or not q.is_file() or not is_simb_chunk_file(q.name)]
+        elif p.is_dir() or not is_simb_file(p.name):
             out.append(p.name + ("/" if p.is_dir() else ""))
     return out
 
@@ -89,10 +92,11 @@ def _remove_simb_files(d: Path, rmdir: bool, keep_lock: bool = False) -> None:
     chunks = d / CHUNK_DIR
     if chunks.is_dir() and not chunks.is_symlink():
         for q in chunks.iterdir():
-            if _MARKER.fullmatch(q.name) and q.is_file() and not q.is_symlink():
+            if is_simb_chunk_file(q.name) and q.is_file() and not q.is_symlink():
                 q.unlink()
         with contextlib.suppress(OSError):
             chunks.rmdir()
+    remove_stale_temps(d, META_NAME)
     for name in _SIMB_FILES:
         p = d / name
         if keep_lock and name == LOCK_FILE:
@@ -385,6 +389,8 @@ def generate_dataset(
         if not d.exists():
             try:
                 d.mkdir()
+            except FileExistsError:  # another process made it a moment ago: not ours to remove
+                continue
             except OSError as e:
                 raise SimbError(f"{where}: cannot create directory {str(d)!r} ({e.strerror})") from None
             created.append(d)
@@ -392,7 +398,9 @@ def generate_dataset(
     try:
         lock.acquire()
     except BaseException as e:
-        for d in reversed(created):
+        # Refused (SimbError): another process took the directory between our mkdir and our lock, and is writing
+        # in it now. Only a lock that failed otherwise leaves our directories ours to remove.
+        for d in reversed(created if not isinstance(e, SimbError) else []):
             _remove_simb_files(d, rmdir=True)
         if isinstance(e, OSError):
             raise SimbError(f"{where}: cannot lock it ({e.strerror or e})") from None
