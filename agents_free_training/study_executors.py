@@ -138,14 +138,22 @@ def ensure_datasets(cfgs: list[TrainConfig], progress: bool) -> None:
             if key in seen:
                 continue
             seen.add(key)
+            unlocked_refusals = 0
             while True:
                 try:
                     ensure_dataset(cfg, split, progress=progress)
                     break
                 except SimbError as e:
                     root = dataset_dir(cfg, split)
-                    if not ("in use by another simb process" in str(e) and is_locked(root)):
+                    if "in use by another simb process" not in str(e):
                         raise
+                    if not is_locked(root):
+                        # the holder finished between the refusal and the look: try again, but not forever (a lock
+                        # this very process holds is invisible to is_locked and refuses every time)
+                        unlocked_refusals += 1
+                        if unlocked_refusals > 3:
+                            raise
+                        continue
                     if progress:
                         print(f"waiting for {root}: {_holder(str(e))}", file=sys.stderr)
                     time.sleep(2)

@@ -230,3 +230,33 @@ def test_a_ray_address_where_nothing_listens_is_refused_at_once(capsys):
     assert code == 2 and err.count("\n") == 1, err
     assert err.startswith(f"simb study: error: --address '127.0.0.1:{port}': nothing answers there"), err
     assert not Path("/nonexistent").exists()
+
+
+def test_a_dataset_whose_generator_finishes_during_the_refusal_is_used(tmp_path, monkeypatch):
+    """Refused as in use, then the holder finishes before is_locked looks: the study tries again instead of
+    failing on a dataset that is now ready; a refusal that never goes away (a lock of this process) still fails."""
+    from agents_free_training import study_executors
+    from agents_free_training.run_config import resolve_config
+    from kernels import SimbError
+
+    cfg = resolve_config({"protocol": "tiny", "data_root": str(tmp_path)})
+    calls = []
+
+    def refused_once(c, split, progress):
+        calls.append(split)
+        if len(calls) == 1:
+            raise SimbError(f"{tmp_path}: in use by another simb process (pid 1 on h: generating since now); wait")
+
+    monkeypatch.setattr(study_executors, "ensure_dataset", refused_once)
+    study_executors.ensure_datasets([cfg], progress=False)
+    assert calls == ["train", "train", "test"]
+
+    def always_refused(c, split, progress):
+        calls.append(split)
+        raise SimbError(f"{tmp_path}: in use by another simb process (pid {os.getpid()}); wait")
+
+    calls.clear()
+    monkeypatch.setattr(study_executors, "ensure_dataset", always_refused)
+    with pytest.raises(SimbError, match="in use by another simb process"):
+        study_executors.ensure_datasets([cfg], progress=False)
+    assert calls == ["train"] * 4
