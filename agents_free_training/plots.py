@@ -448,7 +448,7 @@ def scaling_figure(axis: str, rows: list[dict], fits: dict[str, dict], n_words: 
         return None
     fig = Figure(figsize=(10, 4.8))
     ax = fig.subplots()
-    lines = set()
+    lines, drawn = set(), set()  # drawn: "fit" and/or "joined", what the title's last line explains
     for k, cell in enumerate(cells):
         colour = LINE_COLOURS[k % len(LINE_COLOURS)]
         mine = [r for r in rows if r["cell"] == cell]
@@ -476,7 +476,9 @@ def scaling_figure(axis: str, rows: list[dict], fits: dict[str, dict], n_words: 
             means.sort()
             ax.plot([n for n, _ in means], [m for _, m in means], color=colour, lw=0.8, alpha=0.7,
                     label=f"{name}: points joined (poor fit, not drawn: see report)")
+            drawn.add("joined")
         else:
+            drawn.add("fit")
             if band:
                 keep = [k for k, x in enumerate(band["N"]) if quoted or x <= last]
                 ax.fill_between([band["N"][k] for k in keep], [band["lo"][k] for k in keep],
@@ -514,9 +516,12 @@ def scaling_figure(axis: str, rows: list[dict], fits: dict[str, dict], n_words: 
     protocol = rows[0].get("protocol", "")
     preset = rows[0].get("preset", "")
     # three short lines: one long line ran past the figure's left edge once the legend took the right-hand side
-    ax.set_title(f"Scaling study on {preset}, {axis} axis ({protocol} protocol)\npoints: each seed (dots), mean and "
-                 f"range (bar)\nlines: fit P1 = c + a N^-b (dashed: extrapolated), shaded: its 90 % bootstrap band",
-                 fontsize=9)
+    title = f"Scaling study on {preset}, {axis} axis ({protocol} protocol)\npoints: each seed (dots), mean and range (bar)"
+    if "fit" in drawn:
+        title += "\nlines: fit P1 = c + a N^-b (dashed: extrapolated), shaded: its 90 % bootstrap band"
+    if drawn == {"joined"}:  # a title naming fits and bands over a picture with neither misleads
+        title += "\nthin lines: the point means joined (every fit is poor: not drawn, see the report)"
+    ax.set_title(title, fontsize=9)
     # the cells first, in study order, then the reference lines
     handles, texts = ax.get_legend_handles_labels()
     order = sorted(range(len(texts)), key=lambda i: texts[i].startswith(("verdict line", "target", "live scenes")))

@@ -391,10 +391,12 @@ def test_a_fit_far_from_its_points_is_not_drawn_and_the_means_are_joined_instead
         assert ("poor fit, not drawn" in label) == poor, label
         ys = list(cell_lines[0].get_ydata())
         bands = [c for c in ax.collections if isinstance(c, PolyCollection)]
-        if poor:  # through the point means, and no band
+        if poor:  # through the point means, and no band; the title names no fit or band
             assert ys == pytest.approx([29.4, 26.85, 6.2]) and not bands, ys
+            assert "bootstrap band" not in ax.get_title() and "point means joined" in ax.get_title(), ax.get_title()
         else:  # the law over the points
             assert ys[-1] == pytest.approx(1951.3 * 64000 ** -0.437) and bands
+            assert "bootstrap band" in ax.get_title() and "joined" not in ax.get_title(), ax.get_title()
 
 
 def test_the_ball_class_curve_draws_each_cell_with_two_split_points_and_nothing_else(tmp_path):
