@@ -162,10 +162,12 @@ def scaling_reading(root: Path, folder: str) -> str:
             text += ". No fit yet (fewer than three points)"
         elif fit.get("quotable"):
             c, t, d = fit["c_interval"], fit["P1_target"], fit["fitted_decades"]
-            text += (f". Fitted floor {c['median']:.1f} [{c['lo']:.1f}, {c['hi']:.1f}] "
-                     f"({c['median'] / pts[-1]['P1_constant']:.2f} of the constant predictor) over {d:.1f} "
-                     f"decade{'' if round(d, 1) == 1 else 's'} of samples; P1 at the published 20 M samples "
-                     f"{t['median']:.1f} [{t['lo']:.1f}, {t['hi']:.1f}], "
+            # the bootstrap's median and interval, and the least-squares fit's own value (the one the plot draws
+            # and labels): quoting the median alone read as a different number from the plot's
+            text += (f". Fitted floor {c['median']:.1f} [{c['lo']:.1f}, {c['hi']:.1f}] (bootstrap median and 90 % "
+                     f"interval; fit {fit['c']:.1f}; {c['median'] / pts[-1]['P1_constant']:.2f} of the constant "
+                     f"predictor) over {d:.1f} decade{'' if round(d, 1) == 1 else 's'} of samples; P1 at the "
+                     f"published 20 M samples {t['median']:.1f} [{t['lo']:.1f}, {t['hi']:.1f}] (fit {t['fit']:.1f}), "
                      f"{'below' if t['hi'] <= fit['verdict_line'] else 'above'} the verdict line "
                      f"({fit['verdict_line']:.1f})")
         else:  # the floor of a fit that cannot carry it is not quoted either

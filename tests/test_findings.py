@@ -132,8 +132,8 @@ def test_the_scaling_reading_says_how_each_verdict_moves_and_quotes_only_fits_th
             p["P1_by_ball"] = {"contact": {"P1": contact * 160.0, "P1_constant": 160.0, "share": 0.4}}
         return p
     quoted = {"quotable": True, "flags": [], "fitted_decades": 1.0, "verdict_line": 135.0,
-              "c_interval": {"median": 96.0, "lo": 90.0, "hi": 99.0},
-              "P1_target": {"median": 96.5, "lo": 90.5, "hi": 99.5}}
+              "c": 95.8, "c_interval": {"median": 96.0, "lo": 90.0, "hi": 99.0},
+              "P1_target": {"fit": 96.1, "median": 96.5, "lo": 90.5, "hi": 99.5}}
     poor = dict(quoted, quotable=False, flags=["poor fit: the point means sit 11 % (rms) from it"])
     folder = tmp_path / "scaling" / "s"
     folder.mkdir(parents=True)
@@ -155,8 +155,9 @@ def test_the_scaling_reading_says_how_each_verdict_moves_and_quotes_only_fits_th
     assert rc.startswith("- **random x circular** fails at 400 steps, learns from 1,000 steps on; point means 138.0, "
                          "110.0, 99.0 at 400 to 4,000 steps (constant predictor 150.0); falling 5 % per doubling"), rc
     assert "contact balls at 0.90, 0.80 of the constant's error on them at 1,000 and 4,000 steps" in rc, rc
-    assert rc.endswith("Fitted floor 96.0 [90.0, 99.0] (0.64 of the constant predictor) over 1.0 decade of samples; "
-                       "P1 at the published 20 M samples 96.5 [90.5, 99.5], below the verdict line (135.0)."), rc
+    assert rc.endswith("Fitted floor 96.0 [90.0, 99.0] (bootstrap median and 90 % interval; fit 95.8; 0.64 of the "
+                       "constant predictor) over 1.0 decade of samples; P1 at the published 20 M samples 96.5 "
+                       "[90.5, 99.5] (fit 96.1), below the verdict line (135.0)."), rc
     assert vc.startswith("- **visual x circular** learns at every budget") and "falling 50 % per doubling" in vc, vc
     assert vc.endswith("Fit not quoted: poor fit: the point means sit 11 % (rms) from it.") and "floor" not in vc, vc
     # a point worse than the one before reads as rising, not as falling by a negative share; a cell learning at one
