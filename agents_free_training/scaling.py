@@ -389,15 +389,25 @@ def own_training_rate(out: Path) -> tuple[float | None, int]:
     return (work / wall if wall else None), n
 
 
+RATE_MODELS = 3
+"""How many models given_training_rate counts FLOPs of when none of the given runs' models is counted yet."""
+
+
 def given_training_rate(runs: list[str | Path]) -> tuple[float | None, int]:
-    """(counted training FLOP/s, runs) over the given runs that record their training time."""
-    work, wall, n = 0.0, 0.0, 0
-    for g in given_runs(runs):
-        t = g.results.get("train_wall_time_s")
-        if t:
-            work += g.config.steps * g.config.batch_size * _train_flops(g.config)
-            wall, n = wall + t, n + 1
-    return (work / wall if wall else None), n
+    """(counted training FLOP/s, runs) over the given runs that record their training time: those whose model a
+    FLOP cache already counts (their scaling study's, or this process's), else those of the first RATE_MODELS
+    models. Counting a model takes seconds, and the rate is the machine's: the 93 given runs of 22 models behind
+    the width study's plan took minutes to count."""
+    timed = [g for g in given_runs(runs) if g.results.get("train_wall_time_s")]
+    for study in dict.fromkeys(g.folder.parent.parent for g in timed):
+        _read_flop_cache(study)
+    use = [g for g in timed if _counts_key(g.config) in _model_counts]
+    if not use:
+        first = list(dict.fromkeys(_counts_key(g.config) for g in timed))[:RATE_MODELS]
+        use = [g for g in timed if _counts_key(g.config) in first]
+    work = sum(g.config.steps * g.config.batch_size * _train_flops(g.config) for g in use)
+    wall = sum(g.results["train_wall_time_s"] for g in use)
+    return (work / wall if wall else None), len(use)
 
 
 def plan_lines(plan: ScalingPlan, out: str | Path, rows: list[dict], runs: list[str | Path] = ()) -> list[str]:
@@ -509,11 +519,16 @@ FLOP_COUNTS = "flop_counts.json"
 """In a scaling study's directory: the counts its reports measured, by model (counting one takes seconds)."""
 
 
+def _counts_key(cfg: TrainConfig) -> str:
+    """model_counts' key of a run: its model and window lengths."""
+    model = {k: v for k, v in to_dict(cfg.model).items() if k != "seed"}  # the seed changes weights, not sizes
+    return json.dumps([model, cfg.t_pred, cfg.eval_t_pred], sort_keys=True)
+
+
 def model_counts(cfg: TrainConfig, cache: Path | None = None) -> tuple[int, float, float]:
     """(parameters, counted training FLOPs per sample, counted FLOPs per evaluation window) of a run's model,
     measured once per model and window lengths, in this process and, with cache (a JSON file), across processes."""
-    model = {k: v for k, v in to_dict(cfg.model).items() if k != "seed"}  # the seed changes weights, not sizes
-    key = json.dumps([model, cfg.t_pred, cfg.eval_t_pred], sort_keys=True)
+    key = _counts_key(cfg)
     if key not in _model_counts and cache is not None and cache.exists():
         _model_counts.update(read_json(cache, "FLOP counts"))
     if key not in _model_counts:

@@ -501,3 +501,32 @@ def test_a_call_naming_one_cell_reports_every_cell_the_study_has(tmp_path):
     write_scaling_report("samples", tmp_path, select_scaling_cells("simb", ["random-zeros"]))
     assert json.loads((tmp_path / "summary.json").read_text())["cells"] == [
         "simb-visual-circular-p1-bias", "simb-random-zeros-p1-bias", "simb-random-circular-p1-bias"]
+
+
+def test_the_plan_rate_from_given_runs_counts_few_models(tmp_path, monkeypatch):
+    """A plan with no run of its own estimates from the given runs' rate. It counted the FLOPs of every given run's
+    model (22 models behind the width study's plan: minutes); now it uses the models a cache already counts, else
+    the first RATE_MODELS models."""
+    from agents_free_training import scaling
+
+    counted = []
+    monkeypatch.setattr(scaling, "_model_counts", {})
+    monkeypatch.setattr(scaling, "parameter_count", lambda cfg: 1)
+    monkeypatch.setattr(scaling, "eval_window_flops", lambda cfg: 1.0)
+    monkeypatch.setattr(scaling, "train_sample_flops", lambda cfg: counted.append(cfg.model.padding_mode) or 1e9)
+    modes = ["zeros", "circular", "reflect", "replicate", "zeros", "circular"]
+    cfgs = [resolve_config({"protocol": "tiny", "model": {"padding_mode": m}, "steps": 10, "batch_size": 2})
+            for m in modes]
+    runs = [scaling.GivenRun(tmp_path / "study" / "runs" / f"r{k}", c, {"train_wall_time_s": 2.0})
+            for k, c in enumerate(cfgs)]
+    monkeypatch.setattr(scaling, "given_runs", lambda dirs: runs)
+    rate, n = scaling.given_training_rate(["anything"])
+    assert sorted(counted) == ["circular", "reflect", "zeros"] and n == 5, (counted, n)  # replicate's run left out
+    assert rate == pytest.approx(10 * 2 * 1e9 / 2.0)
+    # a model its scaling study's cache counts is used without counting anything
+    counted.clear()
+    monkeypatch.setattr(scaling, "_model_counts", {})
+    (tmp_path / "study").mkdir()
+    (tmp_path / "study" / scaling.FLOP_COUNTS).write_text(json.dumps({scaling._counts_key(cfgs[3]): [1, 3e9, 1.0]}))
+    rate, n = scaling.given_training_rate(["anything"])
+    assert counted == [] and n == 1 and rate == pytest.approx(10 * 2 * 3e9 / 2.0)
